@@ -1,0 +1,140 @@
+"""Configuration: one frozen dataclass per stage, composed into :class:`BuildConfig`.
+
+Presets (``fast``, ``balanced``, ``high``) are entries of :data:`PRESETS`; the CLI is the only
+argv parser and the resolved config is written into every report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from avatar.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """Image loading limits."""
+
+    max_pixels: int = 40_000_000  #: decompression-bomb guard (pixels)
+    min_side: int = 64  #: shorter side below this cannot hold a person (pixels)
+    max_side: int = 1024  #: images are downscaled to this longer side before detection (pixels)
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """MediaPipe detection settings (offline models only)."""
+
+    min_pose_confidence: float = 0.5
+    min_face_confidence: float = 0.5
+    keypoint_visibility: float = 0.5  #: a keypoint with lower visibility constrains nothing
+    max_people: int = 6
+    face_mesh_crop: int = 256  #: face crops are resized to this side before the 478-point mesh
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Thresholds of the scene plan."""
+
+    face_detail_min_px: float = 80.0  #: face height (pixels) below which no detail stage runs
+    closeup_face_fraction: float = 0.25  #: face height / image height above which: a close-up
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Body fit (Anny phenotypes, pose and an orthographic camera)."""
+
+    seed: int = 0
+    iterations_camera: int = 40  #: stage 1: camera and global orientation
+    iterations_full: int = 100  #: stage 2: everything
+    learning_rate: float = 0.03
+    grad_clip: float = 1.0
+    silhouette_size: int = 160  #: the mask's longer side (pixels) for the silhouette terms
+    silhouette_samples: int = 800  #: mask pixels sampled for the coverage term
+    vertex_samples: int = 2500  #: body vertices used by the silhouette terms
+    w_keypoints: float = 1.0
+    w_silhouette: float = 0.5
+    w_pose_prior: float = 0.02
+    w_shape_prior: float = 0.01
+
+
+@dataclass(frozen=True)
+class TextureConfig:
+    """UV texture baking."""
+
+    size: int = 1024  #: texture side (pixels)
+    back_fill: str = "projected"  #: unseen texels: "projected" (front colour through the body) or "mean"
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Output files."""
+
+    formats: tuple[str, ...] = ("glb",)  #: any of glb, obj, ply
+    jpeg_quality: int = 92
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Verification renders."""
+
+    size: int = 512  #: the longer side of side/back renders (pixels)
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything ``avatar build`` needs, one field per stage."""
+
+    preset: str = "balanced"
+    person: int | None = None  #: index of the person to reconstruct; None: the most prominent
+    input: InputConfig = field(default_factory=InputConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    plan: PlanConfig = field(default_factory=PlanConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def to_dict(self) -> dict:
+        """The resolved configuration as plain JSON-ready data."""
+        return dataclasses.asdict(self)
+
+
+PRESETS: dict[str, BuildConfig] = {
+    "fast": BuildConfig(
+        preset="fast",
+        fit=FitConfig(iterations_camera=25, iterations_full=50, silhouette_samples=500,
+                      vertex_samples=1500),
+        texture=TextureConfig(size=512),
+        render=RenderConfig(size=384),
+    ),
+    "balanced": BuildConfig(preset="balanced"),
+    "high": BuildConfig(
+        preset="high",
+        fit=FitConfig(iterations_camera=60, iterations_full=250, silhouette_size=256,
+                      silhouette_samples=1500, vertex_samples=5000),
+        texture=TextureConfig(size=2048),
+        render=RenderConfig(size=768),
+    ),
+}
+
+
+def preset(name: str, **overrides) -> BuildConfig:
+    """Return the named preset with top-level fields replaced.
+
+    Args:
+        name: one of :data:`PRESETS`.
+        **overrides: top-level :class:`BuildConfig` fields (for example ``person=1`` or
+            ``export=ExportConfig(formats=("glb", "obj"))``).
+
+    Raises:
+        ConfigError: unknown preset or field.
+    """
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+    names = {f.name for f in dataclasses.fields(BuildConfig)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ConfigError(f"unknown config field(s) {sorted(unknown)}: known are {sorted(names)}")
+    return dataclasses.replace(PRESETS[name], **overrides)

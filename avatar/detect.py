@@ -1,0 +1,300 @@
+"""People and faces in a photo, from MediaPipe's offline models (mediapipe 0.10.21).
+
+Only the models bundled with mediapipe 0.10.21 are used: pose (``model_complexity=1``, with
+segmentation), full-range face detection and the 478-landmark face mesh. Nothing is downloaded.
+
+MediaPipe's pose model tracks one person per call; several people are found by running it
+once on the whole photo and once on a crop around each detected face that the first person
+does not explain.
+
+Coordinates are image pixels (see :mod:`avatar.frames`): u right, v down, origin at the
+top-left corner of the photo as loaded by :func:`avatar.io.load_image`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from avatar.config import DetectConfig
+from avatar.errors import DependencyError, NoPersonError, PersonIndexError
+
+log = logging.getLogger(__name__)
+
+#: MediaPipe's 33 pose landmark names, in order.
+POSE_LANDMARKS = (
+    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
+    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
+    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
+    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip",
+    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel",
+    "right_heel", "left_foot_index", "right_foot_index",
+)
+_TORSO = (11, 12, 23, 24)
+
+
+@dataclass(frozen=True)
+class Face:
+    """A detected face.
+
+    Attributes:
+        box: (4,) float32 pixels (u0, v0, u1, v1).
+        score: detector confidence in [0, 1].
+        landmarks: (478, 3) float32 face-mesh landmarks (u, v in pixels; z in pixels relative
+            to the face centre, smaller is nearer), or None when the mesh was not found.
+    """
+
+    box: np.ndarray
+    score: float
+    landmarks: np.ndarray | None = None
+
+    @property
+    def height(self) -> float:
+        return float(self.box[3] - self.box[1])
+
+
+@dataclass(frozen=True)
+class Person:
+    """A detected person.
+
+    Attributes:
+        keypoints: (33, 2) float32 pixels, MediaPipe pose landmarks (see :data:`POSE_LANDMARKS`).
+        visibility: (33,) float32 in [0, 1]; 0 for landmarks outside the photo.
+        mask: (H, W) bool, the person's silhouette.
+        box: (4,) float32 pixels (u0, v0, u1, v1) of the mask and visible keypoints.
+        prominence: box area (pixels) times mean torso visibility; people are sorted by it.
+        face: the face assigned to this person, or None.
+    """
+
+    keypoints: np.ndarray
+    visibility: np.ndarray
+    mask: np.ndarray
+    box: np.ndarray
+    prominence: float
+    face: Face | None = None
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Everything the detectors found in one photo.
+
+    Attributes:
+        persons: sorted by prominence, most prominent first.
+        faces: every detected face, assigned or not.
+        image_size: (H, W) pixels.
+        mask_source: "alpha" when the photo's alpha channel gave the mask, else "segmentation".
+        seconds: wall time per detector.
+    """
+
+    persons: tuple[Person, ...]
+    faces: tuple[Face, ...]
+    image_size: tuple[int, int]
+    mask_source: str
+    seconds: dict = field(default_factory=dict)
+
+    def select(self, index: int | None) -> Person:
+        """The person to reconstruct: ``index`` or, when None, the most prominent.
+
+        Raises:
+            NoPersonError: nobody was detected.
+            PersonIndexError: ``index`` is out of range.
+        """
+        if not self.persons:
+            raise NoPersonError("no person was detected in the photo: use a photo in which one "
+                                "person's head and shoulders at least are visible")
+        if index is None:
+            return self.persons[0]
+        if not 0 <= index < len(self.persons):
+            raise PersonIndexError(f"--person {index} was asked for but {len(self.persons)} "
+                                   f"person(s) were detected: choose 0..{len(self.persons) - 1}")
+        return self.persons[index]
+
+
+def _import_mediapipe():
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    try:
+        import mediapipe as mp
+        solutions = mp.solutions
+    except (ImportError, AttributeError) as exc:
+        raise DependencyError(
+            f"mediapipe 0.10.21 with its bundled models is needed ({exc}): run `make setup`, or "
+            "`pip install --no-deps mediapipe==0.10.21` (later releases ship no models)") from exc
+    return solutions
+
+
+class Detector:
+    """MediaPipe graphs, created once and reused for every photo (not thread-safe)."""
+
+    def __init__(self, config: DetectConfig = DetectConfig()) -> None:
+        solutions = _import_mediapipe()
+        self.config = config
+        self._pose = solutions.pose.Pose(
+            static_image_mode=True, model_complexity=1, enable_segmentation=True,
+            min_detection_confidence=config.min_pose_confidence)
+        self._face_det = solutions.face_detection.FaceDetection(
+            model_selection=1, min_detection_confidence=config.min_face_confidence)
+        self._face_mesh = solutions.face_mesh.FaceMesh(
+            static_image_mode=True, max_num_faces=1, refine_landmarks=True,
+            min_detection_confidence=config.min_face_confidence)
+
+    def close(self) -> None:
+        for graph in (self._pose, self._face_det, self._face_mesh):
+            graph.close()
+
+    def __enter__(self) -> "Detector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- single detectors -------------------------------------------------------------------
+    def _pose_in(self, rgb: np.ndarray, offset=(0, 0), full_size=None):
+        """Pose on ``rgb``; keypoints mapped into the full photo by ``offset`` (u, v)."""
+        h, w = rgb.shape[:2]
+        result = self._pose.process(np.ascontiguousarray(rgb))
+        if result.pose_landmarks is None:
+            return None
+        lm = result.pose_landmarks.landmark
+        kp = np.array([[p.x * w + offset[0], p.y * h + offset[1]] for p in lm], np.float32)
+        vis = np.array([p.visibility for p in lm], np.float32)
+        fh, fw = full_size or (h, w)
+        mask = np.zeros((fh, fw), bool)
+        if result.segmentation_mask is not None:
+            mask[offset[1]:offset[1] + h, offset[0]:offset[0] + w] = result.segmentation_mask > 0.5
+        inside = (kp[:, 0] >= 0) & (kp[:, 0] < fw) & (kp[:, 1] >= 0) & (kp[:, 1] < fh)
+        vis = np.where(inside, vis, 0.0).astype(np.float32)
+        return kp, vis, mask
+
+    def _faces_in(self, rgb: np.ndarray) -> list[Face]:
+        h, w = rgb.shape[:2]
+        result = self._face_det.process(np.ascontiguousarray(rgb))
+        faces = []
+        for det in result.detections or []:
+            bb = det.location_data.relative_bounding_box
+            box = np.array([bb.xmin * w, bb.ymin * h, (bb.xmin + bb.width) * w,
+                            (bb.ymin + bb.height) * h], np.float32)
+            box = np.clip(box, 0, [w, h, w, h]).astype(np.float32)
+            if box[2] - box[0] < 4 or box[3] - box[1] < 4:
+                continue
+            faces.append(Face(box=box, score=float(det.score[0]),
+                              landmarks=self._face_mesh_in(rgb, box)))
+        return faces[: self.config.max_people]
+
+    def _face_mesh_in(self, rgb: np.ndarray, box: np.ndarray) -> np.ndarray | None:
+        """478 landmarks of the face in ``box``, from a square crop twice the box's size."""
+        h, w = rgb.shape[:2]
+        cu, cv = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        half = 1.0 * max(box[2] - box[0], box[3] - box[1])
+        side = self.config.face_mesh_crop
+        scale = side / (2 * half)
+        # Affine crop (pads with black outside the photo, so faces at the border still work).
+        m = np.array([[scale, 0, side / 2 - scale * cu], [0, scale, side / 2 - scale * cv]])
+        crop = cv2.warpAffine(rgb, m, (side, side), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT)
+        result = self._face_mesh.process(crop)
+        if not result.multi_face_landmarks:
+            return None
+        pts = np.array([[p.x * side, p.y * side, p.z * side]
+                        for p in result.multi_face_landmarks[0].landmark], np.float32)
+        pts[:, 0] = (pts[:, 0] - m[0, 2]) / scale
+        pts[:, 1] = (pts[:, 1] - m[1, 2]) / scale
+        pts[:, 2] /= scale
+        del h, w
+        return pts
+
+    # -- the whole photo -----------------------------------------------------------------------
+    def detect(self, rgb: np.ndarray, alpha: np.ndarray | None = None) -> Detections:
+        """Detect people and faces.
+
+        Args:
+            rgb: (H, W, 3) uint8 photo.
+            alpha: optional (H, W) uint8 alpha; when given it is the person mask, and the photo
+                is composited over a neutral backdrop before detection.
+
+        Returns:
+            :class:`Detections`; ``persons`` may be empty (callers raise :class:`NoPersonError`
+            through :meth:`Detections.select`).
+        """
+        h, w = rgb.shape[:2]
+        seconds = {}
+        if alpha is not None:
+            rgb = composite_on_backdrop(rgb, alpha)
+        t = time.perf_counter()
+        faces = self._faces_in(rgb)
+        seconds["faces"] = time.perf_counter() - t
+        t = time.perf_counter()
+        found = []
+        first = self._pose_in(rgb)
+        if first is not None:
+            found.append(first)
+        # Faces not explained by a found person: look for their person in a crop.
+        for face in faces:
+            if any(_face_explained(face, kp, vis) for kp, vis, _ in found):
+                continue
+            fw, fh = face.box[2] - face.box[0], face.box[3] - face.box[1]
+            u0 = int(max(0, face.box[0] - 2.5 * fw))
+            u1 = int(min(w, face.box[2] + 2.5 * fw))
+            v0 = int(max(0, face.box[1] - 1.0 * fh))
+            v1 = h
+            if u1 - u0 < 32 or v1 - v0 < 32:
+                continue
+            more = self._pose_in(rgb[v0:v1, u0:u1], offset=(u0, v0), full_size=(h, w))
+            if more is not None and _face_explained(face, more[0], more[1]):
+                found.append(more)
+        seconds["pose"] = time.perf_counter() - t
+        mask_source = "segmentation"
+        persons = []
+        for kp, vis, mask in found:
+            if alpha is not None and len(found) == 1:
+                mask, mask_source = alpha >= 128, "alpha"
+            persons.append(_make_person(kp, vis, mask, faces, self.config.keypoint_visibility))
+        persons.sort(key=lambda p: -p.prominence)
+        return Detections(persons=tuple(persons), faces=tuple(faces), image_size=(h, w),
+                          mask_source=mask_source, seconds=seconds)
+
+
+def composite_on_backdrop(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Composite ``rgb`` over a neutral grey vertical gradient using ``alpha``.
+
+    Detectors trained on photos find people far more reliably on a photo-like backdrop than on
+    black. rgb: (H, W, 3) uint8; alpha: (H, W) uint8. Returns (H, W, 3) uint8.
+    """
+    h, w = alpha.shape
+    ramp = np.linspace(150, 110, h, dtype=np.float32)[:, None, None]
+    backdrop = np.broadcast_to(ramp, (h, w, 3))
+    a = alpha.astype(np.float32)[..., None] / 255.0
+    return np.clip(rgb * a + backdrop * (1 - a), 0, 255).astype(np.uint8)
+
+
+def _face_explained(face: Face, kp: np.ndarray, vis: np.ndarray) -> bool:
+    """Whether a person's nose or eyes lie in (a margin around) the face box."""
+    fw, fh = face.box[2] - face.box[0], face.box[3] - face.box[1]
+    box = face.box + np.array([-0.3 * fw, -0.3 * fh, 0.3 * fw, 0.3 * fh])
+    pts = kp[[0, 2, 5]]
+    inside = (pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1]) & (pts[:, 1] <= box[3])
+    return bool(inside.any())
+
+
+def _make_person(kp, vis, mask, faces, min_vis) -> Person:
+    h, w = mask.shape
+    seen = vis >= min_vis
+    us, vs = [kp[seen, 0]], [kp[seen, 1]]
+    if mask.any():
+        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+        us += [cols[[0, -1]].astype(np.float32)]
+        vs += [rows[[0, -1]].astype(np.float32)]
+    us, vs = np.concatenate(us), np.concatenate(vs)
+    if len(us) == 0:
+        us, vs = kp[:, 0], kp[:, 1]
+    box = np.clip(np.array([us.min(), vs.min(), us.max(), vs.max()], np.float32), 0, [w, h, w, h])
+    area = float(max(box[2] - box[0], 1) * max(box[3] - box[1], 1))
+    prominence = area * float(np.mean(vis[list(_TORSO)]) + 0.1)
+    face = next((f for f in faces if _face_explained(f, kp, vis)), None)
+    return Person(keypoints=kp, visibility=vis, mask=mask, box=box.astype(np.float32),
+                  prominence=prominence, face=face)

@@ -1,0 +1,309 @@
+"""Fit Anny's shape, pose and an orthographic camera to 2D keypoints and a silhouette.
+
+The fit works in the world frame (metres, +Y up, facing +Z) and the image frame (pixels) of
+:mod:`avatar.frames`. Parameters are bounded by construction (phenotypes through a sigmoid,
+joint rotations through a per-bone ``limit * tanh``), gradients are clipped, and any
+non-finite value stops the fit with a :class:`~avatar.errors.FitError`: a broken mesh is never
+returned.
+
+Truncation and occlusion: a keypoint outside the photo or below the visibility threshold
+constrains nothing; vertices projecting outside the photo are not pulled by the silhouette.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import roma
+import torch
+import torch.nn.functional as F
+
+from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
+from avatar.config import FitConfig
+from avatar.errors import FitError
+
+log = logging.getLogger(__name__)
+
+#: Bones whose rotation is fitted, with the bound (radians) on each rotation-vector component
+#: and the weight of the pose prior on them.
+FITTED_BONES: dict[str, tuple[float, float]] = {
+    "spine04": (0.5, 4.0), "spine02": (0.5, 4.0), "neck01": (0.6, 2.0), "head": (0.8, 1.0),
+    "clavicle.L": (0.3, 4.0), "clavicle.R": (0.3, 4.0),
+    "upperarm01.L": (2.2, 0.5), "upperarm01.R": (2.2, 0.5),
+    "lowerarm01.L": (2.5, 0.5), "lowerarm01.R": (2.5, 0.5),
+    "upperleg01.L": (1.8, 1.0), "upperleg01.R": (1.8, 1.0),
+    "lowerleg01.L": (2.4, 0.5), "lowerleg01.R": (2.4, 0.5),
+    "foot.L": (0.7, 2.0), "foot.R": (0.7, 2.0),
+}
+#: Knees are hinges about the anny +X axis (flexion positive).
+HINGES = ("lowerleg01.L", "lowerleg01.R")
+#: Per-keypoint weight of the reprojection term (face and feet points are less reliable).
+KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
+                   "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
+                   "right_big_toe": 0.4, "left_heel": 0.4, "right_heel": 0.4}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Orthographic camera looking down world -Z: ``u = scale * x + cx``, ``v = -scale * y + cy``.
+
+    Attributes:
+        scale: pixels per metre.
+        cx, cy: pixel position of the world origin.
+        width, height: the photo's size in pixels.
+    """
+
+    scale: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world metres -> (N, 2) pixels."""
+        points = np.asarray(points, dtype=np.float64)
+        return np.stack((self.scale * points[:, 0] + self.cx,
+                         -self.scale * points[:, 1] + self.cy), axis=1)
+
+    def translated(self, offset: np.ndarray) -> "Camera":
+        """The camera that sees points moved by ``offset`` (3,) where it saw the originals."""
+        return Camera(self.scale, self.cx - self.scale * float(offset[0]),
+                      self.cy + self.scale * float(offset[1]), self.width, self.height)
+
+
+@dataclass(frozen=True)
+class BodyFit:
+    """The fitted body.
+
+    Attributes:
+        vertices: (V, 3) float32 metres, world frame (posed).
+        faces: (F, 3) int64.
+        bone_transforms: (J, 4, 4) float64 bone-local -> world, posed.
+        keypoints_3d: (K, 3) float32 world metres of the model keypoints.
+        keypoints_2d: (K, 2) float32 pixels, their projection.
+        target_2d: (K, 2) float32 pixels, the detected keypoints (NaN where not detected).
+        target_weight: (K,) float32, the weight each detected keypoint had (0: none).
+        phenotypes: name -> value in [0, 1].
+        pose: bone name -> rotation vector (3,) radians in anny axes, for the fitted bones
+            (and "root").
+        camera: the fitted :class:`Camera`.
+        facing: "front" or "back", the initial orientation chosen from the shoulders.
+        losses: final values of each loss term.
+        iterations: iterations run per stage.
+        seconds: wall time of the fit.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    bone_transforms: np.ndarray
+    keypoints_3d: np.ndarray
+    keypoints_2d: np.ndarray
+    target_2d: np.ndarray
+    target_weight: np.ndarray
+    phenotypes: dict
+    pose: dict
+    camera: Camera
+    facing: str
+    losses: dict = field(default_factory=dict)
+    iterations: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def keypoint_error(self) -> dict:
+        """Reprojection error over the detected keypoints: pixels and fraction of body height."""
+        seen = self.target_weight > 0
+        if not seen.any():
+            return {"count": 0, "median_px": None, "mean_px": None, "mean_fraction": None}
+        err = np.linalg.norm(self.keypoints_2d[seen] - self.target_2d[seen], axis=1)
+        height = float(np.ptp(self.keypoints_2d[:, 1])) or 1.0
+        return {"count": int(seen.sum()), "median_px": float(np.median(err)),
+                "mean_px": float(err.mean()), "mean_fraction": float(err.mean() / height)}
+
+
+def _gmof(residual_sq: torch.Tensor, rho: float) -> torch.Tensor:
+    """Geman-McClure robust penalty of squared residuals."""
+    return rho ** 2 * residual_sq / (residual_sq + rho ** 2)
+
+
+class _Silhouette:
+    """Silhouette terms at a reduced resolution: vertices outside the mask, mask not covered."""
+
+    def __init__(self, mask: np.ndarray, size: int, samples: int, rng: np.random.Generator):
+        import cv2
+
+        h, w = mask.shape
+        self.factor = size / max(h, w)
+        sh, sw = max(1, round(h * self.factor)), max(1, round(w * self.factor))
+        small = cv2.resize(mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_AREA) > 0
+        outside = cv2.distanceTransform((~small).astype(np.uint8), cv2.DIST_L2, 3)
+        self.outside = torch.from_numpy(outside.astype(np.float32))[None, None]
+        self.size = (sh, sw)
+        rows, cols = np.nonzero(small)
+        pick = rng.choice(len(rows), size=min(samples, len(rows)), replace=False) if len(rows) else []
+        self.pixels = torch.from_numpy(
+            np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32) / self.factor)
+        self.scale_px = max(h, w)
+
+    def __call__(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """uv: (N, 2) projected vertex pixels -> (outside term, coverage term), normalised."""
+        sh, sw = self.size
+        small = uv * self.factor
+        inside_frame = ((small[:, 0] >= 0) & (small[:, 0] <= sw) & (small[:, 1] >= 0)
+                        & (small[:, 1] <= sh)).float()
+        grid = torch.stack((small[:, 0] / sw * 2 - 1, small[:, 1] / sh * 2 - 1), dim=1)
+        dist = F.grid_sample(self.outside, grid[None, None], mode="bilinear",
+                             padding_mode="border", align_corners=False)[0, 0, 0]
+        outside = (inside_frame * (dist / (self.factor * self.scale_px)) ** 2).sum() / (
+            inside_frame.sum() + 1.0)
+        if len(self.pixels) == 0:
+            return outside, torch.zeros(())
+        d2 = torch.cdist(self.pixels, uv).min(dim=1).values / self.scale_px
+        return outside, (d2 ** 2).mean()
+
+
+def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
+             config: FitConfig = FitConfig()) -> BodyFit:
+    """Fit the body model to one detected person.
+
+    Args:
+        model: the loaded :class:`~avatar.bodymodel.BodyModel`.
+        keypoints: (33, 2) MediaPipe pose landmarks, pixels.
+        visibility: (33,) in [0, 1]; values below ``config``'s threshold are ignored.
+        mask: (H, W) bool person silhouette.
+        config: :class:`~avatar.config.FitConfig`.
+
+    Returns:
+        :class:`BodyFit`.
+
+    Raises:
+        FitError: too few keypoints to place the body, or the optimisation produced a
+            non-finite value.
+    """
+    start = time.perf_counter()
+    h, w = mask.shape
+    rng = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)
+    labels = model.keypoint_labels
+    target = np.full((len(labels), 2), np.nan, np.float32)
+    weight = np.zeros(len(labels), np.float32)
+    for k, name in enumerate(labels):
+        idx = MEDIAPIPE_FOR_KEYPOINT.get(name)
+        if idx is not None and visibility[idx] >= 0.5:
+            target[k] = keypoints[idx]
+            weight[k] = KEYPOINT_WEIGHT.get(name, 1.0)
+    if (weight > 0).sum() < 3:
+        raise FitError(f"only {(weight > 0).sum()} body keypoints are visible; at least 3 are "
+                       "needed to place the body: use a photo showing the head and shoulders")
+    seen = np.flatnonzero(weight > 0)
+    size_px = float(max(np.ptp(target[seen, 1]), np.ptp(target[seen, 0]), 1.0))
+    if mask.any():
+        rows = np.flatnonzero(mask.any(axis=1))
+        size_px = max(size_px, float(rows[-1] - rows[0]))
+    t_target = torch.from_numpy(np.nan_to_num(target))
+    t_weight = torch.from_numpy(weight)
+
+    # Facing: a person facing the camera has the left shoulder on the right of the photo.
+    ls, rs = labels.index("left_shoulder"), labels.index("right_shoulder")
+    facing = "back" if weight[ls] > 0 and weight[rs] > 0 and target[ls, 0] < target[rs, 0] else "front"
+
+    bones = [model.bone(name) for name in FITTED_BONES]
+    limits = torch.tensor([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
+    prior_w = torch.tensor([FITTED_BONES[n][1] for n in FITTED_BONES])
+    hinge = torch.tensor([n in HINGES for n in FITTED_BONES])
+
+    phen_raw = torch.zeros(1, len(PHENOTYPES), requires_grad=True)
+    root = torch.tensor([[0.0, 0.0, math.pi if facing == "back" else 0.0]], requires_grad=True)
+    joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
+
+    def forward(phen_raw, root, joints_raw):
+        pose = model.identity_pose()
+        rot = roma.rotvec_to_rotmat(torch.cat((root, limits * torch.tanh(joints_raw / limits))))
+        pose = pose.clone()
+        pose[0, [0] + bones, :3, :3] = rot
+        return model(torch.sigmoid(phen_raw), pose)
+
+    # Camera initialisation: least squares of the rest body's keypoints onto the detections.
+    with torch.no_grad():
+        kp0 = forward(phen_raw, root, joints_raw).keypoints[0].numpy()
+    a = np.zeros((2 * len(seen), 3))
+    a[0::2, 0], a[0::2, 1] = kp0[seen, 0], 1.0
+    a[1::2, 0], a[1::2, 2] = -kp0[seen, 1], 1.0
+    b = target[seen].reshape(-1)
+    sol, *_ = np.linalg.lstsq(a * np.repeat(weight[seen], 2)[:, None], b * np.repeat(weight[seen], 2),
+                              rcond=None)
+    scale0 = float(sol[0])
+    if not np.isfinite(scale0) or scale0 <= 1e-3:
+        scale0 = size_px / 1.7  # keypoints degenerate (e.g. all on one point): use the body size
+        sol[1:] = target[seen].mean(axis=0)
+    cam_raw = torch.tensor([math.log(scale0), sol[1] / max(h, w), sol[2] / max(h, w)],
+                           dtype=torch.float32, requires_grad=True)
+
+    def camera(cam_raw):
+        return torch.exp(cam_raw[0]), cam_raw[1] * max(h, w), cam_raw[2] * max(h, w)
+
+    silhouette = _Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
+    vsub = torch.from_numpy(np.sort(rng.choice(model.num_vertices,
+                                               size=min(config.vertex_samples, model.num_vertices),
+                                               replace=False)))
+    losses: dict = {}
+
+    def objective(full: bool):
+        out = forward(phen_raw, root, joints_raw)
+        s, cx, cy = camera(cam_raw)
+        kp = out.keypoints[0]
+        uv = torch.stack((s * kp[:, 0] + cx, -s * kp[:, 1] + cy), dim=1)
+        res = ((uv - t_target) / size_px).pow(2).sum(dim=1)
+        terms = {"keypoints": config.w_keypoints * (t_weight * _gmof(res, 0.05)).sum()
+                 / t_weight.sum() * 100.0}
+        if full:
+            v = out.vertices[0, vsub]
+            vuv = torch.stack((s * v[:, 0] + cx, -s * v[:, 1] + cy), dim=1)
+            outside, cover = silhouette(vuv)
+            terms["silhouette"] = config.w_silhouette * (outside + cover) * 100.0
+            rv = limits * torch.tanh(joints_raw / limits)
+            terms["pose_prior"] = config.w_pose_prior * (prior_w * rv.pow(2).sum(dim=1)).sum()
+            terms["hinge"] = 10.0 * config.w_pose_prior * (
+                rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
+            terms["shape_prior"] = config.w_shape_prior * (torch.sigmoid(phen_raw) - 0.5).pow(2).sum()
+        return terms
+
+    stages = (("camera", [cam_raw, root], config.iterations_camera, False),
+              ("full", [cam_raw, root, joints_raw, phen_raw], config.iterations_full, True))
+    for stage, params, iterations, full in stages:
+        optimiser = torch.optim.Adam(params, lr=config.learning_rate)
+        for it in range(iterations):
+            optimiser.zero_grad()
+            terms = objective(full)
+            loss = sum(terms.values())
+            if not torch.isfinite(loss):
+                raise FitError(f"the body fit diverged in stage {stage!r} at iteration {it} "
+                               f"(terms: { {k: float(v) for k, v in terms.items()} }); "
+                               "this is a bug or a degenerate detection: please report the photo")
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            optimiser.step()
+        losses = {k: float(v) for k, v in terms.items()} if iterations else losses
+
+    with torch.no_grad():
+        out = forward(phen_raw, root, joints_raw)
+        s, cx, cy = (float(x) for x in camera(cam_raw))
+        vertices = out.vertices[0].numpy()
+        kp3 = out.keypoints[0].numpy()
+        rv = (limits * torch.tanh(joints_raw / limits)).numpy()
+    cam = Camera(s, cx, cy, w, h)
+    if not (np.isfinite(vertices).all() and np.isfinite([s, cx, cy]).all()):
+        raise FitError("the body fit produced non-finite vertices; refusing to write a broken mesh")
+    pose = {"root": root.detach().numpy()[0].tolist()}
+    pose.update({name: rv[i].tolist() for i, name in enumerate(FITTED_BONES)})
+    return BodyFit(
+        vertices=vertices.astype(np.float32), faces=model.faces,
+        bone_transforms=out.bone_transforms[0].numpy().astype(np.float64),
+        keypoints_3d=kp3.astype(np.float32), keypoints_2d=cam.project(kp3).astype(np.float32),
+        target_2d=target, target_weight=weight,
+        phenotypes={n: float(v) for n, v in zip(PHENOTYPES, torch.sigmoid(phen_raw)[0])},
+        pose=pose, camera=cam, facing=facing, losses=losses,
+        iterations={"camera": config.iterations_camera, "full": config.iterations_full},
+        seconds=time.perf_counter() - start)
