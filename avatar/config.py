@@ -48,14 +48,21 @@ class FitConfig:
     iterations_camera: int = 40  #: stage 1: camera and global orientation
     iterations_full: int = 100  #: stage 2: everything
     learning_rate: float = 0.03
+    shape_lr_factor: float = 3.0  #: phenotypes move this much faster than pose
     grad_clip: float = 1.0
     silhouette_size: int = 160  #: the mask's longer side (pixels) for the silhouette terms
     silhouette_samples: int = 800  #: mask pixels sampled for the coverage term
     vertex_samples: int = 2500  #: body vertices used by the silhouette terms
     w_keypoints: float = 1.0
-    w_silhouette: float = 0.5
+    w_silhouette: float = 5.0
     w_pose_prior: float = 0.02
-    w_shape_prior: float = 0.01
+    w_shape_prior: float = 0.002
+    w_upright: float = 1.0
+    iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
+    max_offset: float = 0.06  #: metres outwards
+    max_inset: float = 0.015  #: metres inwards
+    w_offset_smooth: float = 0.3
+    w_offset_size: float = 0.01
 
 
 @dataclass(frozen=True)

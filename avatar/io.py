@@ -172,9 +172,13 @@ def load_image(
 def _read_head(path: Path) -> bytes:
     """Check that ``path`` is a readable, non-empty file and return its first 32 bytes."""
     if not path.exists():
-        raise ImageNotFoundError(f"Image not found: {path}. Check the path and that the file exists.")
+        raise ImageNotFoundError(
+            f"Image not found: {path}. Check the path and that the file exists."
+        )
     if path.is_dir():
-        raise ImageNotFoundError(f"{path} is a directory, not an image file. Pass the path of a photo.")
+        raise ImageNotFoundError(
+            f"{path} is a directory, not an image file. Pass the path of a photo."
+        )
     if not path.is_file():
         raise ImageNotFoundError(f"{path} is not a regular file. Pass the path of a photo file.")
     try:

@@ -92,6 +92,8 @@ class BodyFit:
             (and "root").
         camera: the fitted :class:`Camera`.
         facing: "front" or "back", the initial orientation chosen from the shoulders.
+        offsets: (V,) float32 metres, the displacement of each vertex along its normal that
+            dresses the body in the silhouette's clothes and hair (0 where unconstrained).
         losses: final values of each loss term.
         iterations: iterations run per stage.
         seconds: wall time of the fit.
@@ -110,6 +112,7 @@ class BodyFit:
     facing: str
     losses: dict = field(default_factory=dict)
     iterations: dict = field(default_factory=dict)
+    offsets: np.ndarray | None = None
     seconds: float = 0.0
 
     def keypoint_error(self) -> dict:
@@ -129,7 +132,12 @@ def _gmof(residual_sq: torch.Tensor, rho: float) -> torch.Tensor:
 
 
 class _Silhouette:
-    """Silhouette terms at a reduced resolution: vertices outside the mask, mask not covered."""
+    """Silhouette terms at a reduced resolution.
+
+    ``outside``: squared distance to the mask of the projected vertices that fall off it.
+    ``cover``: squared distance from sampled points of the mask's outline to the nearest
+    projected vertex (the outline must be reached). Distances are fractions of the photo size.
+    """
 
     def __init__(self, mask: np.ndarray, size: int, samples: int, rng: np.random.Generator):
         import cv2
@@ -141,7 +149,11 @@ class _Silhouette:
         outside = cv2.distanceTransform((~small).astype(np.uint8), cv2.DIST_L2, 3)
         self.outside = torch.from_numpy(outside.astype(np.float32))[None, None]
         self.size = (sh, sw)
-        rows, cols = np.nonzero(small)
+        # Coverage samples: the mask's outline, except where the photo's border cuts it.
+        outline = small & (cv2.erode(small.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0)
+        outline[[0, -1], :] = False
+        outline[:, [0, -1]] = False
+        rows, cols = np.nonzero(outline)
         pick = rng.choice(len(rows), size=min(samples, len(rows)), replace=False) if len(rows) else []
         self.pixels = torch.from_numpy(
             np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32) / self.factor)
@@ -268,12 +280,18 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             terms["hinge"] = 10.0 * config.w_pose_prior * (
                 rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
             terms["shape_prior"] = config.w_shape_prior * (torch.sigmoid(phen_raw) - 0.5).pow(2).sum()
+        # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
+        up = roma.rotvec_to_rotmat(root)[0, :, 2]  # the body's up axis, anny frame
+        terms["upright"] = config.w_upright * (up[0] ** 2 + up[1] ** 2)
         return terms
 
     stages = (("camera", [cam_raw, root], config.iterations_camera, False),
               ("full", [cam_raw, root, joints_raw, phen_raw], config.iterations_full, True))
     for stage, params, iterations, full in stages:
-        optimiser = torch.optim.Adam(params, lr=config.learning_rate)
+        optimiser = torch.optim.Adam(
+            [{"params": [q for q in params if q is not phen_raw]},
+             {"params": [q for q in params if q is phen_raw],
+              "lr": config.learning_rate * config.shape_lr_factor}], lr=config.learning_rate)
         for it in range(iterations):
             optimiser.zero_grad()
             terms = objective(full)
@@ -285,7 +303,7 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
             optimiser.step()
-        losses = {k: float(v) for k, v in terms.items()} if iterations else losses
+        losses = {k: float(v.detach()) for k, v in terms.items()} if iterations else losses
 
     with torch.no_grad():
         out = forward(phen_raw, root, joints_raw)
@@ -294,6 +312,11 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         kp3 = out.keypoints[0].numpy()
         rv = (limits * torch.tanh(joints_raw / limits)).numpy()
     cam = Camera(s, cx, cy, w, h)
+    offsets = np.zeros(len(vertices), np.float32)
+    if config.iterations_offsets > 0:
+        offsets = fit_offsets(vertices, model.faces, cam, silhouette, config)
+        normals = _vertex_normals(vertices, model.faces)
+        vertices = vertices + offsets[:, None] * normals
     if not (np.isfinite(vertices).all() and np.isfinite([s, cx, cy]).all()):
         raise FitError("the body fit produced non-finite vertices; refusing to write a broken mesh")
     pose = {"root": root.detach().numpy()[0].tolist()}
@@ -303,7 +326,77 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         bone_transforms=out.bone_transforms[0].numpy().astype(np.float64),
         keypoints_3d=kp3.astype(np.float32), keypoints_2d=cam.project(kp3).astype(np.float32),
         target_2d=target, target_weight=weight,
-        phenotypes={n: float(v) for n, v in zip(PHENOTYPES, torch.sigmoid(phen_raw)[0])},
+        phenotypes={n: float(v) for n, v in zip(PHENOTYPES, torch.sigmoid(phen_raw).detach()[0])},
         pose=pose, camera=cam, facing=facing, losses=losses,
-        iterations={"camera": config.iterations_camera, "full": config.iterations_full},
+        iterations={"camera": config.iterations_camera, "full": config.iterations_full,
+                    "offsets": config.iterations_offsets},
+        offsets=offsets,
         seconds=time.perf_counter() - start)
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    from avatar.export import vertex_normals
+
+    return vertex_normals(vertices, faces)
+
+
+def _uniform_laplacian(faces: np.ndarray, n: int):
+    """(n, n) sparse torch uniform graph Laplacian ``I - D^-1 A`` of the mesh edges."""
+    import scipy.sparse
+
+    e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+    e = np.concatenate((e, e[:, ::-1]))
+    adj = scipy.sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    adj.data[:] = 1.0
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    lap = (scipy.sparse.eye(n) - scipy.sparse.diags(1.0 / np.maximum(deg, 1)) @ adj).tocoo()
+    idx = torch.from_numpy(np.vstack((lap.row, lap.col)).astype(np.int64))
+    return torch.sparse_coo_tensor(idx, torch.from_numpy(lap.data.astype(np.float32)), (n, n),
+                                   check_invariants=False).coalesce()
+
+
+def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhouette: _Silhouette,
+                config: FitConfig) -> np.ndarray:
+    """Displace the posed body along its normals to fill the silhouette (clothes, hair).
+
+    Only vertices on the silhouette's outline move the outline, so offsets elsewhere are set by
+    the smoothness term (a sleeve grows all around). Offsets are bounded to
+    [-``max_inset``, ``max_offset``] metres.
+
+    Args:
+        vertices: (V, 3) posed body, world metres. faces: (F, 3).
+        camera: the fitted camera. silhouette: the silhouette terms of the fit.
+        config: iterations, bounds and weights.
+
+    Returns:
+        (V,) float32 offsets in metres along the outward vertex normals.
+    """
+    n = len(vertices)
+    normals = torch.from_numpy(_vertex_normals(vertices, faces))
+    base = torch.from_numpy(vertices.astype(np.float32))
+    lap = _uniform_laplacian(faces, n)
+    lo, hi = -config.max_inset, config.max_offset
+    raw = torch.full((n,), math.log(-lo / hi), requires_grad=True)  # offset 0 at the start
+    optimiser = torch.optim.Adam([raw], lr=0.1)
+
+    def offsets_of(raw):
+        return lo + (hi - lo) * torch.sigmoid(raw)
+
+    # Only vertices whose normal is near the image plane can move the outline.
+    rim = torch.from_numpy(np.flatnonzero(np.abs(normals[:, 2].numpy()) < 0.5))
+    for it in range(config.iterations_offsets):
+        optimiser.zero_grad()
+        off = offsets_of(raw)
+        v = base[rim] + off[rim, None] * normals[rim]
+        uv = torch.stack((camera.scale * v[:, 0] + camera.cx, -camera.scale * v[:, 1] + camera.cy), 1)
+        outside, cover = silhouette(uv)
+        smooth = torch.sparse.mm(lap, off[:, None]).pow(2).mean() / 0.002 ** 2
+        loss = config.w_silhouette * (outside + cover) * 100.0 + config.w_offset_smooth * smooth \
+            + config.w_offset_size * (off / 0.01).pow(2).mean()
+        if not torch.isfinite(loss):
+            raise FitError(f"the offset fit diverged at iteration {it}; refusing to write a "
+                           "broken mesh: please report the photo")
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([raw], config.grad_clip * 10)
+        optimiser.step()
+    return offsets_of(raw).detach().numpy().astype(np.float32)

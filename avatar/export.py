@@ -1,0 +1,217 @@
+"""Writing the avatar: GLB (glTF 2.0 with skin, joints, weights and texture), OBJ, PLY.
+
+Every file is metres, +Y up (glTF convention). Files are written to a temporary name in the
+target folder and renamed into place, so an interrupted run never leaves a half file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from avatar.errors import OutputExistsError, OutputNotWritableError
+from avatar.types import AvatarMesh
+
+FORMATS = ("glb", "obj", "ply")
+
+
+@contextlib.contextmanager
+def atomic_path(target: Path, force: bool):
+    """Yield a temporary path beside ``target``; rename it onto ``target`` on success.
+
+    Raises:
+        OutputExistsError: ``target`` exists and ``force`` is False.
+        OutputNotWritableError: the folder cannot be written.
+    """
+    target = Path(target)
+    if target.exists() and not force:
+        raise OutputExistsError(f"{target} already exists: pass --force to overwrite it, or "
+                                "choose another output folder with -o")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
+    except OSError as exc:
+        raise OutputNotWritableError(f"cannot write in {target.parent} ({exc.strerror}): "
+                                     "choose a writable output folder with -o") from exc
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
+    try:
+        yield Path(tmp)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_bytes_atomic(target: Path, data: bytes, force: bool) -> Path:
+    """Write ``data`` to ``target`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(target, force) as tmp:
+        tmp.write_bytes(data)
+    return Path(target)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 area-weighted unit vertex normals."""
+    tri = vertices[faces].astype(np.float64)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros((len(vertices), 3))
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return (vn / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def _encode_image(image: np.ndarray, quality: int) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _rotation_to_quaternion(m: np.ndarray) -> list[float]:
+    """3x3 rotation -> unit quaternion (x, y, z, w), glTF order."""
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt  # nearest rotation, removes rounding
+    w = np.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
+    x = np.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2
+    y = np.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2
+    z = np.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2
+    x = np.copysign(x, r[2, 1] - r[1, 2])
+    y = np.copysign(y, r[0, 2] - r[2, 0])
+    z = np.copysign(z, r[1, 0] - r[0, 1])
+    q = np.array([x, y, z, w])
+    return (q / np.linalg.norm(q)).tolist()
+
+
+def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) -> bytes:
+    """Encode the avatar as a binary glTF 2.0 file with one skinned, textured mesh.
+
+    The joints are nodes in the skeleton's hierarchy, placed in the bind pose; the inverse
+    bind matrices are the inverses of their world transforms, so the file shows the avatar as
+    fitted and re-posing a joint moves the mesh.
+    """
+    import pygltflib as g
+
+    source, uv, faces = mesh.split_by_uv()
+    positions = mesh.vertices[source].astype(np.float32)
+    normals = vertex_normals(mesh.vertices, mesh.faces)[source]
+    joints = mesh.joints[source].astype(np.uint16)
+    weights = mesh.weights[source].astype(np.float32)
+    indices = faces.astype(np.uint32).ravel()
+    ibm = np.linalg.inv(mesh.skeleton.transforms).astype(np.float32)
+    ibm_cols = np.ascontiguousarray(ibm.transpose(0, 2, 1))  # glTF matrices are column-major
+    image = _encode_image(mesh.texture, jpeg_quality)
+
+    blobs, views, accessors = [], [], []
+
+    def add_view(data: bytes, target=None) -> int:
+        offset = sum(len(b) for b in blobs)
+        blobs.append(data + b"\x00" * (-len(data) % 4))
+        views.append(g.BufferView(buffer=0, byteOffset=offset, byteLength=len(data), target=target))
+        return len(views) - 1
+
+    def add_accessor(array: np.ndarray, ctype: int, atype: str, target=None, bounds=False) -> int:
+        view = add_view(np.ascontiguousarray(array).tobytes(), target)
+        acc = g.Accessor(bufferView=view, componentType=ctype, count=len(array), type=atype)
+        if bounds:
+            acc.min = array.min(axis=0).tolist()
+            acc.max = array.max(axis=0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    ab, eab = g.ARRAY_BUFFER, g.ELEMENT_ARRAY_BUFFER
+    a_pos = add_accessor(positions, g.FLOAT, g.VEC3, ab, bounds=True)
+    a_nrm = add_accessor(normals, g.FLOAT, g.VEC3, ab)
+    a_uv = add_accessor(uv.astype(np.float32), g.FLOAT, g.VEC2, ab)
+    a_jnt = add_accessor(joints, g.UNSIGNED_SHORT, g.VEC4, ab)
+    a_wgt = add_accessor(weights, g.FLOAT, g.VEC4, ab)
+    a_idx = add_accessor(indices, g.UNSIGNED_INT, g.SCALAR, eab)
+    a_ibm = add_accessor(ibm_cols.reshape(-1, 16), g.FLOAT, g.MAT4)
+    v_img = add_view(image)
+
+    n_joints = len(mesh.skeleton.names)
+    local = mesh.skeleton.local_transforms()
+    nodes = []
+    for j, jname in enumerate(mesh.skeleton.names):
+        children = np.flatnonzero(mesh.skeleton.parents == j).tolist()
+        nodes.append(g.Node(name=jname, translation=local[j, :3, 3].tolist(),
+                            rotation=_rotation_to_quaternion(local[j, :3, :3]),
+                            children=children or None))
+    roots = np.flatnonzero(mesh.skeleton.parents < 0).tolist()
+    nodes.append(g.Node(name=name, mesh=0, skin=0))
+    gltf = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="avatar"),
+        scene=0,
+        scenes=[g.Scene(nodes=roots + [n_joints])],
+        nodes=nodes,
+        meshes=[g.Mesh(name=name, primitives=[g.Primitive(
+            attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm, TEXCOORD_0=a_uv,
+                                    JOINTS_0=a_jnt, WEIGHTS_0=a_wgt),
+            indices=a_idx, material=0, mode=g.TRIANGLES)])],
+        skins=[g.Skin(name="skeleton", joints=list(range(n_joints)), skeleton=roots[0],
+                      inverseBindMatrices=a_ibm)],
+        materials=[g.Material(name="skin", doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
+            baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0))],
+        textures=[g.Texture(sampler=0, source=0)],
+        samplers=[g.Sampler(magFilter=g.LINEAR, minFilter=g.LINEAR_MIPMAP_LINEAR,
+                            wrapS=g.CLAMP_TO_EDGE, wrapT=g.CLAMP_TO_EDGE)],
+        images=[g.Image(bufferView=v_img, mimeType="image/jpeg", name="texture")],
+        accessors=accessors,
+        bufferViews=views,
+        buffers=[g.Buffer(byteLength=sum(len(b) for b in blobs))],
+    )
+    gltf.set_binary_blob(b"".join(blobs))
+    return b"".join(gltf.save_to_bytes())
+
+
+def _trimesh(mesh: AvatarMesh):
+    import trimesh
+    from PIL import Image
+
+    source, uv, faces = mesh.split_by_uv()
+    visual = trimesh.visual.TextureVisuals(
+        uv=np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1),  # trimesh UVs are v-up
+        image=Image.fromarray(mesh.texture))
+    return trimesh.Trimesh(mesh.vertices[source], faces, visual=visual, process=False)
+
+
+def write_avatar(mesh: AvatarMesh, out_dir: Path, name: str, formats=("glb",), force=False,
+                 jpeg_quality: int = 92) -> dict[str, Path]:
+    """Write the avatar in the given formats; returns format -> path.
+
+    OBJ is written with its material and texture (``name.obj``, ``name.mtl``,
+    ``name.png``); PLY carries colours per vertex sampled from the texture.
+
+    Raises:
+        OutputExistsError, OutputNotWritableError: see :func:`atomic_path`.
+        ValueError: an unknown format.
+    """
+    unknown = set(formats) - set(FORMATS)
+    if unknown:
+        raise ValueError(f"unknown format(s) {sorted(unknown)}: choose from {', '.join(FORMATS)}")
+    out_dir = Path(out_dir)
+    written = {}
+    if "glb" in formats:
+        written["glb"] = write_bytes_atomic(out_dir / f"{name}.glb",
+                                            glb_bytes(mesh, name, jpeg_quality), force)
+    if "obj" in formats:
+        from trimesh.exchange.obj import export_obj
+
+        text, files = export_obj(_trimesh(mesh), include_texture=True, return_texture=True,
+                                 mtl_name=f"{name}.mtl")
+        for fname, data in files.items():
+            write_bytes_atomic(out_dir / fname, data, force)
+        written["obj"] = write_bytes_atomic(out_dir / f"{name}.obj", text.encode(), force)
+    if "ply" in formats:
+        tm = _trimesh(mesh)
+        tm.visual = tm.visual.to_color()
+        written["ply"] = write_bytes_atomic(out_dir / f"{name}.ply", tm.export(file_type="ply"),
+                                            force)
+    return written

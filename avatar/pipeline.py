@@ -1,0 +1,307 @@
+"""``avatar build``: the stages wired together. Each stage lives in its own module.
+
+Everything is computed in memory first and written at the end (each file atomically), so a
+photo that fails at any stage leaves no output file behind.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+import platform
+import re
+import resource
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from avatar.config import BuildConfig, DetectConfig, PRESETS
+from avatar.errors import MeshError, OutputExistsError, OutputNotWritableError
+from avatar.types import AvatarMesh
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """What :func:`build` made.
+
+    Attributes:
+        mesh: the avatar (world frame, bind pose = fitted pose).
+        report: the report written as ``<name>.report.json``.
+        renders: name -> (H, W, 3) uint8 verification images.
+        outputs: kind -> path of every file written (empty when ``out_dir`` is None).
+    """
+
+    mesh: AvatarMesh
+    report: dict
+    renders: dict
+    outputs: dict
+
+
+def safe_name(stem: str) -> str:
+    """A file-name-safe version of a photo's stem (letters, digits, ``-``, ``_``, ``.``)."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._") or "avatar"
+    return name[:100]
+
+
+@functools.lru_cache(maxsize=2)
+def get_detector(config: DetectConfig):
+    """A detector per process and config (MediaPipe graphs are loaded once)."""
+    from avatar.detect import Detector
+
+    return Detector(config)
+
+
+def output_paths(out_dir: Path, name: str, formats) -> dict[str, Path]:
+    """The files a build writes, by kind."""
+    paths = {fmt: out_dir / f"{name}.{fmt}" for fmt in formats}
+    paths["report"] = out_dir / f"{name}.report.json"
+    paths["renders"] = out_dir / f"{name}_renders"
+    if "obj" in formats:
+        paths["mtl"] = out_dir / f"{name}.mtl"
+    return paths
+
+
+def _prepare_output(out_dir: Path, name: str, config: BuildConfig, force: bool) -> dict:
+    paths = output_paths(out_dir, name, config.export.formats)
+    if not force:
+        existing = [str(p) for p in paths.values() if p.exists()]
+        if existing:
+            raise OutputExistsError(f"{existing[0]} already exists: pass --force to overwrite, "
+                                    "or choose another output folder with -o")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputNotWritableError(f"cannot create the output folder {out_dir} "
+                                     f"({exc.strerror}): choose a writable folder with -o") from exc
+    probe = out_dir / f".{name}.write-test"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputNotWritableError(f"the output folder {out_dir} is not writable "
+                                     f"({exc.strerror}): choose a writable folder with -o") from exc
+    return paths
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist in ("avatar", "torch", "numpy", "mediapipe", "anny", "trimesh", "libigl",
+                 "pyrender", "onnxruntime", "opencv-contrib-python-headless", "pygltflib"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _ground(fit, model):
+    """Move the fitted body so its lowest point is at y = 0 and its pelvis above the origin."""
+    from dataclasses import replace
+
+    pelvis = fit.bone_transforms[0, :3, 3]
+    offset = np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]])
+    bones = fit.bone_transforms.copy()
+    bones[:, :3, 3] += offset
+    return replace(fit, vertices=(fit.vertices + offset).astype(np.float32), bone_transforms=bones,
+                   keypoints_3d=(fit.keypoints_3d + offset).astype(np.float32),
+                   camera=fit.camera.translated(offset))
+
+
+def _overlay(rgb: np.ndarray, colour: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    out = rgb.astype(np.float32).copy()
+    out[mask] = 0.4 * out[mask] + 0.6 * colour[mask]
+    edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    out[edge] = (255, 64, 32)
+    return out.astype(np.uint8)
+
+
+def _renders(mesh: AvatarMesh, camera, rgb, size: int):
+    """Front (photo camera), side and back views, textured and shaded, plus the overlay."""
+    from avatar.render import Renderer, camera_view, look_from
+
+    source, uv, faces = mesh.split_by_uv()
+    verts = mesh.vertices[source]
+    out = {}
+    view, xmag, ymag = camera_view(camera)
+    with Renderer(camera.width, camera.height) as r:
+        front, front_mask, _ = r.render(verts, faces, uv=uv, texture=mesh.texture, view=view,
+                                        xmag=xmag, ymag=ymag)
+    out["front"] = front
+    out["overlay"] = _overlay(rgb, front, front_mask)
+    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    centre = (lo + hi) / 2
+    half = 0.55 * float(np.max(hi - lo))
+    with Renderer(size, size) as r:
+        for yaw, label in ((0, "front_shaded"), (90, "side"), (180, "back")):
+            pose = look_from(centre, yaw)
+            out[label], _, _ = r.render(verts, faces, uv=uv, texture=mesh.texture, view=pose,
+                                        xmag=half, ymag=half)
+        for yaw, label in ((90, "side_shaded"),):
+            out[label], _, _ = r.render(mesh.vertices, mesh.faces, view=look_from(centre, yaw),
+                                        xmag=half, ymag=half, flat=False)
+        out["front_shaded"], _, _ = r.render(mesh.vertices, mesh.faces, view=look_from(centre, 0),
+                                             xmag=half, ymag=half, flat=False)
+    return out, front_mask
+
+
+def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESETS["balanced"],
+          *, name: str | None = None, force: bool = False,
+          progress: Progress | None = None) -> BuildResult:
+    """Build the avatar of the person in a photo.
+
+    Args:
+        source: a photo path, or an (H, W, 3) uint8 RGB array.
+        out_dir: folder for ``<name>.glb`` (and other formats), ``<name>.report.json`` and
+            ``<name>_renders/``; None: nothing is written.
+        config: a :class:`~avatar.config.BuildConfig` (see :data:`~avatar.config.PRESETS`).
+        name: output base name; default: the photo's stem, sanitised.
+        force: overwrite existing outputs.
+        progress: called as ``progress(stage, seconds)`` after each stage.
+
+    Returns:
+        :class:`BuildResult`.
+
+    Raises:
+        AvatarError subclasses: InputError (unusable photo), NoPersonError, FitError,
+        MeshError, OutputExistsError / OutputNotWritableError, RenderError, DependencyError.
+    """
+    from avatar.bodymodel import load_body_model
+    from avatar.fitting.body import fit_body
+    from avatar.io import load_image
+    from avatar.plan import plan_scene
+    from avatar.rig import Skeleton, top_k_weights
+    from avatar.texture import bake_texture
+    from avatar.verify import mesh_checks, silhouette_iou
+
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    clock = [started]
+
+    def done(stage: str) -> None:
+        now = time.perf_counter()
+        timings[stage] = now - clock[0]
+        clock[0] = now
+        if progress is not None:
+            progress(stage, timings[stage])
+
+    is_path = not isinstance(source, np.ndarray)
+    name = safe_name(name or (Path(source).stem if is_path else "avatar"))
+    paths = None
+    if out_dir is not None:
+        paths = _prepare_output(Path(out_dir), name, config, force)
+
+    image = load_image(source, max_pixels=config.input.max_pixels, min_side=config.input.min_side)
+    rgb, alpha = image.rgb, image.alpha
+    scale = min(1.0, config.input.max_side / max(image.height, image.width))
+    if scale < 1.0:
+        size = (round(image.width * scale), round(image.height * scale))
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        alpha = None if alpha is None else cv2.resize(alpha, size, interpolation=cv2.INTER_AREA)
+    if alpha is not None:
+        transparent = float((alpha < 128).mean())
+        if not 0.02 <= transparent <= 0.98:
+            alpha = None  # a few transparent pixels are not a matte
+    done("load")
+
+    detections = get_detector(config.detect).detect(rgb, alpha)
+    person_index = config.person
+    person = detections.select(person_index)
+    chosen = detections.persons.index(person)
+    done("detect")
+
+    plan = plan_scene(person, detections.image_size, config.plan, config.detect.keypoint_visibility)
+    done("plan")
+
+    model = load_body_model()
+    done("body_model")
+    fit = _ground(fit_body(model, person.keypoints, person.visibility, person.mask, config.fit),
+                  model)
+    done("body_fit")
+
+    joints, weights = top_k_weights(model.skin_indices, model.skin_weights, 4)
+    skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
+                        transforms=fit.bone_transforms)
+    face_part = model.vertex_bone[model.faces[:, 0]]
+    texture = bake_texture(rgb, person.mask, fit.vertices, model.faces, model.uv, model.face_uv,
+                           face_part, fit.camera, head_part=model.bone("head"), config=config.texture)
+    mesh = AvatarMesh(vertices=fit.vertices, faces=model.faces, uv=texture.uv,
+                      face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
+                      joints=joints, weights=weights)
+    done("texture")
+
+    checks = mesh_checks(mesh.vertices, mesh.faces)
+    if not (checks["finite"] and checks["watertight"] and checks["faces"] > 0):
+        raise MeshError(f"the avatar mesh failed its checks ({checks}); nothing was written")
+    renders, front_mask = {}, None
+    if config.render.enabled:
+        renders, front_mask = _renders(mesh, fit.camera, rgb, config.render.size)
+    iou = silhouette_iou(front_mask, person.mask) if front_mask is not None else None
+    done("verify")
+
+    report = {
+        "avatar": {"name": name, "preset": config.preset},
+        "input": {"path": str(image.path) if image.path else None, "format": image.format,
+                  "mode": image.mode, "size": [image.height, image.width],
+                  "processed_size": list(rgb.shape[:2]),
+                  "sha256": hashlib.sha256(rgb.tobytes()).hexdigest(),
+                  "alpha_mask": detections.mask_source == "alpha"},
+        "detections": {
+            "persons": len(detections.persons), "faces": len(detections.faces),
+            "chosen_person": chosen, "person_requested": person_index,
+            "person_boxes": [p.box.round(1).tolist() for p in detections.persons],
+            "face_landmarks": person.face is not None and person.face.landmarks is not None,
+            "visible_keypoints": int((person.visibility >= config.detect.keypoint_visibility).sum()),
+        },
+        "plan": plan.to_dict(),
+        "fit": {"phenotypes": fit.phenotypes, "pose": fit.pose, "facing": fit.facing,
+                "camera": {"model": "orthographic", "scale_px_per_m": fit.camera.scale,
+                           "cx": fit.camera.cx, "cy": fit.camera.cy},
+                "losses": fit.losses, "iterations": fit.iterations},
+        "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction},
+        "mesh": checks,
+        "skeleton": {"joints": len(skeleton.names), "influences": 4},
+        "verify": {"silhouette_iou": iou, "keypoints": fit.keypoint_error()},
+        "units": "metres, +Y up, facing +Z",
+        "config": config.to_dict(),
+        "versions": _versions(),
+    }
+    outputs = {}
+    if paths is not None:
+        from avatar.export import write_avatar, write_bytes_atomic
+
+        outputs = {k: str(v) for k, v in write_avatar(
+            mesh, Path(out_dir), name, config.export.formats, force=True,
+            jpeg_quality=config.export.jpeg_quality).items()}
+        if renders:
+            rdir = paths["renders"]
+            rdir.mkdir(exist_ok=True)
+            for label, img in renders.items():
+                ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                write_bytes_atomic(rdir / f"{label}.png", png.tobytes(), force=True)
+            outputs["renders"] = str(rdir)
+        done("export")
+        outputs["report"] = str(paths["report"])
+        report["outputs"] = outputs
+        report["timings_s"] = dict(timings, total=time.perf_counter() - started)
+        report["peak_rss_mb"] = _peak_rss_mb()
+        write_bytes_atomic(paths["report"], json.dumps(report, indent=2).encode(), force=True)
+    else:
+        report["timings_s"] = dict(timings, total=time.perf_counter() - started)
+        report["peak_rss_mb"] = _peak_rss_mb()
+    return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs)

@@ -1,0 +1,116 @@
+"""Headless verification renders through pyrender (EGL on Mesa's software renderer).
+
+``PYOPENGL_PLATFORM`` must be chosen before OpenGL is first imported; :func:`_pyrender`
+sets it to ``egl`` unless the user chose a platform already, then imports pyrender lazily.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import numpy as np
+
+from avatar.errors import RenderError
+
+
+@functools.lru_cache(maxsize=1)
+def _pyrender():
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    try:
+        import pyrender
+    except ImportError as exc:
+        raise RenderError(f"pyrender cannot be imported ({exc}): run `make setup` (it installs "
+                          "libegl1, libegl-mesa0 and libgl1-mesa-dri)") from exc
+    return pyrender
+
+
+class Renderer:
+    """An offscreen renderer of one size, reused for several views."""
+
+    def __init__(self, width: int, height: int) -> None:
+        pyrender = _pyrender()
+        try:
+            self._r = pyrender.OffscreenRenderer(width, height)
+        except Exception as exc:  # noqa: BLE001 - OpenGL/EGL raise many unrelated types
+            raise RenderError(f"the headless renderer could not start ({type(exc).__name__}: "
+                              f"{exc}); check PYOPENGL_PLATFORM (egl or osmesa) and that the "
+                              "Mesa EGL libraries are installed (`make setup`)") from exc
+        self.width, self.height = width, height
+
+    def close(self) -> None:
+        self._r.delete()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def render(self, vertices, faces, *, uv=None, texture=None, colors=None,
+               view: np.ndarray, xmag: float, ymag: float, flat: bool = True):
+        """Render a mesh with an orthographic camera.
+
+        Args:
+            vertices: (V, 3) world metres. faces: (F, 3).
+            uv: (V, 2) glTF-convention UVs with ``texture`` (S, S, 3) uint8, or
+            colors: (V, 3) uint8 vertex colours; neither: a shaded grey surface.
+            view: (4, 4) camera -> world pose (the camera looks down its -Z).
+            xmag, ymag: half the view's width and height in metres.
+            flat: unlit colours (texture as is); False: shaded with a headlight.
+
+        Returns:
+            colour (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32 (0: background).
+        """
+        pyrender = _pyrender()
+        import trimesh
+        from PIL import Image
+
+        if texture is not None:
+            visual = trimesh.visual.TextureVisuals(
+                uv=np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1), image=Image.fromarray(texture))
+        elif colors is not None:
+            visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
+        else:
+            visual = None
+        tm = trimesh.Trimesh(vertices, faces, visual=visual, process=False)
+        if visual is None:
+            material = pyrender.MetallicRoughnessMaterial(baseColorFactor=(0.75, 0.75, 0.78, 1.0),
+                                                          metallicFactor=0.0, roughnessFactor=0.8)
+            mesh = pyrender.Mesh.from_trimesh(tm, material=material, smooth=True)
+        else:
+            mesh = pyrender.Mesh.from_trimesh(tm, smooth=True)
+        scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(0.35, 0.35, 0.35))
+        scene.add(mesh)
+        depth_range = 20.0
+        cam = pyrender.OrthographicCamera(xmag=xmag, ymag=ymag, znear=0.01, zfar=depth_range)
+        scene.add(cam, pose=view)
+        scene.add(pyrender.DirectionalLight(intensity=3.0), pose=view)
+        flags = pyrender.RenderFlags.RGBA | (pyrender.RenderFlags.FLAT if flat else 0)
+        colour, depth = self._r.render(scene, flags=flags)
+        return colour[..., :3].copy(), depth > 0, depth
+
+
+def look_from(centre: np.ndarray, yaw_degrees: float, distance: float = 5.0) -> np.ndarray:
+    """Camera pose looking at ``centre`` horizontally from angle ``yaw`` about +Y.
+
+    yaw 0 looks from +Z (the avatar's front), 90 from +X (its left side), 180 from behind.
+    Returns a (4, 4) camera -> world matrix.
+    """
+    a = np.radians(yaw_degrees)
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    pose[:3, 3] = np.asarray(centre) + distance * pose[:3, 2]
+    return pose
+
+
+def camera_view(camera, depth: float = 5.0):
+    """The pose and magnifications reproducing a fit's orthographic photo camera.
+
+    Returns (view (4, 4), xmag, ymag) for :meth:`Renderer.render` at the photo's size.
+    """
+    x = (camera.width / 2 - camera.cx) / camera.scale
+    y = (camera.cy - camera.height / 2) / camera.scale
+    view = np.eye(4)
+    view[:3, 3] = (x, y, depth)
+    return view, camera.width / (2 * camera.scale), camera.height / (2 * camera.scale)

@@ -1,0 +1,1 @@
+"""Network definitions (torch), their ONNX exports, the trained weights and their registry."""
