@@ -75,7 +75,8 @@ class BodyModel:
         cache = os.environ.get("ANNY_CACHE_DIR", "~/.cache/anny")
         log.info("loading the Anny body model (first start builds a ~1.2 GB cache in %s, ~1 min)",
                  cache)
-        model = anny.Anny().to(dtype=torch.float32)
+        # Plain torch skinning: as fast as warp's on a CPU, and no native start-up output.
+        model = anny.Anny(skinning_method="lbs").to(dtype=torch.float32)
         self._anny = model
         self._regressor = anny.KeypointsRegressor.coco(model)
         self.keypoint_labels: tuple[str, ...] = tuple(self._regressor.labels)

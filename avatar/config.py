@@ -56,8 +56,9 @@ class FitConfig:
     w_keypoints: float = 1.0
     w_silhouette: float = 5.0
     w_pose_prior: float = 0.02
-    w_shape_prior: float = 0.002
+    w_shape_prior: float = 0.02
     w_upright: float = 1.0
+    depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
     iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
     max_offset: float = 0.06  #: metres outwards
     max_inset: float = 0.015  #: metres inwards

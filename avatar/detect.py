@@ -13,8 +13,10 @@ top-left corner of the photo as loaded by :func:`avatar.io.load_image`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -115,6 +117,28 @@ class Detections:
         return self.persons[index]
 
 
+@contextlib.contextmanager
+def native_stderr_silenced():
+    """Silence what native libraries (TFLite, absl) write to file descriptor 2.
+
+    MediaPipe's graphs log start-up notices straight to the C-level stderr, around Python's
+    logging. They are hidden unless this module's logger is at DEBUG level; Python-level
+    errors and exceptions are unaffected.
+    """
+    if log.isEnabledFor(logging.DEBUG):
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _import_mediapipe():
     os.environ.setdefault("GLOG_minloglevel", "2")
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -134,6 +158,10 @@ class Detector:
     def __init__(self, config: DetectConfig = DetectConfig()) -> None:
         solutions = _import_mediapipe()
         self.config = config
+        with native_stderr_silenced():
+            self._make_graphs(solutions, config)
+
+    def _make_graphs(self, solutions, config: DetectConfig) -> None:
         self._pose = solutions.pose.Pose(
             static_image_mode=True, model_complexity=1, enable_segmentation=True,
             min_detection_confidence=config.min_pose_confidence)
@@ -221,6 +249,10 @@ class Detector:
             :class:`Detections`; ``persons`` may be empty (callers raise :class:`NoPersonError`
             through :meth:`Detections.select`).
         """
+        with native_stderr_silenced():
+            return self._detect(rgb, alpha)
+
+    def _detect(self, rgb: np.ndarray, alpha: np.ndarray | None) -> Detections:
         h, w = rgb.shape[:2]
         seconds = {}
         if alpha is not None:

@@ -132,31 +132,31 @@ def _overlay(rgb: np.ndarray, colour: np.ndarray, mask: np.ndarray) -> np.ndarra
 
 
 def _renders(mesh: AvatarMesh, camera, rgb, size: int):
-    """Front (photo camera), side and back views, textured and shaded, plus the overlay."""
-    from avatar.render import Renderer, camera_view, look_from
+    """Front (photo camera), side and back views, textured and shaded, plus the overlay.
+
+    Returns (name -> (H, W, 3) uint8 image, front mask (H, W) bool at the photo's size).
+    """
+    from avatar.render import camera_view, get_renderer, look_from
 
     source, uv, faces = mesh.split_by_uv()
     verts = mesh.vertices[source]
-    out = {}
+    r = get_renderer()
     view, xmag, ymag = camera_view(camera)
-    with Renderer(camera.width, camera.height) as r:
-        front, front_mask, _ = r.render(verts, faces, uv=uv, texture=mesh.texture, view=view,
-                                        xmag=xmag, ymag=ymag)
+    out = {}
+    front, front_mask, _ = r.render(verts, faces, uv=uv, texture=mesh.texture, view=view,
+                                    xmag=xmag, ymag=ymag, size=(camera.width, camera.height))
     out["front"] = front
     out["overlay"] = _overlay(rgb, front, front_mask)
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
     centre = (lo + hi) / 2
     half = 0.55 * float(np.max(hi - lo))
-    with Renderer(size, size) as r:
-        for yaw, label in ((0, "front_shaded"), (90, "side"), (180, "back")):
-            pose = look_from(centre, yaw)
-            out[label], _, _ = r.render(verts, faces, uv=uv, texture=mesh.texture, view=pose,
-                                        xmag=half, ymag=half)
-        for yaw, label in ((90, "side_shaded"),):
-            out[label], _, _ = r.render(mesh.vertices, mesh.faces, view=look_from(centre, yaw),
-                                        xmag=half, ymag=half, flat=False)
-        out["front_shaded"], _, _ = r.render(mesh.vertices, mesh.faces, view=look_from(centre, 0),
-                                             xmag=half, ymag=half, flat=False)
+    for yaw, label in ((90, "side"), (180, "back")):
+        out[label], _, _ = r.render(verts, faces, uv=uv, texture=mesh.texture,
+                                    view=look_from(centre, yaw), xmag=half, ymag=half,
+                                    size=(size, size))
+    for yaw, label in ((0, "front_shaded"), (90, "side_shaded")):
+        out[label], _, _ = r.render(mesh.vertices, mesh.faces, view=look_from(centre, yaw),
+                                    xmag=half, ymag=half, flat=False, size=(size, size))
     return out, front_mask
 
 

@@ -1,83 +1,95 @@
-"""A small vectorised triangle rasteriser (numpy), for texture baking and visibility.
+"""Triangle rasterisation for texture baking and visibility (OpenCV polygon filling).
 
-Pixel (x, y) covers [x, x+1) x [y, y+1); a triangle covers a pixel when the pixel centre
-(x + 0.5, y + 0.5) is inside it (edges included).
+Pixel (x, y) covers [x, x+1) x [y, y+1). A triangle is drawn with 1/16 pixel precision; like
+every scan converter, pixels on its edges may be claimed by either neighbour.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
+_SHIFT = 4  # fractional bits of cv2's fixed-point vertex positions
 
-def rasterize(triangles: np.ndarray, width: int, height: int, chunk: int = 4_000_000):
-    """Every (pixel, triangle) pair where the pixel centre lies in the triangle.
+
+def face_id_buffer(triangles: np.ndarray, width: int, height: int,
+                   order: np.ndarray | None = None) -> np.ndarray:
+    """Which triangle covers each pixel.
 
     Args:
         triangles: (F, 3, 2) float vertex positions in pixels (x right, y down).
-        width, height: the raster size in pixels.
-        chunk: upper bound on candidate pixels handled at once (memory bound).
+        width, height: raster size.
+        order: (F,) drawing order; later triangles overwrite earlier ones (painter's
+            algorithm: pass far-to-near for visibility). Default: index order.
 
     Returns:
-        pixel: (N,) int64 flat pixel index ``y * width + x``.
-        face: (N,) int64 triangle index.
-        bary: (N, 3) float64 barycentric coordinates of the pixel centre.
+        (height, width) int32 triangle index, -1 where none.
     """
-    tri = np.asarray(triangles, dtype=np.float64)
-    lo = np.floor(tri.min(axis=1) - 0.5).astype(np.int64)
-    hi = np.ceil(tri.max(axis=1) - 0.5).astype(np.int64)
-    lo = np.maximum(lo, 0)
-    hi = np.minimum(hi, [width - 1, height - 1])
-    nx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
-    ny = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-    counts = nx * ny
-    area = ((tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
-            - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1]))
-    valid = (counts > 0) & (np.abs(area) > 1e-12)
-    faces_all = np.flatnonzero(valid)
-    out_pix, out_face, out_bary = [], [], []
-    # Process triangles in groups whose candidate pixels fit in ``chunk``.
-    cum = np.cumsum(counts[faces_all])
-    starts = np.searchsorted(cum, np.arange(0, cum[-1] if len(cum) else 0, chunk), side="right")
-    bounds = list(starts) + [len(faces_all)]
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if b <= a:
-            continue
-        f = faces_all[a:b]
-        c = counts[f]
-        fid = np.repeat(f, c)
-        local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
-        x = lo[fid, 0] + local % nx[fid]
-        y = lo[fid, 1] + local // nx[fid]
-        px, py = x + 0.5, y + 0.5
-        t = tri[fid]
-        d = area[fid]
-        w0 = ((t[:, 1, 0] - px) * (t[:, 2, 1] - py) - (t[:, 2, 0] - px) * (t[:, 1, 1] - py)) / d
-        w1 = ((t[:, 2, 0] - px) * (t[:, 0, 1] - py) - (t[:, 0, 0] - px) * (t[:, 2, 1] - py)) / d
-        w2 = 1.0 - w0 - w1
-        inside = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
-        out_pix.append(y[inside] * width + x[inside])
-        out_face.append(fid[inside])
-        out_bary.append(np.stack((w0[inside], w1[inside], w2[inside]), axis=1))
-    if not out_pix:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
-    return np.concatenate(out_pix), np.concatenate(out_face), np.concatenate(out_bary)
+    buf = np.full((height, width), -1, np.int32)
+    pts = np.round(np.asarray(triangles, np.float64) * (1 << _SHIFT)).astype(np.int32)
+    lo = pts.min(axis=1) >> _SHIFT
+    hi = pts.max(axis=1) >> _SHIFT
+    onscreen = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width) & (lo[:, 1] < height)
+    # Keep fixed-point coordinates inside cv2's range for far off-screen triangles.
+    limit = (8 * max(width, height)) << _SHIFT
+    pts = np.clip(pts, -limit, limit)
+    idx = np.arange(len(pts)) if order is None else np.asarray(order)
+    for i in idx[onscreen[idx]]:
+        cv2.fillConvexPoly(buf, pts[i], int(i), lineType=cv2.LINE_8, shift=_SHIFT)
+    return buf
 
 
-def zbuffer(vertices_px: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int,
-            height: int) -> np.ndarray:
-    """Nearest-surface depth per pixel (larger depth = nearer the camera).
+def barycentric(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates of points in their triangles, clipped into the triangle.
 
     Args:
-        vertices_px: (V, 2) pixel positions.
-        depth: (V,) depth per vertex; larger is nearer.
-        faces: (F, 3) int.
-        width, height: raster size.
+        points: (N, 2). triangles: (N, 3, 2).
 
     Returns:
-        (height, width) float64, -inf where no triangle covers the pixel.
+        (N, 3) float64, each row >= 0 and summing to 1 (points outside, e.g. edge pixels,
+        are moved onto the triangle; degenerate triangles give (1/3, 1/3, 1/3)).
     """
-    pix, face, bary = rasterize(vertices_px[faces], width, height)
-    z = (depth[faces[face]] * bary).sum(axis=1)
+    t = np.asarray(triangles, np.float64)
+    p = np.asarray(points, np.float64)
+    v0, v1 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    v2 = p - t[:, 0]
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    ok = np.abs(den) > 1e-12
+    den = np.where(ok, den, 1.0)
+    b1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
+    b2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
+    bary = np.stack((1.0 - b1 - b2, b1, b2), axis=1)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    bary[~ok] = 1.0 / 3.0
+    return bary
+
+
+def rasterize(triangles: np.ndarray, width: int, height: int, order: np.ndarray | None = None):
+    """Covered pixels, their triangle and barycentric coordinates.
+
+    Returns:
+        pixel: (N,) int64 flat index ``y * width + x``; face: (N,) int64; bary: (N, 3).
+    """
+    buf = face_id_buffer(triangles, width, height, order).ravel()
+    pixel = np.flatnonzero(buf >= 0)
+    face = buf[pixel].astype(np.int64)
+    centres = np.stack((pixel % width + 0.5, pixel // width + 0.5), axis=1)
+    return pixel, face, barycentric(centres, np.asarray(triangles)[face])
+
+
+def depth_buffer(vertices_px: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int,
+                 height: int) -> np.ndarray:
+    """Depth of the nearest surface per pixel (larger depth = nearer the camera).
+
+    Args:
+        vertices_px: (V, 2) pixel positions. depth: (V,). faces: (F, 3).
+
+    Returns:
+        (height, width) float64, -inf where nothing is drawn.
+    """
+    order = np.argsort(depth[faces].mean(axis=1))  # far first: nearer faces overwrite
+    pixel, face, bary = rasterize(vertices_px[faces], width, height, order)
     buf = np.full(width * height, -np.inf)
-    np.maximum.at(buf, pix, z)
+    buf[pixel] = (depth[faces[face]] * bary).sum(axis=1)
     return buf.reshape(height, width)

@@ -26,32 +26,30 @@ def _pyrender():
 
 
 class Renderer:
-    """An offscreen renderer of one size, reused for several views."""
+    """An offscreen renderer; one OpenGL context per process, reused for every view.
 
-    def __init__(self, width: int, height: int) -> None:
+    Creating and deleting an EGL context costs a few hundred milliseconds, so
+    :func:`get_renderer` keeps one. The context belongs to the thread that made it.
+    """
+
+    def __init__(self) -> None:
         pyrender = _pyrender()
         try:
-            self._r = pyrender.OffscreenRenderer(width, height)
-        except Exception as exc:  # noqa: BLE001 - OpenGL/EGL raise many unrelated types
+            self._r = pyrender.OffscreenRenderer(64, 64)
+        except (RuntimeError, OSError, ValueError, AttributeError, ImportError) as exc:
             raise RenderError(f"the headless renderer could not start ({type(exc).__name__}: "
                               f"{exc}); check PYOPENGL_PLATFORM (egl or osmesa) and that the "
                               "Mesa EGL libraries are installed (`make setup`)") from exc
-        self.width, self.height = width, height
 
     def close(self) -> None:
         self._r.delete()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def render(self, vertices, faces, *, uv=None, texture=None, colors=None,
-               view: np.ndarray, xmag: float, ymag: float, flat: bool = True):
+    def render(self, vertices, faces, *, size: tuple[int, int], uv=None, texture=None,
+               colors=None, view: np.ndarray, xmag: float, ymag: float, flat: bool = True):
         """Render a mesh with an orthographic camera.
 
         Args:
+            size: (width, height) of the image in pixels.
             vertices: (V, 3) world metres. faces: (F, 3).
             uv: (V, 2) glTF-convention UVs with ``texture`` (S, S, 3) uint8, or
             colors: (V, 3) uint8 vertex colours; neither: a shaded grey surface.
@@ -87,8 +85,15 @@ class Renderer:
         scene.add(cam, pose=view)
         scene.add(pyrender.DirectionalLight(intensity=3.0), pose=view)
         flags = pyrender.RenderFlags.RGBA | (pyrender.RenderFlags.FLAT if flat else 0)
+        self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
         colour, depth = self._r.render(scene, flags=flags)
         return colour[..., :3].copy(), depth > 0, depth
+
+
+@functools.lru_cache(maxsize=1)
+def get_renderer() -> Renderer:
+    """The process's renderer (created on first use)."""
+    return Renderer()
 
 
 def look_from(centre: np.ndarray, yaw_degrees: float, distance: float = 5.0) -> np.ndarray:

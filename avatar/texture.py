@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from avatar.config import TextureConfig
-from avatar.raster import rasterize, zbuffer
+from avatar.raster import depth_buffer, rasterize
 
 
 @dataclass(frozen=True)
@@ -43,30 +43,60 @@ def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
     image: (H, W, 3) uint8; u, v: (N,) float. Returns (N, 3) float32.
     """
-    h, w = image.shape[:2]
-    x = np.clip(np.asarray(u, np.float64) - 0.5, 0, w - 1)
-    y = np.clip(np.asarray(v, np.float64) - 0.5, 0, h - 1)
-    x0, y0 = np.minimum(x.astype(np.int64), w - 2).clip(0), np.minimum(y.astype(np.int64), h - 2).clip(0)
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    img = image.astype(np.float32)
-    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
-    bottom = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
-    return (top * (1 - fy) + bottom * fy).astype(np.float32)
+    n = len(u)
+    cols = 4096  # cv2.remap maps must be under 32767 on each side: sample as a 2D sheet
+    rows = max(1, -(-n // cols))
+    mapx = np.zeros(rows * cols, np.float32)
+    mapy = np.zeros(rows * cols, np.float32)
+    mapx[:n], mapy[:n] = np.asarray(u) - 0.5, np.asarray(v) - 0.5
+    out = cv2.remap(image, mapx.reshape(rows, cols), mapy.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 3)[:n].astype(np.float32)
 
 
-def _fill_gutters(image: np.ndarray, filled: np.ndarray, passes: int = 6) -> np.ndarray:
-    """Grow colours into empty texels so that texture filtering never reads black at seams."""
-    img = image.astype(np.float32)
-    w = filled.astype(np.float32)
-    for _ in range(passes):
-        blur_c = cv2.blur(img * w[..., None], (3, 3))
-        blur_w = cv2.blur(w, (3, 3))
-        grow = (w == 0) & (blur_w > 0)
-        img[grow] = blur_c[grow] / blur_w[grow][:, None]
-        w[grow] = 1.0
-    img[w == 0] = img[w > 0].mean(axis=0) if (w > 0).any() else 128.0
-    return np.clip(img, 0, 255).astype(np.uint8)
+@dataclass(frozen=True)
+class UVLayout:
+    """The rasterised UV layout of a mesh at one texture size (a per-topology constant).
+
+    Attributes:
+        texel: (N,) int64 flat texel index covered by a face.
+        face: (N,) int64 the covering face.
+        bary: (N, 3) float32 barycentric coordinates of the texel centre in that face.
+        gutter_source: (S*S,) int64 for every texel, the nearest covered texel (itself if
+            covered); used to grow colours across UV seams so filtering never reads black.
+    """
+
+    texel: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    gutter_source: np.ndarray
+
+
+def uv_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
+    """Rasterise a UV layout (v up, OpenGL convention) into a ``size`` x ``size`` texture."""
+    uv_px = np.stack((uv[:, 0] * size, (1.0 - uv[:, 1]) * size), axis=1)
+    texel, face, bary = rasterize(uv_px[face_uv], size, size)
+    empty = np.ones(size * size, np.uint8)
+    empty[texel] = 0
+    _, labels = cv2.distanceTransformWithLabels(empty.reshape(size, size), cv2.DIST_L2, 3,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    # Map each label (a connected zero pixel) back to its flat index.
+    label_of_texel = labels.ravel()[texel]
+    source_of_label = np.zeros(labels.max() + 1, np.int64)
+    source_of_label[label_of_texel] = texel
+    return UVLayout(texel=texel, face=face, bary=bary.astype(np.float32),
+                    gutter_source=source_of_label[labels.ravel()])
+
+
+_LAYOUTS: dict = {}
+
+
+def _cached_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
+    key = (size, len(uv), len(face_uv), hash(face_uv[:64].tobytes()), hash(uv[:64].tobytes()))
+    if key not in _LAYOUTS:
+        _LAYOUTS.clear()  # one topology at a time: keep memory bounded
+        _LAYOUTS[key] = uv_layout(uv, face_uv, size)
+    return _LAYOUTS[key]
 
 
 def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -92,8 +122,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     start = time.perf_counter()
     size = config.size
     h, w = mask.shape
-    uv_px = np.stack((uv[:, 0] * size, (1.0 - uv[:, 1]) * size), axis=1)
-    texel, face, bary = rasterize(uv_px[face_uv], size, size)
+    layout = _cached_layout(uv, face_uv, size)
+    texel, face, bary = layout.texel, layout.face, layout.bary
     tri = vertices[faces[face]]
     points = (tri * bary[:, :, None]).sum(axis=1)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
@@ -101,7 +131,7 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
 
     proj = camera.project(points)
     vproj = camera.project(vertices)
-    depth = zbuffer(vproj, vertices[:, 2].astype(np.float64), faces, w, h)
+    depth = depth_buffer(vproj, vertices[:, 2].astype(np.float64), faces, w, h)
     ui = np.clip(proj[:, 0].astype(np.int64), 0, w - 1)
     vi = np.clip(proj[:, 1].astype(np.int64), 0, h - 1)
     in_frame = (proj[:, 0] >= 0) & (proj[:, 0] < w) & (proj[:, 1] >= 0) & (proj[:, 1] < h)
@@ -136,10 +166,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             colours[back_head] = crown_colour
 
     image = np.zeros((size * size, 3), np.float32)
-    filled = np.zeros(size * size, bool)
     image[texel] = colours
-    filled[texel] = True
-    image = _fill_gutters(image.reshape(size, size, 3), filled.reshape(size, size))
+    image = np.clip(image[layout.gutter_source], 0, 255).astype(np.uint8).reshape(size, size, 3)
     gl_uv = np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1).astype(np.float32)
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=float(seen.mean()),
                    seconds=time.perf_counter() - start)

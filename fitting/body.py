@@ -114,6 +114,7 @@ class BodyFit:
     iterations: dict = field(default_factory=dict)
     offsets: np.ndarray | None = None
     seconds: float = 0.0
+    stage_seconds: dict = field(default_factory=dict)
 
     def keypoint_error(self) -> dict:
         """Reprojection error over the detected keypoints: pixels and fraction of body height."""
@@ -172,8 +173,12 @@ class _Silhouette:
             inside_frame.sum() + 1.0)
         if len(self.pixels) == 0:
             return outside, torch.zeros(())
-        d2 = torch.cdist(self.pixels, uv).min(dim=1).values / self.scale_px
-        return outside, (d2 ** 2).mean()
+        from scipy.spatial import cKDTree
+
+        # Nearest projected vertex of each outline sample (a choice, not differentiated).
+        nearest = cKDTree(uv.detach().numpy()).query(self.pixels.numpy())[1]
+        d2 = (self.pixels - uv[torch.from_numpy(nearest)]).pow(2).sum(dim=1) / self.scale_px ** 2
+        return outside, d2.mean()
 
 
 def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
@@ -225,6 +230,8 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
     limits = torch.tensor([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
     prior_w = torch.tensor([FITTED_BONES[n][1] for n in FITTED_BONES])
     hinge = torch.tensor([n in HINGES for n in FITTED_BONES])
+    axis_w = torch.tensor([1.0, 1.0, 1.0]) + torch.tensor([config.depth_prior_factor - 1, 0, 0]) \
+        * (~hinge).float()[:, None]
 
     phen_raw = torch.zeros(1, len(PHENOTYPES), requires_grad=True)
     root = torch.tensor([[0.0, 0.0, math.pi if facing == "back" else 0.0]], requires_grad=True)
@@ -276,7 +283,10 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             outside, cover = silhouette(vuv)
             terms["silhouette"] = config.w_silhouette * (outside + cover) * 100.0
             rv = limits * torch.tanh(joints_raw / limits)
-            terms["pose_prior"] = config.w_pose_prior * (prior_w * rv.pow(2).sum(dim=1)).sum()
+            # Rotations about anny X (pitch) move points in depth in a frontal photo, where the
+            # keypoints barely see them: the prior holds them harder.
+            terms["pose_prior"] = config.w_pose_prior * (
+                prior_w[:, None] * axis_w * rv.pow(2)).sum()
             terms["hinge"] = 10.0 * config.w_pose_prior * (
                 rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
             terms["shape_prior"] = config.w_shape_prior * (torch.sigmoid(phen_raw) - 0.5).pow(2).sum()
@@ -287,7 +297,9 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
 
     stages = (("camera", [cam_raw, root], config.iterations_camera, False),
               ("full", [cam_raw, root, joints_raw, phen_raw], config.iterations_full, True))
+    stage_seconds = {}
     for stage, params, iterations, full in stages:
+        t_stage = time.perf_counter()
         optimiser = torch.optim.Adam(
             [{"params": [q for q in params if q is not phen_raw]},
              {"params": [q for q in params if q is phen_raw],
@@ -304,6 +316,7 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
             optimiser.step()
         losses = {k: float(v.detach()) for k, v in terms.items()} if iterations else losses
+        stage_seconds[stage] = time.perf_counter() - t_stage
 
     with torch.no_grad():
         out = forward(phen_raw, root, joints_raw)
@@ -314,7 +327,9 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
     cam = Camera(s, cx, cy, w, h)
     offsets = np.zeros(len(vertices), np.float32)
     if config.iterations_offsets > 0:
+        t_stage = time.perf_counter()
         offsets = fit_offsets(vertices, model.faces, cam, silhouette, config)
+        stage_seconds["offsets"] = time.perf_counter() - t_stage
         normals = _vertex_normals(vertices, model.faces)
         vertices = vertices + offsets[:, None] * normals
     if not (np.isfinite(vertices).all() and np.isfinite([s, cx, cy]).all()):
@@ -331,7 +346,7 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         iterations={"camera": config.iterations_camera, "full": config.iterations_full,
                     "offsets": config.iterations_offsets},
         offsets=offsets,
-        seconds=time.perf_counter() - start)
+        seconds=time.perf_counter() - start, stage_seconds=stage_seconds)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

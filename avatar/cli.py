@@ -1,0 +1,114 @@
+"""The ``avatar`` command line. The only place that parses argv or prints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import traceback
+
+from avatar import __version__
+from avatar.errors import AvatarError
+
+
+def _formats(text: str) -> tuple[str, ...]:
+    from avatar.export import FORMATS
+
+    out = tuple(dict.fromkeys(f.strip().lower() for f in text.split(",") if f.strip()))
+    bad = [f for f in out if f not in FORMATS]
+    if bad or not out:
+        raise argparse.ArgumentTypeError(f"unknown format {','.join(bad) or text!r}: choose "
+                                         f"from {', '.join(FORMATS)} (comma-separated)")
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
+    from avatar.config import PRESETS
+
+    p = argparse.ArgumentParser(prog="avatar", description="One photo of a person -> a "
+                                "watertight, rigged, textured 3D avatar (GLB).")
+    p.add_argument("--version", action="version", version=f"avatar {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    b = sub.add_parser("build", help="build the avatar of the person in one photo",
+                       description="Build PHOTO's avatar: DIR/NAME.glb, DIR/NAME.report.json "
+                       "and DIR/NAME_renders/.")
+    b.add_argument("photo", help="JPEG, PNG, WebP, BMP or TIFF photo of a person")
+    b.add_argument("-o", "--output", default="out", metavar="DIR",
+                   help="output folder (default: %(default)s)")
+    b.add_argument("--preset", choices=sorted(PRESETS), default="balanced",
+                   help="speed/quality preset (default: %(default)s)")
+    b.add_argument("--person", type=int, default=None, metavar="N",
+                   help="which detected person to reconstruct, 0 = most prominent (default)")
+    b.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]",
+                   help="glb (default), obj, ply; comma-separated for several")
+    b.add_argument("--name", default=None, help="output base name (default: the photo's name)")
+    b.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    b.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    b.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    b.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    b.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    return p
+
+
+def _build(args) -> int:
+    import dataclasses
+
+    from avatar.config import ExportConfig, RenderConfig, preset
+    from avatar.pipeline import build
+
+    base = preset(args.preset)
+    config = preset(args.preset, person=args.person,
+                    export=dataclasses.replace(base.export, formats=args.format),
+                    render=dataclasses.replace(base.render, enabled=not args.no_renders))
+    del ExportConfig, RenderConfig
+
+    def progress(stage: str, seconds: float) -> None:
+        if not args.quiet:
+            print(f"  {stage:<11} {seconds:6.2f} s", file=sys.stderr, flush=True)
+
+    if not args.quiet:
+        print(f"avatar build {args.photo} (preset {args.preset})", file=sys.stderr, flush=True)
+    result = build(args.photo, args.output, config, name=args.name, force=args.force,
+                   progress=progress)
+    report = result.report
+    if args.json:
+        print(json.dumps(report, indent=2))
+    elif not args.quiet:
+        verify = report["verify"]
+        iou = verify["silhouette_iou"]
+        print(f"wrote {report['outputs'].get('glb') or next(iter(report['outputs'].values()))}"
+              f"  ({report['mesh']['faces']} faces, {report['skeleton']['joints']} joints, "
+              f"watertight={report['mesh']['watertight']}, "
+              f"silhouette IoU={'n/a' if iou is None else f'{iou:.3f}'}, "
+              f"{report['timings_s']['total']:.1f} s)", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``avatar`` console script; returns the exit code."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        if args.command == "build":
+            return _build(args)
+    except AvatarError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("interrupted: no output was written for the item in progress", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - last resort: one line, not a traceback
+        if args.debug:
+            traceback.print_exc()
+        print(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug and report it)",
+              file=sys.stderr)
+        return 70
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
