@@ -215,3 +215,76 @@ def write_avatar(mesh: AvatarMesh, out_dir: Path, name: str, formats=("glb",), f
         written["ply"] = write_bytes_atomic(out_dir / f"{name}.ply", tm.export(file_type="ply"),
                                             force)
     return written
+
+
+def _quaternion_to_rotation(q) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def read_skinned_glb(path: str | os.PathLike) -> dict:
+    """Read back the skinned mesh of a GLB written by :func:`glb_bytes` (for checks).
+
+    Returns:
+        dict with ``positions`` (N, 3), ``indices`` (F, 3), ``joints`` (N, 4), ``weights``
+        (N, 4), ``inverse_bind`` (J, 4, 4) row-major, ``local`` (J, 4, 4) joint-to-parent
+        transforms from the nodes' TRS, ``parents`` (J,) (-1 for roots), ``names`` (J,).
+    """
+    import pygltflib as g
+
+    gltf = g.GLTF2().load(str(path))
+    blob = gltf.binary_blob()
+    dtypes = {g.FLOAT: np.float32, g.UNSIGNED_SHORT: np.uint16, g.UNSIGNED_INT: np.uint32,
+              g.UNSIGNED_BYTE: np.uint8}
+    widths = {g.SCALAR: 1, g.VEC2: 2, g.VEC3: 3, g.VEC4: 4, g.MAT4: 16}
+
+    def read(index: int) -> np.ndarray:
+        acc = gltf.accessors[index]
+        view = gltf.bufferViews[acc.bufferView]
+        start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        count = acc.count * widths[acc.type]
+        data = np.frombuffer(blob, dtype=dtypes[acc.componentType], count=count, offset=start)
+        return data.reshape(acc.count, widths[acc.type])
+
+    prim = gltf.meshes[0].primitives[0]
+    skin_ = gltf.skins[0]
+    joints = skin_.joints
+    node_to_joint = {n: j for j, n in enumerate(joints)}
+    parents = np.full(len(joints), -1, np.int64)
+    for n, node in enumerate(gltf.nodes):
+        for child in node.children or []:
+            if child in node_to_joint and n in node_to_joint:
+                parents[node_to_joint[child]] = node_to_joint[n]
+    local = np.tile(np.eye(4), (len(joints), 1, 1))
+    for j, n in enumerate(joints):
+        node = gltf.nodes[n]
+        local[j, :3, :3] = _quaternion_to_rotation(node.rotation or [0, 0, 0, 1])
+        local[j, :3, 3] = node.translation or [0, 0, 0]
+    return {
+        "positions": read(prim.attributes.POSITION).astype(np.float64),
+        "indices": read(prim.indices).reshape(-1, 3).astype(np.int64),
+        "joints": read(prim.attributes.JOINTS_0).astype(np.int64),
+        "weights": read(prim.attributes.WEIGHTS_0).astype(np.float64),
+        "inverse_bind": read(skin_.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1),
+        "local": local, "parents": parents,
+        "names": [gltf.nodes[n].name for n in joints],
+    }
+
+
+def world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Compose (J, 4, 4) joint-to-parent transforms into joint-to-world (parents before children
+    is not required)."""
+    world = np.empty_like(local)
+    done = np.zeros(len(local), bool)
+    while not done.all():
+        for j in np.flatnonzero(~done):
+            p = parents[j]
+            if p < 0:
+                world[j], done[j] = local[j], True
+            elif done[p]:
+                world[j], done[j] = world[p] @ local[j], True
+    return world

@@ -87,7 +87,15 @@ class Renderer:
         flags = pyrender.RenderFlags.RGBA | (pyrender.RenderFlags.FLAT if flat else 0)
         self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
         colour, depth = self._r.render(scene, flags=flags)
-        return colour[..., :3].copy(), depth > 0, depth
+        return _linear_to_srgb(colour[..., :3]), depth > 0, depth
+
+
+_SRGB = np.clip(255.0 * (np.arange(256) / 255.0) ** (1 / 2.2), 0, 255).astype(np.uint8)
+
+
+def _linear_to_srgb(colour: np.ndarray) -> np.ndarray:
+    """pyrender decodes sRGB textures to linear light and writes linear values; re-encode."""
+    return _SRGB[colour]
 
 
 @functools.lru_cache(maxsize=1)

@@ -147,7 +147,10 @@ class _Silhouette:
         self.factor = size / max(h, w)
         sh, sw = max(1, round(h * self.factor)), max(1, round(w * self.factor))
         small = cv2.resize(mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_AREA) > 0
+        self.empty = not small.any()
         outside = cv2.distanceTransform((~small).astype(np.uint8), cv2.DIST_L2, 3)
+        if self.empty:  # no silhouette: it constrains nothing
+            outside = np.zeros_like(outside)
         self.outside = torch.from_numpy(outside.astype(np.float32))[None, None]
         self.size = (sh, sw)
         # Coverage samples: the mask's outline, except where the photo's border cuts it.
@@ -310,7 +313,7 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             loss = sum(terms.values())
             if not torch.isfinite(loss):
                 raise FitError(f"the body fit diverged in stage {stage!r} at iteration {it} "
-                               f"(terms: { {k: float(v) for k, v in terms.items()} }); "
+                               f"(terms: { {k: float(v.detach()) for k, v in terms.items()} }); "
                                "this is a bug or a degenerate detection: please report the photo")
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)

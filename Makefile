@@ -1,0 +1,38 @@
+# avatar: set-up, demo and tests. `make demo` and `make test` are all a new user needs.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.setup-done
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup demo test test-slow benchmark clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/package-lock.json
+	bash scripts/setup_system.sh
+	$(PYTHON) -m venv $(VENV)
+	# torch first and alone: the pinned CPU build (a looser request pulls a CUDA build)
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	# mediapipe 0.10.21 is the last release with bundled models; --no-deps keeps its GUI
+	# OpenCV and jax out (two cv2 packages overwrite each other)
+	$(BIN)/pip install -q --no-deps mediapipe==0.10.21
+	$(BIN)/python -m avatar.doctor
+	npm ci --prefix tools/gltf-validator --no-audit --no-fund --loglevel=error
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/avatar build avatar/data/samples/ryota.png -o out --force
+
+test: setup
+	$(BIN)/python -m pytest
+
+test-slow: setup
+	$(BIN)/python -m pytest -m slow
+
+benchmark: setup
+	$(BIN)/python scripts/benchmark_build.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

@@ -1,0 +1,73 @@
+"""Environment check run by ``make setup`` (``python -m avatar.doctor``).
+
+Checks what silently breaks the toolkit: a second OpenCV distribution overwriting the first,
+a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch.
+"""
+
+from __future__ import annotations
+
+import sys
+from importlib import metadata
+
+OPENCV_DISTS = ("opencv-python", "opencv-contrib-python", "opencv-python-headless",
+                "opencv-contrib-python-headless")
+
+
+def problems() -> list[str]:
+    """Every problem found, as a sentence that names the remedy (empty: all is well)."""
+    found = []
+    installed = []
+    for dist in OPENCV_DISTS:
+        try:
+            installed.append(f"{dist}=={metadata.version(dist)}")
+        except metadata.PackageNotFoundError:
+            pass
+    if len(installed) != 1 or not installed[0].startswith("opencv-contrib-python-headless=="):
+        found.append(f"exactly one OpenCV distribution, opencv-contrib-python-headless, must be "
+                     f"installed (found: {installed or 'none'}): pip uninstall the others, then "
+                     "reinstall opencv-contrib-python-headless")
+    try:
+        import cv2
+
+        for fn in ("remap", "fillConvexPoly", "distanceTransformWithLabels", "warpAffine"):
+            if not hasattr(cv2, fn):
+                found.append(f"cv2 lacks {fn}: reinstall opencv-contrib-python-headless")
+        if not hasattr(cv2, "ximgproc"):
+            found.append("cv2 lacks the contrib modules: another OpenCV build overwrote "
+                         "opencv-contrib-python-headless; reinstall it")
+    except ImportError as exc:
+        found.append(f"cv2 does not import ({exc}): reinstall opencv-contrib-python-headless")
+    import numpy
+
+    if int(numpy.__version__.split(".")[0]) >= 2:
+        found.append(f"numpy {numpy.__version__} breaks mediapipe 0.10.21: pip install numpy==1.26.4")
+    try:
+        mp_version = metadata.version("mediapipe")
+        if mp_version != "0.10.21":
+            found.append(f"mediapipe {mp_version} is installed; 0.10.21 is the last release that "
+                         "ships its models: pip install --no-deps mediapipe==0.10.21")
+        else:
+            from mediapipe.python.solutions import face_mesh, pose  # noqa: F401
+    except metadata.PackageNotFoundError:
+        found.append("mediapipe is not installed: pip install --no-deps mediapipe==0.10.21")
+    except ImportError as exc:
+        found.append(f"mediapipe does not import ({exc}): check protobuf==4.25.9 and numpy<2")
+    import torch
+
+    if torch.version.cuda is not None:
+        found.append(f"torch {torch.__version__} is a CUDA build; the toolkit pins the CPU "
+                     "build: pip install torch==2.13.0 (from the machine's wheel folder)")
+    return found
+
+
+def main() -> int:
+    issues = problems()
+    for line in issues:
+        print(f"doctor: {line}", file=sys.stderr)
+    if not issues:
+        print("doctor: environment OK", file=sys.stderr)
+    return 1 if issues else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,11 @@
+"""Shared fixtures of the body-model tests (imported by tests/conftest.py)."""
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def body_model():
+    """The process-wide Anny body model (its one-time cache is built on the first run)."""
+    from avatar.bodymodel import load_body_model
+
+    return load_body_model()

@@ -1,0 +1,53 @@
+"""Synthetic detections of a known Anny body, for testing the fit against ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
+from avatar.fitting.body import Camera
+from avatar.raster import face_id_buffer
+
+
+def rodrigues(rotvec) -> torch.Tensor:
+    """(3,) rotation vector -> (3, 3) rotation matrix."""
+    r = torch.as_tensor(rotvec, dtype=torch.float32)
+    theta = torch.linalg.norm(r)
+    if theta < 1e-9:
+        return torch.eye(3)
+    k = r / theta
+    kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return torch.eye(3) + torch.sin(theta) * kx + (1 - torch.cos(theta)) * kx @ kx
+
+
+def known_body(model: BodyModel, phenotypes: dict, pose: dict, camera: Camera):
+    """Render detections of a known body.
+
+    Args:
+        phenotypes: name -> [0, 1] (missing: 0.5). pose: bone -> rotation vector (anny axes).
+        camera: where the body is seen.
+
+    Returns:
+        dict with keypoints (33, 2), visibility (33,), mask (H, W) bool, vertices (V, 3) world.
+    """
+    phen = torch.tensor([[phenotypes.get(n, 0.5) for n in PHENOTYPES]], dtype=torch.float32)
+    p = model.identity_pose()
+    for bone, rv in pose.items():
+        p[0, model.bone(bone), :3, :3] = rodrigues(rv)
+    with torch.no_grad():
+        out = model(phen, p)
+    verts = out.vertices[0].numpy()
+    kp3 = out.keypoints[0].numpy()
+    kp2 = camera.project(kp3)
+    keypoints = np.zeros((33, 2), np.float32)
+    visibility = np.zeros(33, np.float32)
+    for k, name in enumerate(model.keypoint_labels):
+        idx = MEDIAPIPE_FOR_KEYPOINT.get(name)
+        if idx is not None:
+            keypoints[idx] = kp2[k]
+            inside = 0 <= kp2[k, 0] < camera.width and 0 <= kp2[k, 1] < camera.height
+            visibility[idx] = 1.0 if inside else 0.0
+    ids = face_id_buffer(camera.project(verts)[model.faces], camera.width, camera.height)
+    return {"keypoints": keypoints, "visibility": visibility, "mask": ids >= 0,
+            "vertices": verts, "keypoints_2d": kp2}

@@ -1,0 +1,111 @@
+"""The body fit against known Anny bodies: reprojection, recovery, determinism, robustness."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from avatar.config import FitConfig
+from avatar.errors import FitError
+from avatar.fitting.body import Camera, fit_body
+from synthetic import known_body  # tests/synthetic.py
+
+CAMERA = Camera(260.0, 256.0, 300.0, 512, 512)
+POSED = ({"gender": 0.9, "weight": 0.3, "height": 0.7},
+         {"upperarm01.L": [0, 0.6, 0.3], "lowerleg01.R": [0.5, 0, 0], "upperleg01.R": [-0.4, 0, 0]})
+FAST = FitConfig(iterations_camera=25, iterations_full=60, iterations_offsets=20)
+
+
+@pytest.fixture(scope="module")
+def posed(body_model):
+    return known_body(body_model, *POSED, CAMERA)
+
+
+def _image_plane_error_m(fit, truth):
+    """Mean distance in the image plane (metres at the true scale) between fitted and true vertices."""
+    return float(np.linalg.norm(fit.camera.project(fit.vertices) - CAMERA.project(truth),
+                                axis=1).mean() / CAMERA.scale)
+
+
+def test_fit_reprojects_and_recovers_a_known_body(body_model, posed):
+    fit = fit_body(body_model, posed["keypoints"], posed["visibility"], posed["mask"], FAST)
+    err = fit.keypoint_error()
+    assert err["count"] >= 15
+    assert err["median_px"] < 4.0  # body is ~450 px tall
+    assert _image_plane_error_m(fit, posed["vertices"]) < 0.02
+    centred = lambda v: v - v.mean(axis=0)  # noqa: E731
+    v2v = np.linalg.norm(centred(fit.vertices) - centred(posed["vertices"]), axis=1).mean()
+    assert v2v < 0.10  # depth is ambiguous in one view: a loose bound in 3D
+    assert np.isfinite(fit.vertices).all()
+    assert set(fit.phenotypes) == {"gender", "age", "muscle", "weight", "height", "proportions"}
+    assert all(0.0 <= v <= 1.0 for v in fit.phenotypes.values())
+
+
+def test_fit_is_deterministic_for_a_seed(body_model, posed):
+    a = fit_body(body_model, posed["keypoints"], posed["visibility"], posed["mask"], FAST)
+    b = fit_body(body_model, posed["keypoints"], posed["visibility"], posed["mask"], FAST)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    assert a.camera == b.camera
+
+
+def test_truncated_person_constrains_nothing_out_of_frame(body_model):
+    camera = Camera(700.0, 256.0, 474.0, 512, 512)  # head to hips in frame, legs below it
+    data = known_body(body_model, {}, {}, camera)
+    assert data["visibility"][25:].sum() == 0  # knees, ankles, feet out of frame
+    fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
+    assert np.isfinite(fit.vertices).all()
+    assert fit.keypoint_error()["median_px"] < 8.0
+
+
+def test_back_view_is_detected_from_the_shoulders(body_model):
+    data = known_body(body_model, {}, {"root": [0, 0, np.pi]}, CAMERA)
+    fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
+    assert fit.facing == "back"
+    assert fit.keypoint_error()["median_px"] < 5.0
+
+
+def test_too_few_keypoints_is_a_clear_error(body_model, posed):
+    vis = np.zeros(33, np.float32)
+    vis[[11, 12]] = 1.0
+    with pytest.raises(FitError, match=r"only 2 body keypoints are visible; at least 3"):
+        fit_body(body_model, posed["keypoints"], vis, posed["mask"], FAST)
+
+
+def test_degenerate_keypoints_stay_finite(body_model):
+    kp = np.full((33, 2), 100.0, np.float32)  # every landmark on one pixel
+    vis = np.ones(33, np.float32)
+    mask = np.zeros((256, 256), bool)
+    fit = fit_body(body_model, kp, vis, mask, FAST)
+    assert np.isfinite(fit.vertices).all()
+
+
+def test_offsets_stay_within_their_bounds(body_model, posed):
+    cfg = dataclasses.replace(FAST, max_offset=0.03, max_inset=0.01)
+    mask = posed["mask"].copy()
+    mask[:, :] = np.roll(mask, 0) | np.roll(mask, 12, axis=1) | np.roll(mask, -12, axis=1)  # "clothes"
+    fit = fit_body(body_model, posed["keypoints"], posed["visibility"], mask, cfg)
+    assert fit.offsets.max() <= 0.03 + 1e-6 and fit.offsets.min() >= -0.01 - 1e-6
+    assert fit.offsets.max() > 0.005  # the wider silhouette was filled
+
+
+@pytest.mark.slow
+def test_stress_random_bodies_never_produce_non_finite_values(body_model):
+    rng = np.random.default_rng(0)
+    names = ["upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "upperleg01.L",
+             "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "spine02", "head"]
+    for trial in range(40):
+        phen = {n: float(rng.choice([0.0, 1.0, rng.uniform()])) for n in
+                ("gender", "age", "muscle", "weight", "height", "proportions")}
+        pose = {n: rng.normal(0, 0.8, 3).tolist() for n in names}
+        pose["root"] = [0, 0, float(rng.uniform(-np.pi, np.pi))]
+        cam = Camera(float(rng.uniform(80, 900)), float(rng.uniform(0, 512)),
+                     float(rng.uniform(0, 512)), 512, 512)
+        data = known_body(body_model, phen, pose, cam)
+        if (data["visibility"] > 0).sum() < 3:
+            with pytest.raises(FitError):
+                fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
+            continue
+        fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
+        assert np.isfinite(fit.vertices).all(), trial

@@ -1,0 +1,104 @@
+"""End to end: a real photo -> a valid, watertight, rigged GLB that re-poses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import avatar
+from avatar.config import preset
+from avatar.export import read_skinned_glb, world_transforms
+from avatar.rig import skin
+from avatar.validate import validate_gltf, validator_available
+from avatar.verify import mesh_checks
+
+SAMPLE = Path(avatar.__file__).parent / "data" / "samples" / "ryota.png"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("build")
+    result = avatar.build(SAMPLE, out, preset("balanced"))
+    return result, out
+
+
+def test_outputs_and_report(built):
+    result, out = built
+    assert (out / "ryota.glb").is_file()
+    report = json.loads((out / "ryota.report.json").read_text())
+    assert report["plan"]["framing"] == "full_body"
+    assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1
+    assert report["verify"]["silhouette_iou"] > 0.85
+    assert report["verify"]["keypoints"]["median_px"] < 10
+    stages = {s["name"]: s for s in report["plan"]["stages"]}
+    assert not stages["body_network"]["run"] and stages["body_network"]["reason"]
+    for name in ("front", "side", "back", "overlay"):
+        assert (out / "ryota_renders" / f"{name}.png").is_file()
+    assert set(report["timings_s"]) >= {"detect", "body_fit", "texture", "verify", "total"}
+    assert report["config"]["preset"] == "balanced"
+    assert not list(out.rglob("*.part"))
+
+
+@pytest.mark.skipif(not validator_available(), reason="run `make setup` for the glTF validator")
+def test_glb_validates(built):
+    _, out = built
+    report = validate_gltf(out / "ryota.glb")
+    assert report.errors == 0, report.messages[:5]
+
+
+def test_glb_reloads_watertight_with_valid_skin(built):
+    result, out = built
+    glb = read_skinned_glb(out / "ryota.glb")
+    np.testing.assert_allclose(glb["weights"].sum(axis=1), 1.0, atol=1e-6)
+    assert (glb["weights"] >= 0).all()
+    assert glb["positions"][:, 1].min() == pytest.approx(0.0, abs=1e-4)  # feet on the ground
+    assert 1.0 < np.ptp(glb["positions"][:, 1]) < 2.3  # a person's height in metres, +Y up
+    # UV seams split vertices; welding them back gives the exported closed surface.
+    checks = mesh_checks(result.mesh.vertices, result.mesh.faces)
+    assert checks["watertight"] and checks["edge_manifold"]
+    # The file shows the bind pose: joint world transforms times inverse binds are identity.
+    world = world_transforms(glb["local"], glb["parents"])
+    np.testing.assert_allclose(world @ glb["inverse_bind"], np.tile(np.eye(4), (len(world), 1, 1)),
+                               atol=1e-4)
+
+
+def test_reposing_the_skeleton_moves_the_mesh(built):
+    _, out = built
+    glb = read_skinned_glb(out / "ryota.glb")
+    bind = world_transforms(glb["local"], glb["parents"])
+    local = glb["local"].copy()
+    arm = glb["names"].index("upperarm01.L")
+    c, s = np.cos(1.0), np.sin(1.0)
+    rot = np.eye(4)
+    rot[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    local[arm] = local[arm] @ rot
+    posed = world_transforms(local, glb["parents"])
+    moved = skin(glb["positions"], glb["joints"], glb["weights"], bind, posed)
+    shift = np.linalg.norm(moved - glb["positions"], axis=1)
+    hand = glb["joints"][:, 0] == glb["names"].index("wrist.L")
+    foot = glb["joints"][:, 0] == glb["names"].index("foot.R")
+    assert shift[hand].min() > 0.1  # the left hand swings by tens of centimetres
+    assert shift[foot].max() < 1e-6  # the right foot does not move
+    same = skin(glb["positions"], glb["joints"], glb["weights"], bind, bind)
+    np.testing.assert_allclose(same, glb["positions"], atol=1e-5)
+
+
+def test_build_is_deterministic(built, tmp_path):
+    result, _ = built
+    again = avatar.build(SAMPLE, None, preset("balanced"))
+    np.testing.assert_array_equal(again.mesh.vertices, result.mesh.vertices)
+    np.testing.assert_array_equal(again.mesh.texture, result.mesh.texture)
+
+
+def test_upper_body_portrait(tmp_path):
+    import skimage.data
+
+    result = avatar.build(skimage.data.astronaut(), tmp_path, preset("fast"), name="astronaut")
+    report = result.report
+    assert report["plan"]["framing"] == "upper_body"
+    assert report["mesh"]["watertight"]
+    assert report["verify"]["silhouette_iou"] > 0.8
+    assert (tmp_path / "astronaut.glb").is_file()
