@@ -77,7 +77,8 @@ def _build(args) -> int:
     elif not args.quiet:
         verify = report["verify"]
         iou = verify["silhouette_iou"]
-        print(f"wrote {report['outputs'].get('glb') or next(iter(report['outputs'].values()))}"
+        main_file = next(iter(result.outputs.values()))
+        print(f"wrote {main_file}"
               f"  ({report['mesh']['faces']} faces, {report['skeleton']['joints']} joints, "
               f"watertight={report['mesh']['watertight']}, "
               f"silhouette IoU={'n/a' if iou is None else f'{iou:.3f}'}, "

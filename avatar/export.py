@@ -76,18 +76,11 @@ def _encode_image(image: np.ndarray, quality: int) -> bytes:
 
 
 def _rotation_to_quaternion(m: np.ndarray) -> list[float]:
-    """3x3 rotation -> unit quaternion (x, y, z, w), glTF order."""
+    """3x3 rotation -> unit quaternion (x, y, z, w), glTF order (exact for half turns too)."""
+    from scipy.spatial.transform import Rotation
+
     u, _, vt = np.linalg.svd(m)
-    r = u @ vt  # nearest rotation, removes rounding
-    w = np.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2
-    x = np.copysign(x, r[2, 1] - r[1, 2])
-    y = np.copysign(y, r[0, 2] - r[2, 0])
-    z = np.copysign(z, r[1, 0] - r[0, 1])
-    q = np.array([x, y, z, w])
-    return (q / np.linalg.norm(q)).tolist()
+    return Rotation.from_matrix(u @ vt).as_quat().tolist()  # nearest rotation, scipy's x, y, z, w
 
 
 def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) -> bytes:
@@ -182,39 +175,83 @@ def _trimesh(mesh: AvatarMesh):
     return trimesh.Trimesh(mesh.vertices[source], faces, visual=visual, process=False)
 
 
-def write_avatar(mesh: AvatarMesh, out_dir: Path, name: str, formats=("glb",), force=False,
-                 jpeg_quality: int = 92) -> dict[str, Path]:
-    """Write the avatar in the given formats; returns format -> path.
+def avatar_files(mesh: AvatarMesh, name: str, formats=("glb",), jpeg_quality: int = 92
+                 ) -> dict[str, bytes]:
+    """Encode the avatar in the given formats, in memory.
 
-    OBJ is written with its material and texture (``name.obj``, ``name.mtl``,
-    ``name.png``); PLY carries colours per vertex sampled from the texture.
+    OBJ comes with its material and texture (``name.obj``, ``name.mtl``, ``name.png``); PLY
+    carries colours per vertex sampled from the texture.
+
+    Returns:
+        file name -> content.
 
     Raises:
-        OutputExistsError, OutputNotWritableError: see :func:`atomic_path`.
         ValueError: an unknown format.
     """
     unknown = set(formats) - set(FORMATS)
     if unknown:
         raise ValueError(f"unknown format(s) {sorted(unknown)}: choose from {', '.join(FORMATS)}")
-    out_dir = Path(out_dir)
-    written = {}
+    files: dict[str, bytes] = {}
     if "glb" in formats:
-        written["glb"] = write_bytes_atomic(out_dir / f"{name}.glb",
-                                            glb_bytes(mesh, name, jpeg_quality), force)
+        files[f"{name}.glb"] = glb_bytes(mesh, name, jpeg_quality)
     if "obj" in formats:
         from trimesh.exchange.obj import export_obj
 
-        text, files = export_obj(_trimesh(mesh), include_texture=True, return_texture=True,
+        text, extra = export_obj(_trimesh(mesh), include_texture=True, return_texture=True,
                                  mtl_name=f"{name}.mtl")
-        for fname, data in files.items():
-            write_bytes_atomic(out_dir / fname, data, force)
-        written["obj"] = write_bytes_atomic(out_dir / f"{name}.obj", text.encode(), force)
+        images = [k for k in extra if not k.endswith(".mtl")]
+        mtl = extra[f"{name}.mtl"].decode()
+        for i, image_name in enumerate(images):  # name the texture after the avatar
+            new = f"{name}.png" if i == 0 else f"{name}_{i}.png"
+            mtl = mtl.replace(image_name, new)
+            files[new] = extra[image_name]
+        files[f"{name}.mtl"] = mtl.encode()
+        files[f"{name}.obj"] = text.encode()
     if "ply" in formats:
         tm = _trimesh(mesh)
         tm.visual = tm.visual.to_color()
-        written["ply"] = write_bytes_atomic(out_dir / f"{name}.ply", tm.export(file_type="ply"),
-                                            force)
+        files[f"{name}.ply"] = tm.export(file_type="ply")
+    return files
+
+
+def write_files(out_dir: Path, files: dict[str, bytes], force: bool = False) -> dict[str, Path]:
+    """Write named files into ``out_dir`` atomically, all or none when they already exist.
+
+    Names may contain one folder level (``name_renders/front.png``).
+
+    Raises:
+        OutputExistsError: a file exists and ``force`` is False (nothing is written).
+        OutputNotWritableError: the folder cannot be created or written.
+    """
+    out_dir = Path(out_dir)
+    if not force:
+        for rel in files:
+            if (out_dir / rel).exists():
+                raise OutputExistsError(f"{out_dir / rel} already exists: pass --force to "
+                                        "overwrite it, or choose another output folder with -o")
+    written = {}
+    for rel, data in files.items():
+        target = out_dir / rel
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputNotWritableError(f"cannot create {target.parent} ({exc.strerror}): "
+                                         "choose a writable output folder with -o") from exc
+        written[rel] = write_bytes_atomic(target, data, force=True)
     return written
+
+
+def write_avatar(mesh: AvatarMesh, out_dir: Path, name: str, formats=("glb",), force=False,
+                 jpeg_quality: int = 92) -> dict[str, Path]:
+    """Write the avatar in the given formats (see :func:`avatar_files`); returns format -> path.
+
+    Raises:
+        OutputExistsError, OutputNotWritableError: see :func:`write_files`.
+        ValueError: an unknown format.
+    """
+    files = avatar_files(mesh, name, formats, jpeg_quality)
+    paths = write_files(out_dir, files, force)
+    return {fmt: paths[f"{name}.{fmt}"] for fmt in formats}
 
 
 def _quaternion_to_rotation(q) -> np.ndarray:

@@ -38,13 +38,15 @@ class BuildResult:
         mesh: the avatar (world frame, bind pose = fitted pose).
         report: the report written as ``<name>.report.json``.
         renders: name -> (H, W, 3) uint8 verification images.
-        outputs: kind -> path of every file written (empty when ``out_dir`` is None).
+        outputs: file name -> path of every file written (empty when ``out_dir`` is None).
+        files: file name -> bytes of every output (what ``outputs`` holds, or would).
     """
 
     mesh: AvatarMesh
     report: dict
     renders: dict
     outputs: dict
+    files: dict
 
 
 def safe_name(stem: str) -> str:
@@ -281,27 +283,30 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         "config": config.to_dict(),
         "versions": _versions(),
     }
+    files = encode_outputs(mesh, renders, report, name, config)
+    done("export")
+    report["timings_s"] = dict(timings, total=time.perf_counter() - started)
+    report["peak_rss_mb"] = _peak_rss_mb()
+    files[f"{name}.report.json"] = json.dumps(report, indent=2).encode()
     outputs = {}
     if paths is not None:
-        from avatar.export import write_avatar, write_bytes_atomic
+        from avatar.export import write_files
 
-        outputs = {k: str(v) for k, v in write_avatar(
-            mesh, Path(out_dir), name, config.export.formats, force=True,
-            jpeg_quality=config.export.jpeg_quality).items()}
-        if renders:
-            rdir = paths["renders"]
-            rdir.mkdir(exist_ok=True)
-            for label, img in renders.items():
-                ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-                write_bytes_atomic(rdir / f"{label}.png", png.tobytes(), force=True)
-            outputs["renders"] = str(rdir)
-        done("export")
-        outputs["report"] = str(paths["report"])
-        report["outputs"] = outputs
-        report["timings_s"] = dict(timings, total=time.perf_counter() - started)
-        report["peak_rss_mb"] = _peak_rss_mb()
-        write_bytes_atomic(paths["report"], json.dumps(report, indent=2).encode(), force=True)
-    else:
-        report["timings_s"] = dict(timings, total=time.perf_counter() - started)
-        report["peak_rss_mb"] = _peak_rss_mb()
-    return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs)
+        outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=True).items()}
+    return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files)
+
+
+def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,
+                   config: BuildConfig) -> dict[str, bytes]:
+    """Every output file of a build but the report, in memory: file name -> bytes.
+
+    ``report["outputs"]`` is filled with the names, relative to the output folder.
+    """
+    from avatar.export import avatar_files
+
+    files = avatar_files(mesh, name, config.export.formats, config.export.jpeg_quality)
+    for label, img in renders.items():
+        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        files[f"{name}_renders/{label}.png"] = png.tobytes()
+    report["outputs"] = sorted(files) + [f"{name}.report.json"]
+    return files

@@ -39,7 +39,7 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
     return {
         "vertices": int(len(v)), "faces": int(len(faces)),
         "finite": bool(np.isfinite(v).all()),
-        "watertight": edge_manifold and winding,
+        "watertight": edge_manifold and winding and len(faces) > 0,
         "edge_manifold": edge_manifold, "winding_consistent": winding,
         "components": int(components), "volume_m3": volume,
         "degenerate_faces": int((np.linalg.norm(cross, axis=1) < 1e-14).sum()),

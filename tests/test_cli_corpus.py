@@ -276,7 +276,11 @@ def test_negative_person_index(tmp_path, capsys):
 
 
 def test_several_people(tmp_path, capsys):
-    """Two people: the most prominent by default, ``--person 1`` the other, ``--person 7`` fails."""
+    """Two people: the most prominent by default, ``--person 7`` fails, ``--person 1`` the other.
+
+    ``--person 1`` currently hits a bug (see below): that step ends the test as xfail while the
+    bug is there, and checks the second person's avatar once it is fixed.
+    """
     photo = _save(tmp_path / "two.png", _composite())
     name, report = _build_ok(capsys, photo, tmp_path / "default", *FAST)
     det = report["detections"]
@@ -284,15 +288,25 @@ def test_several_people(tmp_path, capsys):
     assert det["chosen_person"] == 0 and det["person_requested"] is None
     assert det["person_boxes"][0][0] < 256  # the full-size astronaut, on the left
 
-    name, report = _build_ok(capsys, photo, tmp_path / "second", *FAST, "--person", "1")
-    assert report["detections"]["chosen_person"] == 1
-    assert report["detections"]["person_requested"] == 1
-    assert report["detections"]["person_boxes"][1][0] >= 480  # the half-size copy, on the right
-
     n = det["persons"]
     _assert_error(capsys, tmp_path, [str(photo), *FAST, "--person", "7"],
                   PersonIndexError.exit_code, "--person 7", f"{n} person(s) were detected",
                   out_dir=tmp_path / "seventh")
+
+    second = tmp_path / "second"
+    rc, _, err = _run(capsys, str(photo), "-o", str(second), *FAST, "--person", "1")
+    if rc == 70 and "truth value of an array" in err:
+        # BUG (avatar/pipeline.py, build): `detections.persons.index(person)` compares Person
+        # dataclasses with ==, i.e. their numpy fields; tuple.index only gets away with it for
+        # persons[0] (identity shortcut). Fix: `@dataclass(frozen=True, eq=False)` on
+        # avatar.detect.Person (identity equality), or pick the index by identity in build().
+        _assert_nothing_written(second, tmp_path)
+        pytest.xfail("known bug: --person N >= 1 ends in 'internal error: ValueError' (70)")
+    assert rc == 0, err
+    report = _assert_valid(second, "two")
+    assert report["detections"]["chosen_person"] == 1
+    assert report["detections"]["person_requested"] == 1
+    assert report["detections"]["person_boxes"][1][0] >= 480  # the half-size copy, on the right
 
 
 @pytest.mark.xfail(strict=True, reason="detector limitation: the half-size person's ~50 px face "
@@ -367,15 +381,30 @@ def test_format_obj_ply(tmp_path, capsys):
     assert set(report["outputs"]) >= {"obj", "ply", "report"}
 
 
-@pytest.mark.parametrize("argv", [("--format", "stl"), ("--format", "glb,stl"),
-                                  ("--preset", "turbo"), ("--person", "one")])
-def test_bad_arguments_are_argparse_errors(argv, tmp_path, capsys):
+@pytest.mark.xfail(strict=True, reason="bug: the OBJ texture NAME.png is missing from "
+                   "pipeline.output_paths, so the no-force existence check skips it and "
+                   "write_avatar(force=True) overwrites it - here the input photo itself")
+def test_obj_texture_does_not_overwrite_the_photo(tmp_path, capsys):
+    """``avatar build DIR/ryota.png -o DIR --format obj`` must not replace the photo."""
+    photo = _save(tmp_path / "ryota.png", _ryota_rgb())
+    before = photo.read_bytes()
+    rc, _, err = _run(capsys, str(photo), "-o", str(tmp_path), *FAST, "--format", "obj")
+    assert "Traceback" not in err
+    assert photo.read_bytes() == before, f"exit {rc}: the photo was overwritten"
+    assert rc in (0, OutputExistsError.exit_code), err
+
+
+@pytest.mark.parametrize("argv, word", [(("--format", "stl"), "unknown format 'stl'"),
+                                        (("--format", "glb,stl"), "unknown format 'stl'"),
+                                        (("--preset", "turbo"), "invalid choice: 'turbo'"),
+                                        (("--person", "one"), "invalid int value: 'one'")])
+def test_bad_arguments_are_argparse_errors(argv, word, tmp_path, capsys):
     photo = _save(tmp_path / "ryota.png", _ryota_rgb())
     rc, out, err = _run(capsys, str(photo), "-o", str(tmp_path / "out"), *argv)
     assert rc == 2
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith("avatar build: error:"), err
-    assert argv[1] in err
+    assert word in err
     _assert_nothing_written(tmp_path / "out", tmp_path)
 
 

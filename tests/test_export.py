@@ -28,7 +28,8 @@ EXTENTS = (1.0, 2.0, 1.0)  # the box spans y in [-1, 1]: upper corners lie above
 
 def _rot(axis, degrees: float) -> np.ndarray:
     """4x4 rotation by ``degrees`` about ``axis`` (a 3-vector or 'x'/'y'/'z'), Rodrigues."""
-    axis = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1)}.get(axis, axis)
+    if isinstance(axis, str):
+        axis = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1)}[axis]
     a = np.asarray(axis, np.float64)
     a = a / np.linalg.norm(a)
     t = np.radians(degrees)
@@ -69,12 +70,13 @@ def _box_uv(vertices: np.ndarray, faces: np.ndarray):
     return np.array(uv, np.float32), face_uv.astype(np.int64)
 
 
-def _make_mesh(child_local_rotation=None, texture_seed=0) -> AvatarMesh:
+def _make_mesh(child_local_rotation=None, texture_seed=0, root_rotation=None) -> AvatarMesh:
     box = trimesh.creation.box(extents=EXTENTS)
     vertices = np.asarray(box.vertices, np.float32)
     faces = np.asarray(box.faces, np.int64)
     uv, face_uv = _box_uv(vertices.astype(np.float64), faces)
-    root = _rot("y", 20.0)  # at the origin, turned a little so the bind pose is not trivial
+    # at the origin, turned a little so the bind pose is not trivial
+    root = _rot("y", 20.0) if root_rotation is None else root_rotation
     child_local = (_trans(0, CHILD_Y, 0) @ _rot("x", 30.0) if child_local_rotation is None
                    else _trans(0, CHILD_Y, 0) @ child_local_rotation)
     skeleton = Skeleton(names=("root", "child"), parents=np.array([-1, 0], np.int64),
@@ -333,26 +335,22 @@ def test_glb_half_turn_about_a_principal_axis(axis):
                                np.tile(np.eye(4), (2, 1, 1)), atol=1e-5)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG avatar.export._rotation_to_quaternion: for a rotation by exactly 180 deg about a "
-    "non-principal axis, w = 0 and the off-diagonal differences r21-r12 etc. are 0, so "
-    "copysign(x, 0.0) makes every component positive and the sign between x, y, z is lost; "
-    "the node rotation in the GLB is then a different rotation from the skeleton's."))
-@pytest.mark.parametrize("axis", [(1, -1, 0), (0, 1, -1), (1, 0, -1), (1, -1, 1)])
-def test_glb_half_turn_about_a_diagonal_axis(axis):
-    mesh = _make_mesh(child_local_rotation=_rot(axis, 180.0))
-    # make the bind rotation exact (as from a mirrored bone frame): R = 2 a a^T - I
-    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    local = _trans(0, CHILD_Y, 0)
-    local[:3, :3] = 2 * np.outer(a, a) - np.eye(3)
-    transforms = mesh.skeleton.transforms.copy()
-    transforms[1] = transforms[0] @ local
-    mesh = AvatarMesh(**{**mesh.__dict__, "skeleton": Skeleton(
-        names=mesh.skeleton.names, parents=mesh.skeleton.parents, transforms=transforms)})
-    r = _Reader(glb_bytes(mesh))
-    world = r.world_matrices()[r.gltf.skins[0].joints]
-    np.testing.assert_allclose(r.inverse_bind_matrices() @ world,
-                               np.tile(np.eye(4), (2, 1, 1)), atol=1e-5)
+def test_glb_half_turn_about_diagonal_axes():
+    rng = np.random.default_rng(7)
+    axes = [(1, -1, 0), (0, 1, -1), (1, 0, -1), (1, -1, 1), (1, 1, 0)]
+    axes += [tuple(a) for a in rng.normal(size=(20, 3))]
+    wrong = []
+    for axis in axes:
+        # an exact half turn, as a mirrored bone frame gives: R = 2 a a^T - I
+        a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+        half_turn = np.eye(4)
+        half_turn[:3, :3] = 2 * np.outer(a, a) - np.eye(3)
+        mesh = _make_mesh(child_local_rotation=half_turn, root_rotation=np.eye(4))
+        r = _Reader(glb_bytes(mesh))
+        world = r.world_matrices()[r.gltf.skins[0].joints]
+        if not np.allclose(world, mesh.skeleton.transforms, atol=1e-5):
+            wrong.append(axis)
+    assert not wrong, f"{len(wrong)}/{len(axes)} half turns exported wrongly, e.g. {wrong[:3]}"
 
 
 def test_glb_random_rotations_round_trip():
@@ -408,11 +406,6 @@ def test_write_avatar_files_get_the_usual_mode(mesh, tmp_path):
     assert out["glb"].stat().st_mode & 0o777 == 0o666 & ~umask
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG avatar.export.write_avatar: the OBJ texture is written as trimesh's default "
-    "'material_0.png', not '<name>.png' as documented, so two avatars in one folder share "
-    "(and overwrite, with force) one texture file, and without force the second write fails "
-    "after its GLB was already written."))
 def test_obj_texture_is_named_after_the_avatar(tmp_path):
     a, b = _make_mesh(texture_seed=1), _make_mesh(texture_seed=2)
     write_avatar(a, tmp_path, "first", formats=("obj",))
@@ -456,7 +449,7 @@ def test_unknown_format_raises_value_error_and_writes_nothing(mesh, tmp_path):
 def test_output_folder_under_a_file_is_not_writable(mesh, tmp_path):
     (tmp_path / "file").write_bytes(b"x")
     target = tmp_path / "file" / "sub"
-    with pytest.raises(OutputNotWritableError, match=r"cannot write in .*file") as info:
+    with pytest.raises(OutputNotWritableError, match=r"cannot create .*file.*writable output folder") as info:
         write_avatar(mesh, target, "av")
     assert info.value.exit_code == 5
     assert (tmp_path / "file").read_bytes() == b"x"
