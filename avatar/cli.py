@@ -48,7 +48,56 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true", help="print nothing but errors")
     b.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     b.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+
+    m = sub.add_parser("batch", help="build many photos in parallel, resumably",
+                       description="Build the avatar of every photo in INPUT (files, folders "
+                       "searched recursively, list files of paths) into OUT, with "
+                       "OUT/manifest.jsonl recording every item.")
+    m.add_argument("inputs", nargs="+", metavar="INPUT")
+    m.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder")
+    m.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="parallel workers (default: the CPU count)")
+    m.add_argument("--preset", choices=sorted(PRESETS), default="balanced")
+    m.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]")
+    m.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    m.add_argument("--resume", action="store_true",
+                   help="skip photos already done with the same content and config")
+    m.add_argument("--force", action="store_true", help="start again in a folder with a batch")
+    m.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="per-photo time limit in seconds (default: %(default)s)")
+    m.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local processes (default) or Ray tasks")
+    m.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="Ray cluster to join (default: a local Ray)")
+    m.add_argument("--quiet", action="store_true", help="no progress line or summary")
+    m.add_argument("--json", action="store_true", help="print the summary as JSON")
+    m.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     return p
+
+
+def _batch(args) -> int:
+    import dataclasses
+
+    from avatar.batch import run
+    from avatar.config import preset
+
+    base = preset(args.preset)
+    config = preset(args.preset, export=dataclasses.replace(base.export, formats=args.format),
+                    render=dataclasses.replace(base.render, enabled=not args.no_renders))
+    summary = run(args.inputs, args.output, config, args.workers, resume=args.resume,
+                  force=args.force, timeout_s=args.timeout, engine=args.engine,
+                  address=args.address, progress=not args.quiet)
+    if args.json:
+        print(json.dumps({"total": summary.total, "ok": summary.ok, "failed": summary.failed,
+                          "skipped": summary.skipped, "seconds": summary.seconds,
+                          "interrupted": summary.interrupted,
+                          "manifest": str(summary.manifest)}, indent=2))
+    elif not args.quiet:
+        print(summary.table(), file=sys.stderr)
+        if summary.interrupted:
+            print("interrupted: finished items are recorded; run again with --resume",
+                  file=sys.stderr)
+    return summary.exit_code
 
 
 def _build(args) -> int:
@@ -94,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "build":
             return _build(args)
+        if args.command == "batch":
+            return _batch(args)
     except AvatarError as exc:
         if args.debug:
             traceback.print_exc()

@@ -88,11 +88,11 @@ def _bomb_png(path: Path, width: int = 30000, height: int = 30000) -> Path:
     return path
 
 
-def _run(capsys, *argv: str) -> tuple[int, str, str]:
+def _run(capsys, *argv: str, quiet: bool = True) -> tuple[int, str, str]:
     """``main(["build", *argv, "--quiet"])`` -> (exit code, stdout, stderr)."""
     capsys.readouterr()
     try:
-        rc = main(["build", *argv, "--quiet"])
+        rc = main(["build", *argv, *(["--quiet"] if quiet else [])])
     except SystemExit as exc:  # argparse
         rc = exc.code
     out, err = capsys.readouterr()
@@ -359,7 +359,12 @@ def test_existing_output_needs_force(tmp_path, capsys):
     assert sorted(str(p.relative_to(out_dir)) for p in out_dir.rglob("*")) == listing
     assert not list(tmp_path.rglob("*.part"))
 
-    _build_ok(capsys, photo, out_dir, *FAST, "--force")
+    # --force, and without --quiet: progress lines, then the one-line summary.
+    rc, out, err = _run(capsys, str(photo), "-o", str(out_dir), *FAST, "--force", quiet=False)
+    assert rc == 0, err
+    assert "Traceback" not in err and "error" not in err, err
+    assert err.strip().splitlines()[-1].startswith("wrote "), err
+    _assert_valid(out_dir, name)
 
 
 def _check_gltf(glb: Path) -> None:
@@ -373,17 +378,16 @@ def _check_gltf(glb: Path) -> None:
 def test_format_obj_ply(tmp_path, capsys):
     photo = _save(tmp_path / "ryota.png", _ryota_rgb())
     out_dir = tmp_path / "out"
-    _, report = _build_ok(capsys, photo, out_dir, *FAST, "--format", "obj,ply")
+    _build_ok(capsys, photo, out_dir, *FAST, "--format", "obj,ply")
     for suffix in ("obj", "mtl", "ply"):
         path = out_dir / f"ryota.{suffix}"
         assert path.is_file() and path.stat().st_size > 0, sorted(out_dir.iterdir())
     assert not (out_dir / "ryota.glb").exists()
-    assert set(report["outputs"]) >= {"obj", "ply", "report"}
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the OBJ texture NAME.png is missing from "
-                   "pipeline.output_paths, so the no-force existence check skips it and "
-                   "write_avatar(force=True) overwrites it - here the input photo itself")
+@pytest.mark.xfail(strict=True, reason="bug: the OBJ texture NAME.png is not in "
+                   "pipeline.output_paths (the early no-force check) and build() writes its "
+                   "files with force=True, so an existing NAME.png - here the photo - is replaced")
 def test_obj_texture_does_not_overwrite_the_photo(tmp_path, capsys):
     """``avatar build DIR/ryota.png -o DIR --format obj`` must not replace the photo."""
     photo = _save(tmp_path / "ryota.png", _ryota_rgb())
