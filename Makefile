@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/p
 	$(PYTHON) -m venv $(VENV)
 	# torch first and alone: the pinned CPU build (a looser request pulls a CUDA build)
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,distributed]'
 	# mediapipe 0.10.21 is the last release with bundled models; --no-deps keeps its GUI
 	# OpenCV and jax out (two cv2 packages overwrite each other)
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.21

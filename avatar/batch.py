@@ -241,8 +241,15 @@ def _error_family(exc: BaseException) -> str:
     return type(exc).__name__
 
 
-def build_item(source: Path | bytes, key: str, config: BuildConfig) -> dict:
+def build_item(source: Path | bytes, key: str, config: BuildConfig, label: str | None = None
+               ) -> dict:
     """Build one avatar in memory; never raises for a bad photo.
+
+    Args:
+        source: a photo path, or the photo file's bytes (sent to a remote worker).
+        key: the output name. config: the build configuration.
+        label: the photo's original path, named in error messages instead of the temporary
+            file that holds ``source`` bytes.
 
     Returns:
         dict with ``status`` ("ok"/"failed"), ``files`` (name -> bytes), ``error_type``,
@@ -262,8 +269,9 @@ def build_item(source: Path | bytes, key: str, config: BuildConfig) -> dict:
         out = {"status": "ok", "files": result.files, "timings": result.report["timings_s"],
                "plan": result.report["plan"]}
     except AvatarError as exc:
+        text = str(exc) if tmp is None or label is None else str(exc).replace(tmp, label)
         out = {"status": "failed", "files": {}, "error_type": _error_family(exc),
-               "error": f"{type(exc).__name__}: {exc}"}
+               "error": f"{type(exc).__name__}: {text}"}
     except Exception as exc:  # noqa: BLE001 - an item's bug must not stop the batch
         log.debug("internal error on %s", key, exc_info=True)
         out = {"status": "failed", "files": {}, "error_type": "InternalError",
@@ -421,6 +429,13 @@ class _RayEngine:
     name = "ray"
 
     def __init__(self, workers: int, config: BuildConfig, address: str | None):
+        host = (address or "127.0.0.1").rsplit(":", 1)[0]
+        local = host in ("127.0.0.1", "localhost", "::1")
+        if local:
+            # Ray replaces a loopback address by the machine's network address unless it runs
+            # in single-node mode; a local batch keeps every socket on the loopback interface.
+            # (Read when ray is first imported.)
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         try:
             import ray
         except ImportError as exc:
@@ -432,7 +447,7 @@ class _RayEngine:
         self._owns = not ray.is_initialized()
         if self._owns:
             ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                     configure_logging=False)
+                     configure_logging=False, **({"_node_ip_address": "127.0.0.1"} if local else {}))
         threads = max(1, int(ray.available_resources().get("CPU", 1)) // workers)
 
         @ray.remote(num_cpus=1, max_restarts=0)
@@ -441,8 +456,8 @@ class _RayEngine:
                 _limit_threads(threads)
                 self.config = config_from_dict(config_dict)
 
-            def build(self, data: bytes, key: str):
-                return build_item(data, key, self.config)
+            def build(self, data: bytes, key: str, label: str):
+                return build_item(data, key, self.config, label)
 
             def name(self):
                 return f"ray-{os.getpid()}@{os.uname().nodename}"
@@ -458,7 +473,7 @@ class _RayEngine:
             data = item.source.read_bytes()
         except OSError:
             data = b""  # fails in the worker as an empty file, like a local item
-        ref = self.slots[slot].build.remote(data, item.key)
+        ref = self.slots[slot].build.remote(data, item.key, str(item.source))
         self.pending[ref] = (slot, index)
 
     def worker_name(self, slot: int) -> str:

@@ -40,7 +40,7 @@ POSE_LANDMARKS = (
 _TORSO = (11, 12, 23, 24)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
 class Face:
     """A detected face.
 
@@ -60,7 +60,7 @@ class Face:
         return float(self.box[3] - self.box[1])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
 class Person:
     """A detected person.
 
@@ -81,7 +81,7 @@ class Person:
     face: Face | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Detections:
     """Everything the detectors found in one photo.
 

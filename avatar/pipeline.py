@@ -10,6 +10,7 @@ import functools
 import hashlib
 import json
 import logging
+import os
 import platform
 import re
 import resource
@@ -63,36 +64,33 @@ def get_detector(config: DetectConfig):
     return Detector(config)
 
 
-def output_paths(out_dir: Path, name: str, formats) -> dict[str, Path]:
-    """The files a build writes, by kind."""
-    paths = {fmt: out_dir / f"{name}.{fmt}" for fmt in formats}
-    paths["report"] = out_dir / f"{name}.report.json"
-    paths["renders"] = out_dir / f"{name}_renders"
+def output_names(name: str, formats) -> list[str]:
+    """The files a build writes into its output folder (renders excepted), by name."""
+    names = [f"{name}.{fmt}" for fmt in formats] + [f"{name}.report.json"]
     if "obj" in formats:
-        paths["mtl"] = out_dir / f"{name}.mtl"
-    return paths
+        names += [f"{name}.mtl", f"{name}.png"]
+    return names
 
 
-def _prepare_output(out_dir: Path, name: str, config: BuildConfig, force: bool) -> dict:
-    paths = output_paths(out_dir, name, config.export.formats)
+def _check_output(out_dir: Path, name: str, config: BuildConfig, force: bool,
+                  source: Path | None) -> None:
+    """Fail before any work when the outputs could not be written (nothing is created here)."""
+    targets = [out_dir / n for n in output_names(name, config.export.formats)]
+    targets.append(out_dir / f"{name}_renders")
+    if source is not None and any(t.resolve() == source.resolve() for t in targets):
+        raise OutputExistsError(f"writing {name} into {out_dir} would overwrite the input photo "
+                                f"{source}: choose another output folder with -o or --name")
     if not force:
-        existing = [str(p) for p in paths.values() if p.exists()]
+        existing = [str(t) for t in targets if t.exists()]
         if existing:
             raise OutputExistsError(f"{existing[0]} already exists: pass --force to overwrite, "
                                     "or choose another output folder with -o")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputNotWritableError(f"cannot create the output folder {out_dir} "
-                                     f"({exc.strerror}): choose a writable folder with -o") from exc
-    probe = out_dir / f".{name}.write-test"
-    try:
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputNotWritableError(f"the output folder {out_dir} is not writable "
-                                     f"({exc.strerror}): choose a writable folder with -o") from exc
-    return paths
+    ancestor = out_dir
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OutputNotWritableError(f"cannot create the output folder {out_dir} ({ancestor} is "
+                                     "not a writable folder): choose a writable folder with -o")
 
 
 def _versions() -> dict:
@@ -204,9 +202,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
 
     is_path = not isinstance(source, np.ndarray)
     name = safe_name(name or (Path(source).stem if is_path else "avatar"))
-    paths = None
     if out_dir is not None:
-        paths = _prepare_output(Path(out_dir), name, config, force)
+        _check_output(Path(out_dir), name, config, force, Path(source) if is_path else None)
 
     image = load_image(source, max_pixels=config.input.max_pixels, min_side=config.input.min_side)
     rgb, alpha = image.rgb, image.alpha
@@ -289,10 +286,10 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     report["peak_rss_mb"] = _peak_rss_mb()
     files[f"{name}.report.json"] = json.dumps(report, indent=2).encode()
     outputs = {}
-    if paths is not None:
+    if out_dir is not None:
         from avatar.export import write_files
 
-        outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=True).items()}
+        outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
     return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files)
 
 

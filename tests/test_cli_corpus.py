@@ -206,7 +206,8 @@ INPUT_ERRORS = {
     "missing_file": (_missing, ImageNotFoundError.exit_code, ("not found", "missing.jpg")),
     "directory": (_directory, ImageNotFoundError.exit_code, ("folder.jpg", "is a directory")),
     "zero_byte_jpg": (_zero_bytes, CorruptImageError.exit_code, ("empty.jpg", "empty", "0 bytes")),
-    "truncated_jpeg": (_truncated_jpeg, CorruptImageError.exit_code, ("truncated.jpg", "truncated")),
+    "truncated_jpeg": (_truncated_jpeg, CorruptImageError.exit_code,
+                       ("truncated.jpg", "truncated")),
     "truncated_png": (_truncated_png, CorruptImageError.exit_code, ("truncated.png", "truncated")),
     "text_as_jpg": (_text_as_jpeg, NotAnImageError.exit_code, ("photo.jpg", "not an image")),
     "random_bytes_png": (_random_bytes, NotAnImageError.exit_code, ("noise.png", "not an image")),
@@ -276,11 +277,7 @@ def test_negative_person_index(tmp_path, capsys):
 
 
 def test_several_people(tmp_path, capsys):
-    """Two people: the most prominent by default, ``--person 7`` fails, ``--person 1`` the other.
-
-    ``--person 1`` currently hits a bug (see below): that step ends the test as xfail while the
-    bug is there, and checks the second person's avatar once it is fixed.
-    """
+    """Two people: the most prominent by default, ``--person 7`` fails, ``--person 1`` the other."""
     photo = _save(tmp_path / "two.png", _composite())
     name, report = _build_ok(capsys, photo, tmp_path / "default", *FAST)
     det = report["detections"]
@@ -295,13 +292,6 @@ def test_several_people(tmp_path, capsys):
 
     second = tmp_path / "second"
     rc, _, err = _run(capsys, str(photo), "-o", str(second), *FAST, "--person", "1")
-    if rc == 70 and "truth value of an array" in err:
-        # BUG (avatar/pipeline.py, build): `detections.persons.index(person)` compares Person
-        # dataclasses with ==, i.e. their numpy fields; tuple.index only gets away with it for
-        # persons[0] (identity shortcut). Fix: `@dataclass(frozen=True, eq=False)` on
-        # avatar.detect.Person (identity equality), or pick the index by identity in build().
-        _assert_nothing_written(second, tmp_path)
-        pytest.xfail("known bug: --person N >= 1 ends in 'internal error: ValueError' (70)")
     assert rc == 0, err
     report = _assert_valid(second, "two")
     assert report["detections"]["chosen_person"] == 1
@@ -385,9 +375,6 @@ def test_format_obj_ply(tmp_path, capsys):
     assert not (out_dir / "ryota.glb").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the OBJ texture NAME.png is not in "
-                   "pipeline.output_paths (the early no-force check) and build() writes its "
-                   "files with force=True, so an existing NAME.png - here the photo - is replaced")
 def test_obj_texture_does_not_overwrite_the_photo(tmp_path, capsys):
     """``avatar build DIR/ryota.png -o DIR --format obj`` must not replace the photo."""
     photo = _save(tmp_path / "ryota.png", _ryota_rgb())
