@@ -54,7 +54,7 @@ class FitConfig:
     silhouette_samples: int = 800  #: mask pixels sampled for the coverage term
     vertex_samples: int = 2500  #: body vertices used by the silhouette terms
     w_keypoints: float = 1.0
-    w_silhouette: float = 5.0
+    w_silhouette: float = 1.0
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.02
     w_upright: float = 1.0
@@ -63,6 +63,7 @@ class FitConfig:
     max_offset: float = 0.06  #: metres outwards
     max_inset: float = 0.015  #: metres inwards
     w_offset_smooth: float = 0.3
+    w_offset_silhouette: float = 5.0  #: the clothes follow the silhouette; the body, keypoints
     w_offset_size: float = 0.01
 
 

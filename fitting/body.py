@@ -409,7 +409,7 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhoue
         uv = torch.stack((camera.scale * v[:, 0] + camera.cx, -camera.scale * v[:, 1] + camera.cy), 1)
         outside, cover = silhouette(uv)
         smooth = torch.sparse.mm(lap, off[:, None]).pow(2).mean() / 0.002 ** 2
-        loss = config.w_silhouette * (outside + cover) * 100.0 + config.w_offset_smooth * smooth \
+        loss = config.w_offset_silhouette * (outside + cover) * 100.0 + config.w_offset_smooth * smooth \
             + config.w_offset_size * (off / 0.01).pow(2).mean()
         if not torch.isfinite(loss):
             raise FitError(f"the offset fit diverged at iteration {it}; refusing to write a "
