@@ -91,7 +91,8 @@ class BodyFit:
         pose: bone name -> rotation vector (3,) radians in anny axes, for the fitted bones
             (and "root").
         camera: the fitted :class:`Camera`.
-        facing: "front" or "back", the initial orientation chosen from the shoulders.
+        facing: "front", "back", "left" or "right" (profile, looking towards that side of the
+            photo): the initial orientation chosen from the keypoints.
         offsets: (V,) float32 metres, the displacement of each vertex along its normal that
             dresses the body in the silhouette's clothes and hair (0 where unconstrained).
         losses: final values of each loss term.
@@ -125,6 +126,27 @@ class BodyFit:
         height = float(np.ptp(self.keypoints_2d[:, 1])) or 1.0
         return {"count": int(seen.sum()), "median_px": float(np.median(err)),
                 "mean_px": float(err.mean()), "mean_fraction": float(err.mean() / height)}
+
+
+def _facing(target: np.ndarray, weight: np.ndarray, labels) -> str:
+    """Which way the person faces, from the detected keypoints (the fit's starting yaw).
+
+    A person facing the camera has the left shoulder on the right of the photo; in profile the
+    shoulders are close together compared with the torso, and the nose points the way the
+    person looks ("right": towards the right of the photo).
+    """
+    idx = {n: labels.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip",
+                                         "right_hip", "nose")}
+    seen = {n: weight[i] > 0 for n, i in idx.items()}
+    if not (seen["left_shoulder"] and seen["right_shoulder"]):
+        return "front"
+    ls, rs = target[idx["left_shoulder"]], target[idx["right_shoulder"]]
+    hips = [target[idx[n]] for n in ("left_hip", "right_hip") if seen[n]]
+    if hips and seen["nose"]:
+        torso = float(np.linalg.norm((ls + rs) / 2 - np.mean(hips, axis=0)))
+        if np.linalg.norm(ls - rs) < 0.35 * torso:
+            return "right" if target[idx["nose"], 0] > (ls[0] + rs[0]) / 2 else "left"
+    return "back" if ls[0] < rs[0] else "front"
 
 
 def _gmof(residual_sq: torch.Tensor, rho: float) -> torch.Tensor:
@@ -225,9 +247,8 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
     t_target = torch.from_numpy(np.nan_to_num(target))
     t_weight = torch.from_numpy(weight)
 
-    # Facing: a person facing the camera has the left shoulder on the right of the photo.
-    ls, rs = labels.index("left_shoulder"), labels.index("right_shoulder")
-    facing = "back" if weight[ls] > 0 and weight[rs] > 0 and target[ls, 0] < target[rs, 0] else "front"
+    facing = _facing(target, weight, labels)
+    yaw = {"front": 0.0, "back": math.pi, "right": math.pi / 2, "left": -math.pi / 2}[facing]
 
     bones = [model.bone(name) for name in FITTED_BONES]
     limits = torch.tensor([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
@@ -237,7 +258,7 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         * (~hinge).float()[:, None]
 
     phen_raw = torch.zeros(1, len(PHENOTYPES), requires_grad=True)
-    root = torch.tensor([[0.0, 0.0, math.pi if facing == "back" else 0.0]], requires_grad=True)
+    root = torch.tensor([[0.0, 0.0, yaw]], requires_grad=True)  # yaw about the vertical axis
     joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
 
     def forward(phen_raw, root, joints_raw):

@@ -109,3 +109,11 @@ def test_stress_random_bodies_never_produce_non_finite_values(body_model):
             continue
         fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
         assert np.isfinite(fit.vertices).all(), trial
+
+
+@pytest.mark.parametrize("yaw,facing", [(np.pi / 2, "right"), (-np.pi / 2, "left")])
+def test_profile_view_starts_from_the_right_side(body_model, yaw, facing):
+    data = known_body(body_model, {}, {"root": [0, 0, yaw]}, CAMERA)
+    fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
+    assert fit.facing == facing
+    assert abs(fit.pose["root"][2] - yaw) < 0.5
