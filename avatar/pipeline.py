@@ -56,6 +56,23 @@ def safe_name(stem: str) -> str:
     return name[:100]
 
 
+@functools.lru_cache(maxsize=1)
+def _import_renderer_in_background() -> None:
+    """Import pyrender (~0.6 s) on a thread while detection and the fit keep the cores busy in
+    native code; the OpenGL context itself is made later, on the thread that renders."""
+    import threading
+
+    from avatar.render import _pyrender
+
+    def target():
+        try:
+            _pyrender()
+        except Exception:  # noqa: BLE001 - the render stage reports the error itself
+            _pyrender.cache_clear()
+
+    threading.Thread(target=target, name="avatar-import-pyrender", daemon=True).start()
+
+
 @functools.lru_cache(maxsize=2)
 def get_detector(config: DetectConfig):
     """A detector per process and config (MediaPipe graphs are loaded once)."""
@@ -142,21 +159,20 @@ def _renders(mesh: AvatarMesh, camera, rgb, size: int):
     verts = mesh.vertices[source]
     r = get_renderer()
     view, xmag, ymag = camera_view(camera)
-    out = {}
-    front, front_mask, _ = r.render(verts, faces, uv=uv, texture=mesh.texture, view=view,
-                                    xmag=xmag, ymag=ymag, size=(camera.width, camera.height))
-    out["front"] = front
-    out["overlay"] = _overlay(rgb, front, front_mask)
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
     centre = (lo + hi) / 2
     half = 0.55 * float(np.max(hi - lo))
-    for yaw, label in ((90, "side"), (180, "back")):
-        out[label], _, _ = r.render(verts, faces, uv=uv, texture=mesh.texture,
-                                    view=look_from(centre, yaw), xmag=half, ymag=half,
-                                    size=(size, size))
-    for yaw, label in ((0, "front_shaded"), (90, "side_shaded")):
-        out[label], _, _ = r.render(mesh.vertices, mesh.faces, view=look_from(centre, yaw),
-                                    xmag=half, ymag=half, flat=False, size=(size, size))
+    square = (size, size)
+    (front, front_mask, _), side, back = r.render_views(
+        verts, faces, [(view, xmag, ymag, (camera.width, camera.height)),
+                       (look_from(centre, 90), half, half, square),
+                       (look_from(centre, 180), half, half, square)],
+        uv=uv, texture=mesh.texture)
+    shaded_front, shaded_side = r.render_views(
+        mesh.vertices, mesh.faces, [(look_from(centre, 0), half, half, square),
+                                    (look_from(centre, 90), half, half, square)], flat=False)
+    out = {"front": front, "overlay": _overlay(rgb, front, front_mask), "side": side[0],
+           "back": back[0], "front_shaded": shaded_front[0], "side_shaded": shaded_side[0]}
     return out, front_mask
 
 
@@ -200,6 +216,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         if progress is not None:
             progress(stage, timings[stage])
 
+    if config.render.enabled:
+        _import_renderer_in_background()
     is_path = not isinstance(source, np.ndarray)
     name = safe_name(name or (Path(source).stem if is_path else "avatar"))
     if out_dir is not None:

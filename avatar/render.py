@@ -60,6 +60,20 @@ class Renderer:
         Returns:
             colour (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32 (0: background).
         """
+        return self.render_views(vertices, faces, [(view, xmag, ymag, size)], uv=uv,
+                                 texture=texture, colors=colors, flat=flat)[0]
+
+    def render_views(self, vertices, faces, views, *, uv=None, texture=None, colors=None,
+                     flat: bool = True):
+        """Render one mesh from several cameras, uploading it once.
+
+        Args:
+            views: sequence of (view (4, 4), xmag, ymag, (width, height)); see :meth:`render`
+                for the other arguments.
+
+        Returns:
+            list of (colour, mask, depth), one per view.
+        """
         pyrender = _pyrender()
         import trimesh
         from PIL import Image
@@ -80,14 +94,19 @@ class Renderer:
             mesh = pyrender.Mesh.from_trimesh(tm, smooth=True)
         scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(0.35, 0.35, 0.35))
         scene.add(mesh)
-        depth_range = 20.0
-        cam = pyrender.OrthographicCamera(xmag=xmag, ymag=ymag, znear=0.01, zfar=depth_range)
-        scene.add(cam, pose=view)
-        scene.add(pyrender.DirectionalLight(intensity=3.0), pose=view)
+        cam = pyrender.OrthographicCamera(xmag=1.0, ymag=1.0, znear=0.01, zfar=20.0)
+        cam_node = scene.add(cam, pose=np.eye(4))
+        light_node = scene.add(pyrender.DirectionalLight(intensity=3.0), pose=np.eye(4))
         flags = pyrender.RenderFlags.RGBA | (pyrender.RenderFlags.FLAT if flat else 0)
-        self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
-        colour, depth = self._r.render(scene, flags=flags)
-        return _linear_to_srgb(colour[..., :3]), depth > 0, depth
+        out = []
+        for view, xmag, ymag, size in views:
+            cam.xmag, cam.ymag = float(xmag), float(ymag)
+            scene.set_pose(cam_node, view)
+            scene.set_pose(light_node, view)
+            self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
+            colour, depth = self._r.render(scene, flags=flags)
+            out.append((_linear_to_srgb(colour[..., :3]), depth > 0, depth))
+        return out
 
 
 _SRGB = np.clip(255.0 * (np.arange(256) / 255.0) ** (1 / 2.2), 0, 255).astype(np.uint8)
