@@ -1,0 +1,334 @@
+"""Evaluate avatars on THuman2.0-layout scans: Chamfer, P2S, normal error (the ICON protocol).
+
+For every subject of ``DATA/all.txt`` (``DATA/scans/<id>/<id>.obj``), the scan is scaled to
+1.8 m and centred, rendered orthographically at 512x512 from each view angle about +Y, and
+each render is built with ``avatar.build``. The prediction is brought into the scan's frame
+through the pixels (pixel-aligned, no fitting: x and y through both cameras, depth by the
+mean depth, since an orthographic photo fixes none), then scored against the scan:
+
+* P2S: 1,000 area samples on the scan, mean distance to the prediction; Chamfer: the mean of
+  P2S and the reverse. In true cm and in ICON units (x100 in the 1.8 m space; here the same,
+  since the scan is scaled to 1.8 m). Also after rigid ICP, for papers that align first.
+* Normal: normal maps of both at 0/90/180/270 degrees, 512x512, colour (n+1)/2, mean squared
+  difference over all pixels, summed over the four views.
+* F-score at 1 cm.
+
+Methods: ``avatar`` (the chosen preset), ``fitted-body`` (the same without the clothing
+offsets: the naked fitted Anny body), and two references that need no photo: ``gt-mc`` (the
+scan itself through marching cubes at ``--mc-resolution``: the discretisation floor) and,
+where ``DATA/fits/<id>/body.obj`` exists, ``gt-body`` (the true naked body under the clothes:
+what a perfect body-only fit could reach).
+
+Writes ``OUT/subjects/<id>.json`` (resumable: done subjects are skipped), ``OUT/results.csv``,
+``OUT/report.md`` and ``OUT/report.png``, with provenance (git revision, config, weights).
+
+    python scripts/evaluate_thuman.py DATA [--views 0,120,240] [--limit N] [--preset balanced]
+        [--out DIR] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+HEIGHT_M = 1.8
+RENDER_SIZE = 512
+VIEW_HALF_M = 1.0  # the orthographic view spans 2 m: 256 px per metre
+
+
+def git_revision() -> str:
+    out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True)
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return out.stdout.strip() + ("+dirty" if dirty else "")
+
+
+def load_scan(path: Path):
+    """The scan as (vertices (V, 3) metres, faces, vertex colours (V, 3) uint8), scaled to
+    1.8 m tall, centred on the origin, +Y up."""
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh", process=False)
+    colours = None
+    try:
+        colours = np.asarray(mesh.visual.to_color().vertex_colors)[:, :3]
+    except (AttributeError, ValueError):
+        colours = None
+    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colours, process=True)
+    v = np.asarray(mesh.vertices, np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    scale = HEIGHT_M / (hi[1] - lo[1])
+    v = (v - (lo + hi) / 2) * scale
+    if colours is not None:
+        colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
+    else:
+        colours = np.full((len(v), 3), 160, np.uint8)
+    return v, np.asarray(mesh.faces, np.int64), colours.astype(np.uint8), float(scale)
+
+
+def rotation_y(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def render_view(v, f, colours, angle: float, seed: int) -> np.ndarray:
+    """The scan turned by ``angle`` about +Y, seen by the fixed orthographic camera, as RGBA
+    (the alpha is the silhouette, as in ICON's renders)."""
+    from avatar.render import get_renderer
+
+    rv = v @ rotation_y(angle).T
+    view = np.eye(4)
+    view[2, 3] = 5.0
+    colour, mask, _ = get_renderer().render(rv, f, colors=colours, view=view, xmag=VIEW_HALF_M,
+                                            ymag=VIEW_HALF_M, flat=False,
+                                            size=(RENDER_SIZE, RENDER_SIZE))
+    return np.dstack((colour, np.where(mask, 255, 0).astype(np.uint8)))
+
+
+def to_scan_frame(pred_v: np.ndarray, camera: dict, angle: float, gt_rotated: np.ndarray):
+    """Map predicted vertices (the build's world frame) into the scan's frame via the pixels.
+
+    x, y go through the prediction's camera to pixels and back through the render camera;
+    depth is scaled alike and shifted so the mean depths agree (an orthographic photo does not
+    fix depth); then the view rotation is undone.
+    """
+    s_p, cx, cy = camera["scale_px_per_m"], camera["cx"], camera["cy"]
+    s_g = RENDER_SIZE / (2 * VIEW_HALF_M)
+    x = (s_p * pred_v[:, 0] + cx - RENDER_SIZE / 2) / s_g
+    y = (RENDER_SIZE / 2 + s_p * pred_v[:, 1] - cy) / s_g
+    z = pred_v[:, 2] * s_p / s_g
+    z = z - z.mean() + gt_rotated[:, 2].mean()
+    rotated = np.stack((x, y, z), axis=1)
+    return rotated @ rotation_y(angle)  # undo the turn: R^T applied to row vectors
+
+
+def marching_cubes_reference(v, f, resolution: int):
+    """The scan through a winding-number occupancy grid and marching cubes (the floor)."""
+    import igl
+    from skimage.measure import marching_cubes
+
+    lo, hi = v.min(axis=0) - 0.02, v.max(axis=0) + 0.02
+    step = float((hi - lo).max() / (resolution - 1))
+    axes = [np.arange(lo[i], hi[i] + step, step) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    w = igl.fast_winding_number(v.astype(np.float64), f.astype(np.int64), grid)
+    occ = w.reshape(len(axes[0]), len(axes[1]), len(axes[2]))
+    verts, faces, _, _ = marching_cubes(occ, level=0.5, spacing=(step, step, step),
+                                        allow_degenerate=False)
+    return verts + lo, faces[:, ::-1].astype(np.int64)  # outward winding
+
+
+def score(pred_v, pred_f, gt_v, gt_f, seed: int) -> dict:
+    from avatar.metrics import evaluate_shapes, normal_consistency
+
+    shapes = evaluate_shapes(pred_v, pred_f, gt_v, gt_f, n=1000, seed=seed, height_m=HEIGHT_M)
+    total, per_view = normal_consistency(pred_v, pred_f, gt_v, gt_f, size=512)
+    keep = ("chamfer_cm", "p2s_cm", "chamfer_icon", "p2s_icon", "fscore", "chamfer_cm_icp",
+            "p2s_cm_icp", "chamfer_icon_icp", "p2s_icon_icp", "fscore_icp")
+    out = {k: float(shapes[k]) for k in keep if k in shapes}
+    out["normal"] = float(total)
+    out["normal_per_view"] = [float(x) for x in per_view]
+    return out
+
+
+def evaluate_subject(data: Path, sid: str, views, config, mc_resolution: int) -> dict:
+    import avatar
+
+    t0 = time.perf_counter()
+    v, f, colours, scale = load_scan(data / "scans" / sid / f"{sid}.obj")
+    result = {"id": sid, "scan_scale": scale, "views": {}, "references": {}}
+    body = data / "fits" / sid / "body.obj"
+    if body.exists():
+        import trimesh
+
+        bm = trimesh.load(body, force="mesh", process=True)
+        scan_raw = trimesh.load(data / "scans" / sid / f"{sid}.obj", force="mesh", process=False)
+        lo, hi = scan_raw.vertices.min(axis=0), scan_raw.vertices.max(axis=0)
+        bv = (np.asarray(bm.vertices) - (lo + hi) / 2) * scale
+        result["references"]["gt-body"] = score(bv, np.asarray(bm.faces), v, f, seed=0)
+    t = time.perf_counter()
+    mv, mf = marching_cubes_reference(v, f, mc_resolution)
+    result["references"]["gt-mc"] = dict(score(mv, mf, v, f, seed=0),
+                                         seconds=time.perf_counter() - t)
+    naked = dataclasses.replace(config, fit=dataclasses.replace(config.fit, iterations_offsets=0))
+    for angle in views:
+        rgba = render_view(v, f, colours, angle, seed=int(angle))
+        gt_rot = v @ rotation_y(angle).T
+        per_method = {}
+        for method, cfg in (("avatar", config), ("fitted-body", naked)):
+            t = time.perf_counter()
+            try:
+                built = avatar.build(rgba, None, cfg, name=sid)
+            except avatar.errors.AvatarError as exc:
+                per_method[method] = {"error": f"{type(exc).__name__}: {exc}"}
+                continue
+            seconds = time.perf_counter() - t
+            pv = to_scan_frame(built.mesh.vertices.astype(np.float64),
+                               built.report["fit"]["camera"], angle, gt_rot)
+            per_method[method] = dict(score(pv, built.mesh.faces, v, f, seed=int(angle)),
+                                      seconds=seconds,
+                                      silhouette_iou=built.report["verify"]["silhouette_iou"])
+        result["views"][str(int(angle))] = per_method
+    result["seconds"] = time.perf_counter() - t0
+    return result
+
+
+def _worker(args):
+    data, sid, views, config_dict, mc_resolution, out_dir, threads = args
+    import torch
+
+    from avatar.batch import config_from_dict
+
+    torch.set_num_threads(threads)
+    res = evaluate_subject(Path(data), sid, views, config_from_dict(config_dict), mc_resolution)
+    target = Path(out_dir) / "subjects" / f"{sid}.json"
+    tmp = target.with_suffix(".json.part")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, target)
+    return sid, res["seconds"]
+
+
+METRICS = ("chamfer_icon", "p2s_icon", "normal", "fscore", "chamfer_icon_icp", "p2s_icon_icp")
+
+
+def summarise(out: Path, ids, provenance: dict) -> dict:
+    rows, per_method = [], {}
+    for sid in ids:
+        path = out / "subjects" / f"{sid}.json"
+        if not path.exists():
+            continue
+        res = json.loads(path.read_text())
+        for name, m in res["references"].items():
+            rows.append({"id": sid, "view": "-", "method": name, **{k: m.get(k) for k in METRICS},
+                         "seconds": m.get("seconds")})
+        for view, methods in res["views"].items():
+            for name, m in methods.items():
+                rows.append({"id": sid, "view": view, "method": name,
+                             **{k: m.get(k) for k in METRICS}, "seconds": m.get("seconds"),
+                             "error": m.get("error")})
+    for r in rows:
+        per_method.setdefault(r["method"], []).append(r)
+    with open(out / "results.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=["id", "view", "method", *METRICS, "seconds", "error"])
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: r.get(k) for k in writer.fieldnames})
+    table = {}
+    for name, rs in per_method.items():
+        good = [r for r in rs if r.get("chamfer_icon") is not None]
+        table[name] = {"n": len(good), "failed": len(rs) - len(good)}
+        for k in (*METRICS, "seconds"):
+            vals = [r[k] for r in good if r.get(k) is not None]
+            table[name][k] = float(np.mean(vals)) if vals else None
+    order = [m for m in ("avatar", "fitted-body", "gt-body", "gt-mc") if m in table]
+    lines = ["# THuman-layout evaluation", "",
+             f"Data: `{provenance['data']}`, {len(ids)} subjects, views {provenance['views']}, "
+             f"preset `{provenance['preset']}`; git {provenance['git']}; {provenance['date']}.",
+             "", "Command: `" + provenance["command"] + "`", "",
+             "Units: Chamfer and P2S in ICON units (cm with the subject scaled to 1.8 m); normal: "
+             "the ICON normal error summed over 4 views; F-score at 1 cm. `_icp`: after rigid ICP.",
+             "", "| method | n | failed | Chamfer | P2S | Normal | F@1cm | Chamfer (ICP) | P2S (ICP) | s / build |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in order:
+        t = table[name]
+        fmt = lambda x, p=3: "-" if x is None else f"{x:.{p}f}"  # noqa: E731
+        lines.append(f"| {name} | {t['n']} | {t['failed']} | {fmt(t['chamfer_icon'])} | "
+                     f"{fmt(t['p2s_icon'])} | {fmt(t['normal'], 4)} | {fmt(t['fscore'])} | "
+                     f"{fmt(t['chamfer_icon_icp'])} | {fmt(t['p2s_icon_icp'])} | {fmt(t['seconds'], 2)} |")
+    lines += ["", "Methods: `avatar`: the full build; `fitted-body`: the same fit without the "
+              "clothing offsets (the naked Anny body); `gt-body`: the true body under the clothes "
+              "(no photo involved: the best a body-only method could do); `gt-mc`: the scan "
+              "itself through marching cubes (the discretisation floor).", "",
+              "Provenance: " + json.dumps({k: provenance[k] for k in ("config_sha256", "weights",
+                                                                      "python", "machine")})]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    _plot(table, order, out / "report.png")
+    return table
+
+
+def _plot(table: dict, order, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for ax, key, label in zip(axes, ("chamfer_icon", "p2s_icon", "normal"),
+                              ("Chamfer (ICON cm)", "P2S (ICON cm)", "Normal error")):
+        vals = [table[m][key] or 0.0 for m in order]
+        ax.bar(order, vals, color=["#d9534f", "#f0ad4e", "#5bc0de", "#5cb85c"][:len(order)])
+        ax.set_title(label)
+        ax.tick_params(axis="x", rotation=20)
+        for i, val in enumerate(vals):
+            ax.text(i, val, f"{val:.2f}", ha="center", va="bottom", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("data", type=Path)
+    parser.add_argument("--views", default="0,120,240")
+    parser.add_argument("--limit", type=int, default=None)
+    parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--mc-resolution", type=int, default=256)
+    args = parser.parse_args()
+    from avatar.batch import config_sha256
+    from avatar.config import preset
+
+    ids = [line.strip() for line in (args.data / "all.txt").read_text().splitlines() if line.strip()]
+    ids = ids[: args.limit] if args.limit else ids
+    views = [float(x) for x in args.views.split(",")]
+    out = args.out or (args.data / "evaluation")
+    (out / "subjects").mkdir(parents=True, exist_ok=True)
+    config = preset(args.preset, render=dataclasses.replace(preset(args.preset).render, enabled=False))
+    todo = [sid for sid in ids if not (out / "subjects" / f"{sid}.json").exists()]
+    print(f"{len(ids)} subjects, {len(ids) - len(todo)} already done, {len(todo)} to go", flush=True)
+    threads = max(1, (os.cpu_count() or 1) // max(1, args.jobs))
+    tasks = [(str(args.data), sid, views, config.to_dict(), args.mc_resolution, str(out), threads)
+             for sid in todo]
+    start = time.perf_counter()
+    if args.jobs > 1 and tasks:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+            for k, (sid, secs) in enumerate(pool.imap_unordered(_worker, tasks), 1):
+                eta = (time.perf_counter() - start) / k * (len(tasks) - k)
+                print(f"[{k}/{len(tasks)}] {sid} {secs:.0f} s  ETA {eta / 60:.1f} min", flush=True)
+    else:
+        for k, task in enumerate(tasks, 1):
+            sid, secs = _worker(task)
+            eta = (time.perf_counter() - start) / k * (len(tasks) - k)
+            print(f"[{k}/{len(tasks)}] {sid} {secs:.0f} s  ETA {eta / 60:.1f} min", flush=True)
+    weights = sorted((ROOT / "models").glob("weights/*"))
+    provenance = {
+        "data": str(args.data), "views": args.views, "preset": args.preset, "git": git_revision(),
+        "date": time.strftime("%Y-%m-%d"), "config_sha256": config_sha256(config),
+        "weights": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in weights},
+        "python": platform.python_version(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "command": "python scripts/evaluate_thuman.py " + " ".join(sys.argv[1:]),
+    }
+    table = summarise(out, ids, provenance)
+    (out / "summary.json").write_text(json.dumps({"provenance": provenance, "table": table}, indent=2))
+    print((out / "report.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
