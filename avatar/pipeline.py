@@ -236,7 +236,13 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
             alpha = None  # a few transparent pixels are not a matte
     done("load")
 
-    detections = get_detector(config.detect).detect(rgb, alpha)
+    # The body model (torch, anny; ~1.5 s on a cold start) loads while MediaPipe detects.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avatar-body-model") as loader:
+        body_model = loader.submit(load_body_model)
+        detections = get_detector(config.detect).detect(rgb, alpha)
+        model = body_model.result()
     person_index = config.person
     person = detections.select(person_index)
     chosen = detections.persons.index(person)
@@ -245,7 +251,6 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     plan = plan_scene(person, detections.image_size, config.plan, config.detect.keypoint_visibility)
     done("plan")
 
-    model = load_body_model()
     done("body_model")
     fit = _ground(fit_body(model, person.keypoints, person.visibility, person.mask, config.fit),
                   model)
