@@ -38,6 +38,7 @@ POSE_LANDMARKS = (
     "right_heel", "left_foot_index", "right_foot_index",
 )
 _TORSO = (11, 12, 23, 24)
+TILE_FACE_SCORE = 0.8  #: minimum score of a face found only in a tile
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
@@ -199,20 +200,44 @@ class Detector:
         vis = np.where(inside, vis, 0.0).astype(np.float32)
         return kp, vis, mask
 
-    def _faces_in(self, rgb: np.ndarray) -> list[Face]:
+    def _face_boxes(self, rgb: np.ndarray, offset=(0, 0)) -> list[tuple[np.ndarray, float]]:
         h, w = rgb.shape[:2]
         result = self._face_det.process(np.ascontiguousarray(rgb))
-        faces = []
+        boxes = []
         for det in result.detections or []:
             bb = det.location_data.relative_bounding_box
             box = np.array([bb.xmin * w, bb.ymin * h, (bb.xmin + bb.width) * w,
                             (bb.ymin + bb.height) * h], np.float32)
-            box = np.clip(box, 0, [w, h, w, h]).astype(np.float32)
+            box = np.clip(box, 0, [w, h, w, h]) + np.array([*offset, *offset], np.float32)
+            boxes.append((box.astype(np.float32), float(det.score[0])))
+        return boxes
+
+    def _faces_in(self, rgb: np.ndarray) -> list[Face]:
+        """Faces in the whole photo and, for small faces, in four overlapping tiles.
+
+        The full-range detector sees the photo at 192 px, where a face of a few percent of a
+        large photo vanishes; the tiles (60% of each side, one per corner) see it larger.
+        """
+        h, w = rgb.shape[:2]
+        boxes = self._face_boxes(rgb)
+        if max(h, w) >= 384:
+            th, tw = int(0.6 * h), int(0.6 * w)
+            for v0 in (0, h - th):
+                for u0 in (0, w - tw):
+                    # Tiles see hands and patterns large too: ask more of their detections.
+                    boxes += [(box, score) for box, score in
+                              self._face_boxes(rgb[v0:v0 + th, u0:u0 + tw], offset=(u0, v0))
+                              if score >= TILE_FACE_SCORE]
+        faces = []
+        for box, score in sorted(boxes, key=lambda b: -b[1]):
             if box[2] - box[0] < 4 or box[3] - box[1] < 4:
                 continue
-            faces.append(Face(box=box, score=float(det.score[0]),
-                              landmarks=self._face_mesh_in(rgb, box)))
-        return faces[: self.config.max_people]
+            if any(_box_iou(box, f.box) > 0.3 for f in faces):
+                continue  # the same face, seen again in a tile
+            faces.append(Face(box=box, score=score, landmarks=self._face_mesh_in(rgb, box)))
+            if len(faces) == self.config.max_people:
+                break
+        return faces
 
     def _face_mesh_in(self, rgb: np.ndarray, box: np.ndarray) -> np.ndarray | None:
         """478 landmarks of the face in ``box``, from a square crop twice the box's size."""
@@ -277,7 +302,8 @@ class Detector:
             if u1 - u0 < 32 or v1 - v0 < 32:
                 continue
             more = self._pose_in(rgb[v0:v1, u0:u1], offset=(u0, v0), full_size=(h, w))
-            if more is not None and _face_explained(face, more[0], more[1]):
+            if more is not None and _face_explained(face, more[0], more[1]) \
+                    and _new_person(more, found, self.config.keypoint_visibility):
                 found.append(more)
         seconds["pose"] = time.perf_counter() - t
         mask_source = "segmentation"
@@ -302,6 +328,27 @@ def composite_on_backdrop(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     backdrop = np.broadcast_to(ramp, (h, w, 3))
     a = alpha.astype(np.float32)[..., None] / 255.0
     return np.clip(rgb * a + backdrop * (1 - a), 0, 255).astype(np.uint8)
+
+
+def _new_person(candidate, found, min_vis: float) -> bool:
+    """Whether a person found in a face crop is someone else: shoulders seen, and a silhouette
+    mostly outside the people already found."""
+    kp, vis, mask = candidate
+    if vis[11] < min_vis or vis[12] < min_vis:
+        return False
+    area = mask.sum()
+    if area == 0:
+        return True
+    return all((mask & other).sum() < 0.5 * area for _, _, other in found)
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two (u0, v0, u1, v1) boxes."""
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
 
 
 def _face_explained(face: Face, kp: np.ndarray, vis: np.ndarray) -> bool:

@@ -609,10 +609,12 @@ class _Skirt(_Volume):
         import igl
 
         d2, _, _ = igl.point_mesh_squared_distance(hips, verts, self.faces)
-        r_waist = float(np.percentile(np.sqrt(d2), 97)) + 0.008 * k if len(hips) else 0.09 * k
+        r_hip = float(np.percentile(np.sqrt(d2), 97)) + 0.008 * k if len(hips) else 0.09 * k
         verts, radii = [], []
-        for left, right, t in rows:
-            r = r_waist + flare * k * np.clip(t / max(hem_t, 1e-3), 0, 1) ** 0.8
+        for i, (left, right, t) in enumerate(rows):
+            # Narrow at the waist (inside the body), the hips' width at the hip joints, then
+            # widening to the hem.
+            r = 0.6 * r_hip if i == 0 else r_hip + flare * k * np.clip(t / max(hem_t, 1e-3), 0, 1) ** 0.8
             verts += [left, right]
             radii += [r, r]
         self.verts = np.asarray(verts)
@@ -667,6 +669,28 @@ class _LongHair(_Volume):
         q = p + (self.flatten - 1.0) * ((p - self.a) @ self.fwd)[:, None] * self.fwd
         f = _round_cone(q, self.a, self.b, self.r1, self.r2) / self.flatten
         return np.maximum(f, (p - self.centre) @ self.fwd - 0.01)
+
+
+class _Eyes(_Volume):
+    """Eyeballs: Anny's body surface has open eye sockets (its eyeballs are separate meshes)."""
+
+    def __init__(self, centres: np.ndarray, radius: float, forward: np.ndarray):
+        self.centres, self.radius, self.forward = centres, radius, forward
+        self.lo = centres.min(axis=0) - radius - 0.01
+        self.hi = centres.max(axis=0) + radius + 0.01
+        self.label = EYES
+
+    def value(self, p):
+        d = np.linalg.norm(p[:, None, :] - self.centres[None], axis=2)
+        return d.min(axis=1) - self.radius
+
+    def iris(self, p):
+        """(N,) bool: points of the eyeballs facing forward (iris and pupil)."""
+        d = p[:, None, :] - self.centres[None]
+        nearest = np.argmin(np.linalg.norm(d, axis=2), axis=1)
+        ray = d[np.arange(len(p)), nearest]
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+        return ray @ self.forward > math.cos(math.radians(38))
 
 
 def _barycentric3(p, tri):
@@ -854,6 +878,10 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
                               TOP if spec.top.kind == "dress" else BOTTOM, body_v[hips]))
     if spec.hair.kind == "long":
         volumes.append(_LongHair(kp, spec.hair.length, k))
+    fwd = kp["nose"] - 0.5 * (kp["left_ear"] + kp["right_ear"])
+    eyes = _Eyes(np.stack((joints["eye.L"], joints["eye.R"])), 0.0125 * k,
+                 fwd / max(np.linalg.norm(fwd), 1e-9))
+    volumes.append(eyes)
     seconds["body"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -916,6 +944,8 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
         labels[comp == i] = vol.label
     rest_pos = np.einsum("ij,ijk->ik", bary, tpl.rest[model.faces[face]])
     colours = _colours(spec, labels, rest_pos, tpl.sole[corner])
+    on_eye = comp == volumes.index(eyes)
+    colours[on_eye] = np.where(eyes.iris(verts[on_eye])[:, None], (40, 30, 25), (225, 220, 210))
     seconds["colour"] = time.perf_counter() - t0
     log.debug("seed %d: %d fine evaluations, %s", spec.seed, evaluated, seconds)
     return ClothedPerson(

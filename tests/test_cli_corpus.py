@@ -299,9 +299,6 @@ def test_several_people(tmp_path, capsys):
     assert report["detections"]["person_boxes"][1][0] >= 480  # the half-size copy, on the right
 
 
-@pytest.mark.xfail(strict=True, reason="detector limitation: the half-size person's ~50 px face "
-                   "is missed by the full-range face detector when bottom-aligned, so the second "
-                   "person (found only through a face crop) is never looked for")
 def test_several_people_bottom_aligned(tmp_path, capsys):
     photo = _save(tmp_path / "two_bottom.png", _composite(second_top=256))
     rc, _, err = _run(capsys, str(photo), "-o", str(tmp_path / "out"), *FAST, "--person", "1")
