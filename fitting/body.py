@@ -12,6 +12,7 @@ constrains nothing; vertices projecting outside the photo are not pulled by the 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -206,6 +207,25 @@ class _Silhouette:
         return outside, d2.mean()
 
 
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run torch ops with ``n`` intra-op threads, restoring the previous count afterwards.
+
+    The fit's tensors are small (13k vertices): one thread is about as fast as two on an idle
+    machine, and an order of magnitude faster when other processes load the cores (OpenMP
+    threads spin waiting for each other).
+    """
+    if n is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
              config: FitConfig = FitConfig()) -> BodyFit:
     """Fit the body model to one detected person.
@@ -224,6 +244,13 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         FitError: too few keypoints to place the body, or the optimisation produced a
             non-finite value.
     """
+    with torch_threads(config.threads):
+        return _fit_body(model, keypoints, visibility, mask, config)
+
+
+def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
+              config: FitConfig) -> BodyFit:
+    """The fit itself, run under :func:`torch_threads`."""
     start = time.perf_counter()
     h, w = mask.shape
     rng = np.random.default_rng(config.seed)
