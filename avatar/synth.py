@@ -9,14 +9,22 @@ Three steps, each a pure function of its inputs:
 * :func:`clothed_mesh` (spec, model) -> :class:`ClothedPerson`: the posed naked Anny body and
   ONE watertight clothed surface around it. Garments are outward offsets of the body per vertex
   (tops, trousers, shoes, short hair), unioned with garment volumes (a skirt or dress spanning
-  the legs below the hips, long hair hanging behind the head). The union's implicit function
-  ``f = min(sd_body - offset, f_skirt, f_hair)`` (negative inside; libigl signed distance with
+  the legs below the hips, long hair hanging behind the head) and with fillers of the mouth and
+  eye sockets (Anny's body surface is open into them: its mouth interior and eyeballs are
+  separate meshes). The union's implicit function
+  ``f = min(sd_body - offset, f_skirt, f_hair, ...)`` (negative inside; libigl signed distance with
   fast-winding-number signs, evaluated coarse-to-fine on a grid) is polygonised with marching
   cubes, the largest component kept, simplified when large and checked with
   :func:`avatar.verify.mesh_checks`.
 * :func:`render_sample` (person, seed) -> :class:`Sample`: an RGB photo-like render (random
   lights, deferred shading, composited over a random backdrop), mask, world normal map, depth,
-  camera, and the ground truth (mesh, Anny parameters, 2D/3D keypoints).
+  camera, and the ground truth (mesh, Anny parameters, 2D/3D keypoints). The unlit passes are
+  pyrender's, through :mod:`avatar.render` (orthographic) or its OpenGL context (perspective).
+
+Known limits: garments are offsets and simple volumes, without folds, wrinkles or gravity
+(skirts are not drawn on sitting people, whose thighs they would wrap like a slab); colours are
+per vertex of a ~1 cm mesh, so hems, hairlines and patterns are jagged at that scale; the face
+is Anny's at ~1 cm resolution.
 
 :func:`occupancy_samples` labels 3D points inside/outside a mesh by winding number, for implicit
 function training. ``python -m avatar.synth --bench 20`` prints the throughput.
@@ -96,7 +104,8 @@ class Garment:
             widening from waist to hem, metres.
         neckline: depth of the neckline below the shoulders, metres (tops).
         colour, colour2: sRGB (r, g, b) 0..255; colour2 is the pattern's second colour.
-        pattern: one of :data:`PATTERNS`; pattern_scale: stripe/check width, metres.
+        pattern: one of :data:`PATTERNS`; pattern_scale: stripe/check width, metres (>= 2 cm:
+            finer patterns alias on the ~1 cm faces of the clothed surface).
     """
 
     kind: str
@@ -165,12 +174,15 @@ def _colour(rng, table, jitter=12.0):
 
 def _pattern(rng, p_plain=0.6):
     r = rng.random()
-    return "plain" if r < p_plain else ("stripes" if r < p_plain + (1 - p_plain) * 0.6 else "checks")
+    if r < p_plain:
+        return "plain"
+    return "stripes" if r < p_plain + (1 - p_plain) * 0.6 else "checks"
 
 
 def _sample_phenotypes(rng) -> tuple:
     r = rng.random()
-    gender = rng.uniform(0, 0.2) if r < 0.45 else (rng.uniform(0.8, 1.0) if r < 0.9 else rng.random())
+    gender = rng.uniform(0, 0.2) if r < 0.45 else (
+        rng.uniform(0.8, 1.0) if r < 0.9 else rng.random())
     r = rng.random()
     age = rng.uniform(0.12, 0.5) if r < 0.12 else (rng.uniform(0.5, 0.85) if r < 0.85
                                                      else rng.uniform(0.85, 1.0))
@@ -274,7 +286,10 @@ def sample_person(seed: int) -> PersonSpec:
     pose = _sample_pose(rng, family)
 
     # Top.
-    w = np.array([0.07 + 0.08 * (1 - female), 0.4, 0.35, 0.03 + 0.3 * female])
+    # Sitting people wear no skirts or dresses: the skirt volume (a sheet between the legs)
+    # would make a slab over horizontal thighs instead of draping from the knees.
+    sitting = family == "sitting"
+    w = np.array([0.07 + 0.08 * (1 - female), 0.4, 0.35, 0.0 if sitting else 0.03 + 0.3 * female])
     top_kind = str(rng.choice(TOPS, p=w / w.sum()))
     r = rng.random()
     sleeve = u(0.0, 0.05) if r < 0.2 else (u(0.18, 0.32) if r < 0.55 else (
@@ -291,13 +306,13 @@ def sample_person(seed: int) -> PersonSpec:
                       offset=u(0.015, 0.03) if loose else u(0.004, 0.012),
                       flare=u(0.01, 0.04) if loose else 0.0,
                       neckline=u(0.0, 0.12), colour=c1, colour2=c2, pattern=pattern,
-                      pattern_scale=u(0.015, 0.06))
+                      pattern_scale=u(0.025, 0.07))
 
     # Bottom.
     if top_kind == "dress":
         bottom_kind = "none"
     else:
-        w = np.array([0.55, 0.2, 0.02 + 0.35 * female])
+        w = np.array([0.55, 0.2, 0.0 if sitting else 0.02 + 0.35 * female])
         bottom_kind = str(rng.choice(BOTTOMS[:3], p=w / w.sum()))
     b1 = _colour(rng, _TROUSER_COLOURS if bottom_kind == "trousers" else _GARMENT_COLOURS)
     b2 = _colour(rng, _GARMENT_COLOURS)
@@ -308,18 +323,18 @@ def sample_person(seed: int) -> PersonSpec:
         bottom = Garment("trousers", length=u(0.9, 0.97), hem=u(0.12, 0.3),
                          offset=u(0.012, 0.025) if loose else u(0.005, 0.012),
                          flare=u(0.005, 0.03) if loose else 0.0,
-                         colour=b1, colour2=b2, pattern=bpattern, pattern_scale=u(0.01, 0.04))
+                         colour=b1, colour2=b2, pattern=bpattern, pattern_scale=u(0.02, 0.045))
     elif bottom_kind == "shorts":
         bottom = Garment("shorts", length=u(0.15, 0.45), hem=u(0.12, 0.3), offset=u(0.008, 0.02),
                          flare=u(0.0, 0.02), colour=b1, colour2=b2, pattern=bpattern,
-                         pattern_scale=u(0.01, 0.04))
+                         pattern_scale=u(0.02, 0.045))
     elif bottom_kind == "skirt":
         bottom = Garment("skirt", length=skirt_length, hem=u(0.15, 0.3), offset=0.006,
-                         flare=u(0.02, 0.05) + 0.1 * skirt_length * u(0.3, 1.0), colour=b1,
-                         colour2=b2, pattern=bpattern, pattern_scale=u(0.015, 0.05))
+                         flare=u(0.01, 0.03) + 0.12 * skirt_length * u(0.3, 1.0), colour=b1,
+                         colour2=b2, pattern=bpattern, pattern_scale=u(0.025, 0.06))
     else:  # the dress's skirt, in the top's colours
         bottom = Garment("none", length=skirt_length, hem=0.2, offset=0.006,
-                         flare=u(0.02, 0.05) + 0.1 * skirt_length * u(0.3, 1.0))
+                         flare=u(0.01, 0.03) + 0.12 * skirt_length * u(0.3, 1.0))
 
     # Hair, shoes, skin.
     age = phen[1]
@@ -333,7 +348,8 @@ def sample_person(seed: int) -> PersonSpec:
     shoe_kind = str(rng.choice(SHOE_KINDS, p=(0.07, 0.73, 0.2)))
     shoe_colour = _colour(rng, _GARMENT_COLOURS[:12])
     sole = _colour(rng, _GARMENT_COLOURS[:4], 6)
-    shoes = Garment(shoe_kind, length={"barefoot": 2.0, "shoes": 0.96, "boots": u(0.65, 0.85)}[shoe_kind],
+    top_of_shoe = {"barefoot": 2.0, "shoes": 0.96, "boots": u(0.65, 0.85)}[shoe_kind]
+    shoes = Garment(shoe_kind, length=top_of_shoe,
                     offset=u(0.008, 0.015) if shoe_kind != "barefoot" else 0.0,
                     colour=shoe_colour, colour2=sole, pattern="plain")
     skin = _colour(rng, _SKIN_TONES, 6)
@@ -352,17 +368,19 @@ class _Template:
     arm: np.ndarray           # (V,) position along the arm (0 shoulder .. 1 wrist; hands 1.2)
     leg: np.ndarray           # (V,) position along the leg (0 hip .. 1 ankle; feet 1.1)
     height: np.ndarray        # (V,) torso height (0 hip joints .. 1 shoulders)
-    scalp: np.ndarray         # (V,) bool, covered by hair
     face: np.ndarray          # (V,) uint8 region for face features (SKIN / EYES / LIPS / BROWS)
-    sole: np.ndarray          # (V,) bool, the underside of the feet
-    front: np.ndarray         # (V,) bool, torso vertices in front of the body's mid-plane
+    ears: np.ndarray          # (3,) midpoint of the ears
+    sole_y: float             # rest height below which a foot point is on the sole
+    front_z: float            # rest depth of the torso's mid-plane
     smooth: object            # (V, V) sparse row-stochastic neighbour averaging
     height_m: float           # head-to-ankle joint height of the mean body
     shoulder_y: float
+    mouth_local: np.ndarray   # (3,) centre of the mouth pocket in the head bone's frame
+    eye_distance: float       # between the eye bones of the mean body
 
 
 def _polyline_param(points, nodes):
-    """Position of points along a 2-segment polyline: 0 at nodes[0], 0.5 at nodes[1], 1 at nodes[2]."""
+    """Position of points (N, 3) along a 2-segment polyline: 0, 0.5, 1 at its 3 nodes."""
     best_d = np.full(len(points), np.inf)
     best_t = np.zeros(len(points))
     for k in range(2):
@@ -412,7 +430,7 @@ def _template(model: BodyModel) -> _Template:
     ears = 0.5 * (kp["left_ear"] + kp["right_ear"])
     yr, zr = rest[:, 1] - ears[1], rest[:, 2] - ears[2]
     line = np.where(zr > 0, 0.035 + 0.45 * zr, 0.035 + 0.85 * zr)
-    scalp = (part == _HEAD) & (yr > line)
+    scalp = (part == _HEAD) & (yr > line)  # (brows stay below the hairline; see _scalp)
     # Face features (eyes, brows, lips) on the front of the head.
     face = np.zeros(len(rest), np.uint8)
     head_front = (part == _HEAD) & (zr > 0.04)
@@ -425,9 +443,8 @@ def _template(model: BodyModel) -> _Template:
     nose = kp["nose"]
     mouth = np.array([0.0, nose[1] - 0.034, nose[2] - 0.012])
     d = rest - mouth
-    face[head_front & ((d[:, 0] / 0.024) ** 2 + (d[:, 1] / 0.008) ** 2 < 1) & (d[:, 2] > -0.03)] = LIPS
-    foot = part == _FOOT
-    sole = foot & (rest[:, 1] < rest[foot, 1].min() + 0.018)
+    lips = ((d[:, 0] / 0.024) ** 2 + (d[:, 1] / 0.008) ** 2 < 1) & (d[:, 2] > -0.03)
+    face[head_front & lips] = LIPS
     f = model.faces
     e = np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]))
     e = np.concatenate((e, e[:, ::-1]))
@@ -436,10 +453,20 @@ def _template(model: BodyModel) -> _Template:
     adj.data[:] = 1.0
     smooth = scipy.sparse.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj
     ankle_y = 0.5 * (j("foot.L")[1] + j("foot.R")[1])
-    return _Template(rest=rest, part=part, arm=arm, leg=leg, height=height, scalp=scalp,
-                     face=face, sole=sole, front=rest[:, 2] > rest[part == _TORSO, 2].mean(),
+    # Anny's body surface is open into the mouth and the eye sockets (its mouth interior and
+    # eyeballs are separate meshes): clothed_mesh fills them with an ellipsoid and two spheres.
+    # The mouth pocket of the mean body (measured on its signed distance) is ~7 x 8 x 10 cm,
+    # centred 3.3 cm below the nose tip and 5.7 cm behind it.
+    head = out.bone_transforms[0, model.bone("head")].numpy().astype(np.float64)
+    mouth = np.array([0.0, kp["nose"][1] - 0.033, kp["nose"][2] - 0.057])
+    eyes = out.bone_transforms[0, [model.bone("eye.L"), model.bone("eye.R")], :3, 3].numpy()
+    return _Template(rest=rest, part=part, arm=arm, leg=leg, height=height, face=face,
+                     ears=ears, sole_y=float(rest[part == _FOOT, 1].min() + 0.018),
+                     front_z=float(rest[part == _TORSO, 2].mean()),
                      smooth=smooth.tocsr(), height_m=float(j("head")[1] - ankle_y),
-                     shoulder_y=float(shoulder_y))
+                     shoulder_y=float(shoulder_y),
+                     mouth_local=head[:3, :3].T @ (mouth - head[:3, 3]),
+                     eye_distance=float(np.linalg.norm(eyes[0] - eyes[1])))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -492,12 +519,17 @@ def pose_tensor(spec: PersonSpec, model: BodyModel) -> torch.Tensor:
     return pose
 
 
-def _garment_fields(spec: PersonSpec, tpl: _Template, k: float):
-    """Per body vertex: outward offset (metres) and region label."""
-    n = len(tpl.rest)
+def _regions(spec: PersonSpec, tpl: _Template, part, h, s, t, rest, face):
+    """Garment offset (metres, for a 1.7 m adult) and region label of body points.
+
+    Args:
+        part: (N,) body part; h, s, t: (N,) torso height, arm and leg positions; rest: (N, 3)
+            template rest positions; face: (N,) face-feature labels (0: none). These are the
+            template's per-vertex values, or their interpolation at points of the surface.
+    """
+    n = len(part)
     off = np.zeros(n)
     label = np.zeros(n, np.uint8)
-    part, h, s, t = tpl.part, tpl.height, tpl.arm, tpl.leg
     trunk = (part == _TORSO) | (part == _LEG)
     off[part == _HAND] = 0.003  # keeps fingers thicker than a voxel
     # Bottom first, the top goes over it.
@@ -512,7 +544,9 @@ def _garment_fields(spec: PersonSpec, tpl: _Template, k: float):
         label[region] = TOP if spec.top.kind == "dress" else BOTTOM
     g = spec.top
     if g.kind != "none":
-        neck = (part == _TORSO) & tpl.front & (tpl.rest[:, 1] > tpl.shoulder_y + 0.07 - g.neckline)
+        scoop = g.neckline * np.clip(1.0 - (rest[:, 0] / 0.11) ** 2, 0, 1)  # U-shaped
+        neck = (part == _TORSO) & (rest[:, 2] > tpl.front_z) & (
+            rest[:, 1] > tpl.shoulder_y + 0.07 - scoop)
         body_part = trunk & (h >= g.hem) & ~neck
         sleeve = (part == _ARM) & (s <= g.length)
         top_off = np.where(body_part, g.offset + g.flare * np.clip((0.9 - h) / 0.9, 0, 1), 0.0)
@@ -526,14 +560,28 @@ def _garment_fields(spec: PersonSpec, tpl: _Template, k: float):
     sh = spec.shoes
     if sh.kind != "barefoot":
         region = (part == _FOOT) | ((part == _LEG) & (t >= sh.length))
-        off[region] = np.maximum(off[region], sh.offset) + 0.008 * tpl.sole[region]
+        sole = rest[region, 1] < tpl.sole_y
+        off[region] = np.maximum(off[region], sh.offset) + 0.008 * sole
         label[region] = SHOES
-    hr = spec.hair
-    if hr.kind != "none":
-        off[tpl.scalp] = hr.offset
-        label[tpl.scalp] = HAIR
-    face = (tpl.face > 0) & (label == SKIN)
-    label[face] = tpl.face[face]
+    if spec.hair.kind != "none":
+        scalp = _scalp(tpl, part, rest)
+        off[scalp] = spec.hair.offset
+        label[scalp] = HAIR
+    features = (face > 0) & (label == SKIN)
+    label[features] = face[features]
+    return off, label
+
+
+def _scalp(tpl: _Template, part, rest):
+    """(N,) bool: head points above the hairline (higher at the forehead than at the nape)."""
+    yr, zr = rest[:, 1] - tpl.ears[1], rest[:, 2] - tpl.ears[2]
+    line = np.where(zr > 0, 0.035 + 0.45 * zr, 0.035 + 0.85 * zr)
+    return (part == _HEAD) & (yr > line)
+
+
+def _garment_fields(spec: PersonSpec, tpl: _Template, k: float):
+    """Per body vertex: outward offset (metres, scaled by ``k``, hems softened) and label."""
+    off, label = _regions(spec, tpl, tpl.part, tpl.height, tpl.arm, tpl.leg, tpl.rest, tpl.face)
     off = off * k
     for _ in range(3):  # soften the hems
         off = 0.5 * off + 0.5 * (tpl.smooth @ off)
@@ -579,56 +627,84 @@ class _Volume:
         return out
 
 
+def _leg_point(joints: dict, side: str, t: float) -> np.ndarray:
+    """Point along a leg's axis: t = 0 hip joint, 0.5 knee, 1 ankle (extrapolated past 1)."""
+    hip, knee, ankle = (joints[f"{b}.{side}"] for b in ("upperleg01", "lowerleg01", "foot"))
+    if t <= 0.5:
+        return hip + 2 * t * (knee - hip)
+    return knee + (2 * t - 1) * (ankle - knee)
+
+
+def _skirt_sheet(joints: dict, waist: float, hem_t: float, k: float):
+    """Rows (left, right, t) of the sheet between the legs, its vertices, faces, and its up."""
+    mid_hip = 0.5 * (joints["upperleg01.L"] + joints["upperleg01.R"])
+    up = joints["spine03"] - mid_hip
+    up /= np.linalg.norm(up)
+    rise = waist * 0.43 * k
+    rows = [(joints["upperleg01.L"] + up * rise, joints["upperleg01.R"] + up * rise, 0.0)]
+    rows += [(_leg_point(joints, "L", t), _leg_point(joints, "R", t), t)
+             for t in np.linspace(0.0, hem_t + 0.12, 12)]
+    verts = np.asarray([v for left, right, _ in rows for v in (left, right)])
+    faces = []
+    for i in range(len(rows) - 1):
+        a, b, c, d = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
+        faces += [(a, b, d), (a, d, c)]
+    return rows, verts, np.asarray(faces, np.int64), up
+
+
+def _hip_radius(joints: dict, hips: np.ndarray, waist: float, hem_t: float, k: float) -> float:
+    """How far the hips and buttocks reach from the skirt's sheet (on an unposed body)."""
+    import igl
+
+    if not len(hips):
+        return 0.09 * k
+    _, verts, faces, _ = _skirt_sheet(joints, waist, hem_t, k)
+    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(hips, np.float64), verts, faces)
+    return float(np.percentile(np.sqrt(d2), 97)) + 0.008 * k
+
+
 class _Skirt(_Volume):
     """A skirt: points within a radius (growing to the hem) of a sheet spanning the two legs,
     between a plane at the waist and a plane at the hem."""
 
     def __init__(self, joints: dict, waist: float, hem_t: float, flare: float, k: float,
-                 label: int, hips: np.ndarray):
-        def along(side, t):
-            hip, knee, ankle = (joints[f"{b}.{side}"] for b in ("upperleg01", "lowerleg01", "foot"))
-            if t <= 0.5:
-                return hip + 2 * t * (knee - hip)
-            return knee + (2 * t - 1) * (ankle - knee)
-
-        mid_hip = 0.5 * (joints["upperleg01.L"] + joints["upperleg01.R"])
-        up = joints["spine03"] - mid_hip
-        up /= np.linalg.norm(up)
-        rise = waist * 0.43 * k
-        ext = 0.12
-        ts = np.linspace(0.0, hem_t + ext, 12)
-        rows = [(joints["upperleg01.L"] + up * rise, joints["upperleg01.R"] + up * rise, 0.0)]
-        rows += [(along("L", t), along("R", t), t) for t in ts]
-        verts = np.asarray([v for left, right, _ in rows for v in (left, right)])
-        faces = []
-        for i in range(len(rows) - 1):
-            a, b, c, d = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
-            faces += [(a, b, d), (a, d, c)]
-        self.faces = np.asarray(faces, np.int64)
-        # The skirt hangs from the widest part of the hips and buttocks.
-        import igl
-
-        d2, _, _ = igl.point_mesh_squared_distance(hips, verts, self.faces)
-        r_hip = float(np.percentile(np.sqrt(d2), 97)) + 0.008 * k if len(hips) else 0.09 * k
-        verts, radii = [], []
-        for i, (left, right, t) in enumerate(rows):
+                 label: int, r_hip: float):
+        rows, self.verts, self.faces, self.up = _skirt_sheet(joints, waist, hem_t, k)
+        radii = []
+        for i, (_, _, t) in enumerate(rows):
             # Narrow at the waist (inside the body), the hips' width at the hip joints, then
             # widening to the hem.
-            r = 0.6 * r_hip if i == 0 else r_hip + flare * k * np.clip(t / max(hem_t, 1e-3), 0, 1) ** 0.8
-            verts += [left, right]
+            r = 0.6 * r_hip if i == 0 else (
+                r_hip + flare * k * np.clip(t / max(hem_t, 1e-3), 0, 1) ** 0.8)
             radii += [r, r]
-        self.verts = np.asarray(verts)
         self.radii = np.asarray(radii)
         self.waist_point = 0.5 * (self.verts[0] + self.verts[1])
-        self.up = up
-        hem_l, hem_r = along("L", hem_t), along("R", hem_t)
-        down = (along("L", hem_t + 0.05) - hem_l) + (along("R", hem_t + 0.05) - hem_r)
+        hem_l, hem_r = _leg_point(joints, "L", hem_t), _leg_point(joints, "R", hem_t)
+        down = (_leg_point(joints, "L", hem_t + 0.05) - hem_l) + (
+            _leg_point(joints, "R", hem_t + 0.05) - hem_r)
         self.hem_point = 0.5 * (hem_l + hem_r)
         self.down = down / max(np.linalg.norm(down), 1e-9)
+        # Pattern coordinates of the sheet's vertices: across (left +), down the legs.
+        self.pattern_uv = np.asarray([(sign * 0.5 * np.linalg.norm(left - right), -0.8 * k * t)
+                                      for left, right, t in rows for sign in (1.0, -1.0)])
         pad = self.radii.max() + 0.02
         self.lo = self.verts.min(axis=0) - pad
         self.hi = self.verts.max(axis=0) + pad
         self.label = label
+
+    def pattern_coords(self, p):
+        """(N, 3) coordinates for the garment pattern on the skirt: across the sheet, down
+        the legs, and the signed distance through the sheet (front +)."""
+        import igl
+
+        _, face, closest = igl.point_mesh_squared_distance(p, self.verts, self.faces)
+        tri = self.verts[self.faces[face]]
+        bary = _barycentric3(closest, tri)
+        uv = np.einsum("ij,ijk->ik", bary, self.pattern_uv[self.faces[face]])
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        depth = np.einsum("ij,ij->i", p - closest, normal)
+        return np.column_stack((uv, depth))
 
     def value(self, p):
         import igl
@@ -671,6 +747,20 @@ class _LongHair(_Volume):
         return np.maximum(f, (p - self.centre) @ self.fwd - 0.01)
 
 
+class _Mouth(_Volume):
+    """An ellipsoid filling the mouth pocket (semi-axes along the head bone's axes)."""
+
+    def __init__(self, centre: np.ndarray, rotation: np.ndarray, axes: np.ndarray):
+        self.centre, self.rotation, self.axes = centre, rotation, axes
+        self.lo = centre - axes.max() - 0.01
+        self.hi = centre + axes.max() + 0.01
+        self.label = LIPS
+
+    def value(self, p):
+        q = (p - self.centre) @ self.rotation / self.axes
+        return (np.linalg.norm(q, axis=1) - 1.0) * self.axes.min()
+
+
 class _Eyes(_Volume):
     """Eyeballs: Anny's body surface has open eye sockets (its eyeballs are separate meshes)."""
 
@@ -690,7 +780,7 @@ class _Eyes(_Volume):
         nearest = np.argmin(np.linalg.norm(d, axis=2), axis=1)
         ray = d[np.arange(len(p)), nearest]
         ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
-        return ray @ self.forward > math.cos(math.radians(38))
+        return ray @ self.forward > math.cos(math.radians(45))
 
 
 def _barycentric3(p, tri):
@@ -784,6 +874,30 @@ def _drop_duplicate_faces(faces):
     return faces[counts[inverse.ravel()] == 1]
 
 
+def _collapse_short_edges(vertices, faces, min_length=1e-5, passes=5):
+    """Collapse edges shorter than ``min_length`` metres (quadric decimation leaves a few
+    micrometre edges, which loaders that weld vertices by rounded position would fuse)."""
+    v, f = np.array(vertices, np.float64), np.asarray(faces, np.int64)
+    for _ in range(passes):
+        e = np.unique(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1),
+                      axis=0)
+        short = e[np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) < min_length]
+        if not len(short):
+            break
+        target = np.arange(len(v))
+        used = np.zeros(len(v), bool)
+        for a, b in short:  # an independent set of edges per pass
+            if not (used[a] or used[b]):
+                used[a] = used[b] = True
+                target[b] = a
+                v[a] = 0.5 * (v[a] + v[b])
+        f = target[f]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+        f = _drop_duplicate_faces(f)
+        v, f = _compact(v, f)
+    return v, f
+
+
 def _compact(vertices, faces):
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, np.int64)
@@ -824,6 +938,60 @@ def _colours(spec: PersonSpec, labels, rest_pos, sole):
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
+def _extract_surface(body: _BodyField, volumes, resolution: int, seconds: dict):
+    """Marching cubes of the union's implicit function -> (vertices, faces, grid spacing).
+
+    The largest component, outward oriented."""
+    from skimage import measure
+
+    from avatar.verify import mesh_checks
+
+    t0 = time.perf_counter()
+    lo = body.v.min(axis=0) - body.max_off
+    hi = body.v.max(axis=0) + body.max_off
+    for vol in volumes:
+        lo, hi = np.minimum(lo, vol.lo), np.maximum(hi, vol.hi)
+    h = float((hi - lo).max() / resolution)
+    lo = lo - 3 * h
+    shape = tuple(int(x) for x in np.ceil((hi + 3 * h - lo) / h).astype(int) + 1)
+    values, _ = _grid_values(body, volumes, lo, h, shape)
+    seconds["grid"] = seconds.get("grid", 0.0) + time.perf_counter() - t0
+    t0 = time.perf_counter()
+    # Keep every grid value at least 1% of a voxel from the level: marching-cubes vertices are
+    # then >= ~50 um apart (a value near 0 puts the vertices of all its edges on its node).
+    eps = 0.01 * h
+    values = np.where(np.abs(values) < eps, np.where(values < 0, -eps, eps), values)
+    verts, faces, _, _ = measure.marching_cubes(values.astype(np.float32), 0.0, spacing=(h, h, h),
+                                                allow_degenerate=False)
+    verts = verts.astype(np.float64) + lo
+    verts, faces = _compact(verts, _largest_component(faces.astype(np.int64)))
+    if mesh_checks(verts, faces)["volume_m3"] < 0:
+        faces = faces[:, ::-1].copy()
+    seconds["surface"] = seconds.get("surface", 0.0) + time.perf_counter() - t0
+    return verts, faces, h
+
+
+def _simplify(verts, faces, target_faces: int):
+    """Quadric decimation to about ``target_faces``, or None if every try broke the surface.
+
+    Quadric decimation occasionally pinches two nearby sheets into a non-manifold edge;
+    another aggressiveness or target usually avoids it."""
+    import fast_simplification
+
+    from avatar.verify import mesh_checks
+
+    for agg, factor in ((7.0, 1.0), (3.0, 1.0), (7.0, 0.85)):
+        sv, sf = fast_simplification.simplify(verts, faces,
+                                              target_count=int(factor * target_faces), agg=agg)
+        sf = _drop_duplicate_faces(np.asarray(sf, np.int64))
+        sv, sf = _compact(np.asarray(sv, np.float64), _largest_component(sf))
+        sv, sf = _collapse_short_edges(sv, sf)
+        sc = mesh_checks(sv, sf)
+        if sc["watertight"] and sc["edge_manifold"] and sc["components"] == 1:
+            return sv, sf
+    return None
+
+
 def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: int = 160,
                  target_faces: int = 50_000) -> ClothedPerson:
     """The posed body of ``spec`` and its clothed watertight surface.
@@ -834,7 +1002,8 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
         resolution: grid cells along the longest side of the person's bounding box (voxel
             ~1.1 cm at 160 for an adult; faces grow with its square).
         target_faces: simplify (fast_simplification) to about this many faces when the surface
-            has more than 1.2 times as many; 0: never.
+            has more than 1.2 times as many (should decimation break the surface, it is
+            extracted again on a grid coarse enough for that many faces); 0: never.
 
     Returns:
         :class:`ClothedPerson`.
@@ -842,9 +1011,6 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
     Raises:
         MeshError: the extracted surface is not one watertight, edge-manifold component.
     """
-    import igl
-    from skimage import measure
-
     from avatar.verify import mesh_checks
 
     if model is None:
@@ -854,9 +1020,13 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
     seconds = {}
     t0 = time.perf_counter()
     tpl = _template(model)
+    skirt = spec.bottom.kind == "skirt" or spec.top.kind == "dress"
     phen = torch.tensor([spec.phenotypes], dtype=torch.float32)
+    pose = pose_tensor(spec, model)
+    if skirt:  # also unposed, to size the skirt
+        phen, pose = phen.expand(2, -1), torch.cat((pose, model.identity_pose()))
     with torch.no_grad():
-        out = model(phen, pose_tensor(spec, model))
+        out = model(phen, pose)
     body_v = out.vertices[0].numpy().astype(np.float64)
     rest_j = out.rest_bone_transforms[0, :, :3, 3].numpy()
     ankle_y = 0.5 * (rest_j[model.bone("foot.L"), 1] + rest_j[model.bone("foot.R"), 1])
@@ -868,63 +1038,44 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
     if not np.isfinite(body_v).all():
         raise MeshError(f"the body model produced non-finite vertices for seed {spec.seed} "
                         f"(phenotypes {spec.phenotypes}); this is a bug: please report it")
-    offsets, vlabels = _garment_fields(spec, tpl, k)
+    offsets, _ = _garment_fields(spec, tpl, k)
     volumes = []
-    if spec.bottom.kind == "skirt" or spec.top.kind == "dress":
+    if skirt:
         g = spec.bottom
         hips = ((tpl.part == _TORSO) | (tpl.part == _LEG)) & (tpl.height > -0.35) \
             & (tpl.height < min(g.hem, 0.1)) & (tpl.leg < 0.2)
+        rest_joints = {name: out.bone_transforms[1, i, :3, 3].numpy().astype(np.float64)
+                       for i, name in enumerate(model.bone_labels)}
+        r_hip = _hip_radius(rest_joints, out.vertices[1].numpy()[hips], g.hem, g.length, k)
         volumes.append(_Skirt(joints, g.hem, g.length, g.flare, k,
-                              TOP if spec.top.kind == "dress" else BOTTOM, body_v[hips]))
+                              TOP if spec.top.kind == "dress" else BOTTOM, r_hip))
     if spec.hair.kind == "long":
         volumes.append(_LongHair(kp, spec.hair.length, k))
     fwd = kp["nose"] - 0.5 * (kp["left_ear"] + kp["right_ear"])
-    eyes = _Eyes(np.stack((joints["eye.L"], joints["eye.R"])), 0.0125 * k,
-                 fwd / max(np.linalg.norm(fwd), 1e-9))
-    volumes.append(eyes)
+    eye_centres = np.stack((joints["eye.L"], joints["eye.R"]))
+    k_head = float(np.linalg.norm(eye_centres[0] - eye_centres[1]) / tpl.eye_distance)
+    eyes = _Eyes(eye_centres, 0.0152 * k_head, fwd / max(np.linalg.norm(fwd), 1e-9))
+    head_t = out.bone_transforms[0, model.bone("head")].numpy().astype(np.float64)
+    volumes += [eyes, _Mouth(head_t[:3, :3] @ (tpl.mouth_local * k_head) + head_t[:3, 3],
+                             head_t[:3, :3], np.array([0.036, 0.036, 0.047]) * k_head)]
     seconds["body"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
     body = _BodyField(body_v, model.faces, offsets)
-    lo = body_v.min(axis=0) - body.max_off
-    hi = body_v.max(axis=0) + body.max_off
-    for vol in volumes:
-        lo, hi = np.minimum(lo, vol.lo), np.maximum(hi, vol.hi)
-    h = float((hi - lo).max() / resolution)
-    lo = lo - 3 * h
-    shape = tuple(int(x) for x in np.ceil((hi + 3 * h - lo) / h).astype(int) + 1)
-    values, evaluated = _grid_values(body, volumes, lo, h, shape)
-    seconds["grid"] = time.perf_counter() - t0
-
+    verts, faces, h = _extract_surface(body, volumes, resolution, seconds)
     t0 = time.perf_counter()
-    verts, faces, _, _ = measure.marching_cubes(values.astype(np.float32), 0.0, spacing=(h, h, h),
-                                                allow_degenerate=False)
-    verts = verts.astype(np.float64) + lo
-    faces = _largest_component(faces.astype(np.int64))
-    verts, faces = _compact(verts, faces)
-    checks = mesh_checks(verts, faces)
-    if checks["volume_m3"] < 0:
-        faces = faces[:, ::-1].copy()
-    seconds["surface"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if target_faces and len(faces) > 1.2 * target_faces:
-        import fast_simplification
-
-        for agg in (7.0, 3.0, 1.0):
-            sv, sf = fast_simplification.simplify(verts, faces, target_count=int(target_faces),
-                                                  agg=agg)
-            sf = _drop_duplicate_faces(np.asarray(sf, np.int64))
-            sv, sf = _compact(np.asarray(sv, np.float64), _largest_component(sf))
-            sc = mesh_checks(sv, sf)
-            if sc["watertight"] and sc["edge_manifold"] and sc["components"] == 1:
-                verts, faces = sv, sf
-                break
-        else:  # rare: quadric decimation made a non-manifold edge at every target
-            log.warning("seed %d: simplification broke the surface at every target; keeping "
-                        "the %d-face marching-cubes surface", spec.seed, len(faces))
-    checks = mesh_checks(verts, faces)
+    simplified = _simplify(verts, faces, target_faces) if (
+        target_faces and len(faces) > 1.2 * target_faces) else (verts, faces)
     seconds["simplify"] = time.perf_counter() - t0
+    if simplified is None:
+        # Rare: decimation pinched two close sheets at every try. Extract again on a grid
+        # coarse enough for about ``target_faces`` faces.
+        coarser = max(48, int(resolution * math.sqrt(target_faces / len(faces))))
+        log.info("seed %d: decimating %d faces made a non-manifold edge; extracting at "
+                 "resolution %d instead of %d", spec.seed, len(faces), coarser, resolution)
+        verts, faces, h = _extract_surface(body, volumes, coarser, seconds)
+    else:
+        verts, faces = simplified
+    checks = mesh_checks(verts, faces)
     if not (checks["finite"] and checks["watertight"] and checks["edge_manifold"]
             and checks["components"] == 1 and checks["volume_m3"] > 0):
         raise MeshError(f"the clothed surface of seed {spec.seed} failed its checks ({checks}); "
@@ -938,16 +1089,23 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
         fv = vol.evaluate(verts)
         better = fv < best
         best[better], comp[better] = fv[better], i
+    # Labels from the template coordinates interpolated at each surface point's closest body
+    # point: hems and the hairline follow smooth curves, not the body's vertices.
     corner = model.faces[face, np.argmax(bary, axis=1)]
-    labels = vlabels[corner].copy()
+    tri = model.faces[face]
+    interp = lambda a: np.einsum("ij,ij->i", bary, a[tri])  # noqa: E731
+    rest_pos = np.einsum("ij,ijk->ik", bary, tpl.rest[tri])
+    _, labels = _regions(spec, tpl, tpl.part[corner], interp(tpl.height), interp(tpl.arm),
+                         interp(tpl.leg), rest_pos, tpl.face[corner])
     for i, vol in enumerate(volumes):
         labels[comp == i] = vol.label
-    rest_pos = np.einsum("ij,ijk->ik", bary, tpl.rest[model.faces[face]])
-    colours = _colours(spec, labels, rest_pos, tpl.sole[corner])
+        if isinstance(vol, _Skirt) and (comp == i).any():
+            rest_pos[comp == i] = vol.pattern_coords(verts[comp == i])
+    colours = _colours(spec, labels, rest_pos, rest_pos[:, 1] < tpl.sole_y)
     on_eye = comp == volumes.index(eyes)
     colours[on_eye] = np.where(eyes.iris(verts[on_eye])[:, None], (40, 30, 25), (225, 220, 210))
     seconds["colour"] = time.perf_counter() - t0
-    log.debug("seed %d: %d fine evaluations, %s", spec.seed, evaluated, seconds)
+    log.debug("seed %d: %d faces, %s", spec.seed, len(faces), seconds)
     return ClothedPerson(
         spec=spec, vertices=verts.astype(np.float32), faces=faces.astype(np.int64),
         colors=colours, labels=labels.astype(np.uint8), body_vertices=body_v.astype(np.float32),
@@ -1117,10 +1275,11 @@ def _flat_pass(vertices, faces, colors, cam: SynthCamera):
     tm = trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False)
     scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(1.0, 1.0, 1.0))
     scene.add(pyrender.Mesh.from_trimesh(tm, smooth=True))
-    scene.add(pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.height - cam.cy, znear=0.05,
-                                        zfar=100.0), pose=cam.view)
+    scene.add(pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear=0.05, zfar=100.0),
+              pose=cam.view)
     renderer.viewport_width, renderer.viewport_height = cam.width, cam.height
-    colour, depth = renderer.render(scene, flags=pyrender.RenderFlags.RGBA | pyrender.RenderFlags.FLAT)
+    flags = pyrender.RenderFlags.RGBA | pyrender.RenderFlags.FLAT
+    colour, depth = renderer.render(scene, flags=flags)
     return colour[..., :3].astype(np.float64) / 255.0, depth.astype(np.float32)
 
 
@@ -1252,7 +1411,7 @@ def render_sample(person: ClothedPerson, seed: int, size: int = 512,
     mean_depth = _blur(depth * m, dsig) / np.maximum(_blur(m, dsig), 1e-6)
     ao = 1.0 - 0.6 * np.clip((depth - mean_depth) / 0.06, 0, 1)
     shade = shade * ao[..., None]
-    ks, shine = u(0.02, 0.12), u(8, 40)
+    ks, shine = u(0.01, 0.06), u(4, 20)  # cloth and skin: weak, broad highlights
     spec = np.zeros(mask.shape)
     for l, colour in lights:
         ndl = np.clip(n @ l, 0, None)
@@ -1283,7 +1442,8 @@ def render_sample(person: ClothedPerson, seed: int, size: int = 512,
         info["jpeg_quality"] = quality
 
     kp2 = cam.project(person.keypoints_3d)
-    in_frame = (kp2[:, 0] >= 0) & (kp2[:, 0] < cam.width) & (kp2[:, 1] >= 0) & (kp2[:, 1] < cam.height)
+    in_frame = ((kp2[:, 0] >= 0) & (kp2[:, 0] < cam.width) & (kp2[:, 1] >= 0)
+                & (kp2[:, 1] < cam.height))
     normal_img = np.where(mask[..., None], np.clip(np.round((n + 1) * 127.5), 0, 255), 0)
     albedo_img = np.where(mask[..., None], np.round(albedo * 255), 0)
     info.update({"key_azimuth": key_az, "key_elevation": key_el, "lights": len(lights),
@@ -1346,7 +1506,8 @@ def occupancy_samples(mesh, n: int, seed: int, near_sigma: float = 0.02,
 def main(argv=None) -> int:
     import resource
 
-    parser = argparse.ArgumentParser(prog="python -m avatar.synth", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m avatar.synth",
+                                     description=__doc__.split("\n")[0])
     parser.add_argument("--bench", type=int, default=20, metavar="N",
                         help="samples to time (person + clothed mesh + render)")
     parser.add_argument("--seed", type=int, default=0)
