@@ -516,14 +516,10 @@ def rigid_icp(src_points, dst_vertices, dst_faces, iterations: int = 30
 # --------------------------------------------------------------------------------------------
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ((0, 0, 0) for vertices of no face or zero area)."""
-    t = v[f]
-    fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])  # length = 2 * area
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+    """Area-weighted unit vertex normals, float64 ((0, 0, 0) for vertices of no face)."""
+    from avatar.export import vertex_normals
+
+    return vertex_normals(v, f).astype(np.float64)
 
 
 def _zbuffer(xy: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int, height: int,
