@@ -76,14 +76,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _batch(args) -> int:
-    import dataclasses
-
     from avatar.batch import run
-    from avatar.config import preset
 
-    base = preset(args.preset)
-    config = preset(args.preset, export=dataclasses.replace(base.export, formats=args.format),
-                    render=dataclasses.replace(base.render, enabled=not args.no_renders))
+    config = _config(args)
     summary = run(args.inputs, args.output, config, args.workers, resume=args.resume,
                   force=args.force, timeout_s=args.timeout, engine=args.engine,
                   address=args.address, progress=not args.quiet)
@@ -100,17 +95,21 @@ def _batch(args) -> int:
     return summary.exit_code
 
 
-def _build(args) -> int:
+def _config(args, **fields):
+    """The preset named on the command line with its --format / --no-renders (and ``fields``)."""
     import dataclasses
 
-    from avatar.config import ExportConfig, RenderConfig, preset
-    from avatar.pipeline import build
+    from avatar.config import preset
 
     base = preset(args.preset)
-    config = preset(args.preset, person=args.person,
-                    export=dataclasses.replace(base.export, formats=args.format),
-                    render=dataclasses.replace(base.render, enabled=not args.no_renders))
-    del ExportConfig, RenderConfig
+    return preset(args.preset, export=dataclasses.replace(base.export, formats=args.format),
+                  render=dataclasses.replace(base.render, enabled=not args.no_renders), **fields)
+
+
+def _build(args) -> int:
+    from avatar.pipeline import build
+
+    config = _config(args, person=args.person)
 
     def progress(stage: str, seconds: float) -> None:
         if not args.quiet:
