@@ -19,6 +19,7 @@ import torch
 
 from avatar.errors import DependencyError
 from avatar.frames import anny_to_world_points, ANNY_TO_WORLD
+from avatar.verify import largest_component
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +84,7 @@ class BodyModel:
         self.bone_labels: tuple[str, ...] = tuple(model.bone_labels)
         self.bone_parents = np.asarray(model.bone_parents, dtype=np.int64)
         faces_all = model.faces.numpy().astype(np.int64)
-        body_faces = _largest_component(faces_all)
+        body_faces = largest_component(faces_all)
         used = np.unique(faces_all[body_faces])
         remap = np.full(len(model.template_vertices), -1, dtype=np.int64)
         remap[used] = np.arange(len(used))
@@ -117,6 +118,17 @@ class BodyModel:
         """(B, J, 4, 4) float32 identity local transforms (the rest pose, Anny 'local-ref')."""
         return torch.eye(4).expand(batch, self.num_bones, 4, 4).clone()
 
+    def pose_from_rotvecs(self, rotvecs) -> torch.Tensor:
+        """(1, J, 4, 4) float32 'local-ref' pose from bone name -> rotation vector (3,) radians
+        about anny axes; bones not named stay at rest. ``rotvecs``: a dict or (name, rv) pairs."""
+        from scipy.spatial.transform import Rotation
+
+        pose = self.identity_pose()
+        for bone, rv in dict(rotvecs).items():
+            pose[0, self.bone(bone), :3, :3] = torch.from_numpy(
+                Rotation.from_rotvec(np.asarray(rv, np.float64)).as_matrix().astype(np.float32))
+        return pose
+
     def forward(self, phenotypes: torch.Tensor, pose: torch.Tensor) -> BodyOutput:
         """Pose and shape the body.
 
@@ -143,21 +155,6 @@ class BodyModel:
         )
 
     __call__ = forward
-
-
-def _largest_component(faces: np.ndarray) -> np.ndarray:
-    """Indices of the faces of the largest face-connected component. faces: (F, 3)."""
-    import scipy.sparse
-    from scipy.sparse.csgraph import connected_components
-
-    n = int(faces.max()) + 1
-    rows = np.repeat(np.arange(len(faces)), 3)
-    graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, faces.ravel())),
-                                    shape=(len(faces), n)).tocsr()
-    adjacency = graph @ graph.T  # faces sharing a vertex
-    _, labels = connected_components(adjacency, directed=False)
-    biggest = np.bincount(labels).argmax()
-    return np.flatnonzero(labels == biggest)
 
 
 @functools.lru_cache(maxsize=1)

@@ -510,13 +510,7 @@ class ClothedPerson:
 
 def pose_tensor(spec: PersonSpec, model: BodyModel) -> torch.Tensor:
     """(1, J, 4, 4) float32 'local-ref' pose of a spec (rotations from its rotation vectors)."""
-    from scipy.spatial.transform import Rotation
-
-    pose = model.identity_pose()
-    for bone, rv in spec.pose:
-        pose[0, model.bone(bone), :3, :3] = torch.from_numpy(
-            Rotation.from_rotvec(rv).as_matrix().astype(np.float32))
-    return pose
+    return model.pose_from_rotvecs(spec.pose)
 
 
 def _regions(spec: PersonSpec, tpl: _Template, part, h, s, t, rest, face):
@@ -853,17 +847,11 @@ def _grid_values(body: _BodyField, volumes, lo, h, shape, stride=4):
     return values.reshape(shape), int(len(flat))
 
 
-def _largest_component(faces):
-    import scipy.sparse
-    from scipy.sparse.csgraph import connected_components
+def _largest(faces: np.ndarray) -> np.ndarray:
+    """The faces of the largest connected component."""
+    from avatar.verify import largest_component
 
-    n = int(faces.max()) + 1
-    e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]]))
-    g = scipy.sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    face_lab = lab[faces[:, 0]]
-    keep = face_lab == np.bincount(face_lab).argmax()
-    return faces[keep]
+    return faces[largest_component(faces)]
 
 
 def _drop_duplicate_faces(faces):
@@ -964,7 +952,7 @@ def _extract_surface(body: _BodyField, volumes, resolution: int, seconds: dict):
     verts, faces, _, _ = measure.marching_cubes(values.astype(np.float32), 0.0, spacing=(h, h, h),
                                                 allow_degenerate=False)
     verts = verts.astype(np.float64) + lo
-    verts, faces = _compact(verts, _largest_component(faces.astype(np.int64)))
+    verts, faces = _compact(verts, _largest(faces.astype(np.int64)))
     if mesh_checks(verts, faces)["volume_m3"] < 0:
         faces = faces[:, ::-1].copy()
     seconds["surface"] = seconds.get("surface", 0.0) + time.perf_counter() - t0
@@ -984,7 +972,7 @@ def _simplify(verts, faces, target_faces: int):
         sv, sf = fast_simplification.simplify(verts, faces,
                                               target_count=int(factor * target_faces), agg=agg)
         sf = _drop_duplicate_faces(np.asarray(sf, np.int64))
-        sv, sf = _compact(np.asarray(sv, np.float64), _largest_component(sf))
+        sv, sf = _compact(np.asarray(sv, np.float64), _largest(sf))
         sv, sf = _collapse_short_edges(sv, sf)
         sc = mesh_checks(sv, sf)
         if sc["watertight"] and sc["edge_manifold"] and sc["components"] == 1:
@@ -1297,12 +1285,6 @@ def _ortho_depth(depth: np.ndarray) -> np.ndarray:
     return out
 
 
-def _vertex_normals(v, f):
-    from avatar.export import vertex_normals
-
-    return vertex_normals(v, f)
-
-
 def _blur(img, sigma):
     import cv2
 
@@ -1371,7 +1353,9 @@ def render_sample(person: ClothedPerson, seed: int, size: int = 512,
     rng = np.random.default_rng([int(seed), 0xCA3E])
     v, f = person.vertices, person.faces
     cam = _make_camera(v, rng, size, camera)
-    normals = _vertex_normals(v, f)
+    from avatar.export import vertex_normals
+
+    normals = vertex_normals(v, f)
     white = np.full((len(v), 3), 255, np.uint8)
     ncol = np.clip(np.round((normals + 1.0) * 127.5), 0, 255).astype(np.uint8)
     cover, depth = _flat_pass(v, f, white, cam)

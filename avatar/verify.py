@@ -5,6 +5,33 @@ from __future__ import annotations
 import numpy as np
 
 
+def face_components(faces: np.ndarray) -> np.ndarray:
+    """Connected-component label of every face (faces sharing a vertex are connected).
+
+    Args:
+        faces: (F, 3) int.
+
+    Returns:
+        (F,) int64 labels, 0..C-1.
+    """
+    import scipy.sparse
+    from scipy.sparse.csgraph import connected_components
+
+    faces = np.asarray(faces, dtype=np.int64)
+    n = int(faces.max()) + 1 if len(faces) else 0
+    edges = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]]))
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    face_labels = labels[faces[:, 0]]
+    return np.unique(face_labels, return_inverse=True)[1].astype(np.int64)
+
+
+def largest_component(faces: np.ndarray) -> np.ndarray:
+    """(K,) int64 indices of the faces of the largest connected component of (F, 3) faces."""
+    labels = face_components(faces)
+    return np.flatnonzero(labels == np.bincount(labels).argmax())
+
+
 def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
     """Topology and sanity checks of a triangle mesh.
 
@@ -25,14 +52,7 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
     # Consistent winding: each directed edge appears once (its twin runs the other way).
     _, dcounts = np.unique(edges, axis=0, return_counts=True)
     winding = bool((dcounts == 1).all()) and edge_manifold
-    import scipy.sparse
-    from scipy.sparse.csgraph import connected_components
-
-    n = len(v)
-    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    used = np.unique(faces)
-    _, labels = connected_components(graph, directed=False)
-    components = len(np.unique(labels[used]))
+    components = int(face_components(faces).max()) + 1 if len(faces) else 0
     tri = v[faces]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     volume = float(np.einsum("ij,ij->i", tri[:, 0], cross).sum() / 6.0)

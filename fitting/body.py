@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
 from avatar.config import FitConfig
 from avatar.errors import FitError
+from avatar.export import vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -381,7 +382,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         t_stage = time.perf_counter()
         offsets = fit_offsets(vertices, model.faces, cam, silhouette, config)
         stage_seconds["offsets"] = time.perf_counter() - t_stage
-        normals = _vertex_normals(vertices, model.faces)
+        normals = vertex_normals(vertices, model.faces)
         vertices = vertices + offsets[:, None] * normals
     if not (np.isfinite(vertices).all() and np.isfinite([s, cx, cy]).all()):
         raise FitError("the body fit produced non-finite vertices; refusing to write a broken mesh")
@@ -398,12 +399,6 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
                     "offsets": config.iterations_offsets},
         offsets=offsets,
         seconds=time.perf_counter() - start, stage_seconds=stage_seconds)
-
-
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    from avatar.export import vertex_normals
-
-    return vertex_normals(vertices, faces)
 
 
 def _uniform_laplacian(faces: np.ndarray, n: int):
@@ -438,7 +433,7 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhoue
         (V,) float32 offsets in metres along the outward vertex normals.
     """
     n = len(vertices)
-    normals = torch.from_numpy(_vertex_normals(vertices, faces))
+    normals = torch.from_numpy(vertex_normals(vertices, faces))
     base = torch.from_numpy(vertices.astype(np.float32))
     lap = _uniform_laplacian(faces, n)
     lo, hi = -config.max_inset, config.max_offset

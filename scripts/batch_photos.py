@@ -53,15 +53,10 @@ def synthetic_photo(rng: np.random.Generator, size: int = 512) -> Image.Image:
 
     model = load_body_model()
     phen = torch.tensor(rng.uniform(0.15, 0.85, (1, 6)), dtype=torch.float32)
-    pose = model.identity_pose()
-    for name, scale in (("upperarm01.L", 0.5), ("upperarm01.R", 0.5), ("lowerarm01.L", 0.6),
-                        ("lowerarm01.R", 0.6), ("upperleg01.L", 0.3), ("upperleg01.R", 0.3),
-                        ("head", 0.2)):
-        rv = torch.tensor(rng.normal(0, scale, 3), dtype=torch.float32)
-        angle = torch.linalg.norm(rv)
-        k = rv / angle
-        kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        pose[0, model.bone(name), :3, :3] = torch.eye(3) + torch.sin(angle) * kx + (1 - torch.cos(angle)) * kx @ kx
+    pose = model.pose_from_rotvecs({
+        name: rng.normal(0, scale, 3) for name, scale in (
+            ("upperarm01.L", 0.5), ("upperarm01.R", 0.5), ("lowerarm01.L", 0.6),
+            ("lowerarm01.R", 0.6), ("upperleg01.L", 0.3), ("upperleg01.R", 0.3), ("head", 0.2))})
     with torch.no_grad():
         verts = model(phen, pose).vertices[0].numpy()
     palette = rng.integers(30, 230, (model.num_bones, 3))

@@ -10,17 +10,6 @@ from avatar.fitting.body import Camera
 from avatar.raster import face_id_buffer
 
 
-def rodrigues(rotvec) -> torch.Tensor:
-    """(3,) rotation vector -> (3, 3) rotation matrix."""
-    r = torch.as_tensor(rotvec, dtype=torch.float32)
-    theta = torch.linalg.norm(r)
-    if theta < 1e-9:
-        return torch.eye(3)
-    k = r / theta
-    kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return torch.eye(3) + torch.sin(theta) * kx + (1 - torch.cos(theta)) * kx @ kx
-
-
 def known_body(model: BodyModel, phenotypes: dict, pose: dict, camera: Camera):
     """Render detections of a known body.
 
@@ -32,9 +21,7 @@ def known_body(model: BodyModel, phenotypes: dict, pose: dict, camera: Camera):
         dict with keypoints (33, 2), visibility (33,), mask (H, W) bool, vertices (V, 3) world.
     """
     phen = torch.tensor([[phenotypes.get(n, 0.5) for n in PHENOTYPES]], dtype=torch.float32)
-    p = model.identity_pose()
-    for bone, rv in pose.items():
-        p[0, model.bone(bone), :3, :3] = rodrigues(rv)
+    p = model.pose_from_rotvecs(pose)
     with torch.no_grad():
         out = model(phen, p)
     verts = out.vertices[0].numpy()
