@@ -69,6 +69,21 @@ class FitConfig:
 
 
 @dataclass(frozen=True)
+class BodyNetConfig:
+    """The body network (pixel-aligned implicit surface over the fitted body)."""
+
+    enabled: bool = True  #: use the network where the plan allows and one is installed
+    network: str = "body_pifu"  #: registry name (``models/registry.json``)
+    resolution: int = 256  #: grid cells across the crop (the dense-grid equivalent)
+    coarse: int = 64  #: cells across the crop of the first, fully evaluated octree level
+    band: int = 1  #: coarse cells around the surface that are refined too
+    octree: bool = True  #: False: evaluate the dense grid (the reference procedure)
+    skip_outside_mask: bool = True  #: points outside the (dilated) silhouette are outside, unqueried
+    max_faces: int = 30_000  #: simplify the surface to about this many faces
+    threads: int = 2  #: onnxruntime threads
+
+
+@dataclass(frozen=True)
 class TextureConfig:
     """UV texture baking."""
 
@@ -102,6 +117,7 @@ class BuildConfig:
     detect: DetectConfig = field(default_factory=DetectConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     fit: FitConfig = field(default_factory=FitConfig)
+    body_network: BodyNetConfig = field(default_factory=BodyNetConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -116,6 +132,7 @@ PRESETS: dict[str, BuildConfig] = {
         preset="fast",
         fit=FitConfig(iterations_camera=25, iterations_full=50, silhouette_samples=500,
                       vertex_samples=1500),
+        body_network=BodyNetConfig(resolution=128, coarse=32, max_faces=15_000),
         texture=TextureConfig(size=512),
         render=RenderConfig(size=384),
     ),
@@ -124,6 +141,7 @@ PRESETS: dict[str, BuildConfig] = {
         preset="high",
         fit=FitConfig(iterations_camera=60, iterations_full=250, silhouette_size=256,
                       silhouette_samples=1500, vertex_samples=5000),
+        body_network=BodyNetConfig(resolution=512, coarse=64, max_faces=60_000),
         texture=TextureConfig(size=2048),
         render=RenderConfig(size=768),
     ),

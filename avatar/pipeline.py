@@ -123,6 +123,21 @@ def _versions() -> dict:
     return out
 
 
+def _available_stages(config: BuildConfig) -> frozenset[str]:
+    """The optional model stages installed for this config ("body_network")."""
+    from avatar.bodynet import available_networks
+
+    return frozenset({"body_network"}) if config.body_network.network in available_networks() \
+        else frozenset()
+
+
+def _network_sha(name: str) -> dict:
+    from avatar.bodynet import registry
+
+    files = registry().get(name, {}).get("files", {})
+    return {role: item["sha256"] for role, item in files.items() if role != "torch"}
+
+
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -135,7 +150,9 @@ def _ground(fit, model):
     offset = np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]])
     bones = fit.bone_transforms.copy()
     bones[:, :3, 3] += offset
+    naked = None if fit.body_vertices is None else (fit.body_vertices + offset).astype(np.float32)
     return replace(fit, vertices=(fit.vertices + offset).astype(np.float32), bone_transforms=bones,
+                   body_vertices=naked,
                    keypoints_3d=(fit.keypoints_3d + offset).astype(np.float32),
                    camera=fit.camera.translated(offset))
 
@@ -248,7 +265,9 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     chosen = detections.persons.index(person)
     done("detect")
 
-    plan = plan_scene(person, detections.image_size, config.plan, config.detect.keypoint_visibility)
+    plan = plan_scene(person, detections.image_size, config.plan, config.detect.keypoint_visibility,
+                      available=_available_stages(config),
+                      disabled=frozenset() if config.body_network.enabled else {"body_network"})
     done("plan")
 
     done("body_model")
@@ -256,13 +275,32 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                   model)
     done("body_fit")
 
-    joints, weights = top_k_weights(model.skin_indices, model.skin_weights, 4)
+    body_face_part = model.vertex_bone[model.faces[:, 0]]
+    surface = None
+    if plan.runs("body_network"):
+        from avatar.bodynet import (load_body_network, reconstruct_body,
+                                    transfer_skin_weights, transfer_surface_attributes)
+
+        network = load_body_network(config.body_network.network, config.body_network.threads)
+        surface = reconstruct_body(network, rgb, person.mask, fit.camera, fit.body_vertices,
+                                   model.faces, config.body_network)
+        done("body_network")
+        vertices, faces = surface.vertices.astype(np.float32), surface.faces
+        joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
+                                                model.skin_indices, model.skin_weights,
+                                                len(model.bone_labels))
+        uv, face_uv, face_part = transfer_surface_attributes(
+            vertices, faces, fit.vertices, model.faces, model.uv, model.face_uv, body_face_part)
+        done("rig")
+    else:
+        vertices, faces, uv, face_uv = fit.vertices, model.faces, model.uv, model.face_uv
+        joints, weights = top_k_weights(model.skin_indices, model.skin_weights, 4)
+        face_part = body_face_part
     skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                         transforms=fit.bone_transforms)
-    face_part = model.vertex_bone[model.faces[:, 0]]
-    texture = bake_texture(rgb, person.mask, fit.vertices, model.faces, model.uv, model.face_uv,
-                           face_part, fit.camera, head_part=model.bone("head"), config=config.texture)
-    mesh = AvatarMesh(vertices=fit.vertices, faces=model.faces, uv=texture.uv,
+    texture = bake_texture(rgb, person.mask, vertices, faces, uv, face_uv, face_part, fit.camera,
+                           head_part=model.bone("head"), config=config.texture)
+    mesh = AvatarMesh(vertices=vertices, faces=faces, uv=texture.uv,
                       face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
                       joints=joints, weights=weights)
     done("texture")
@@ -295,6 +333,9 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                 "camera": {"model": "orthographic", "scale_px_per_m": fit.camera.scale,
                            "cx": fit.camera.cx, "cy": fit.camera.cy},
                 "losses": fit.losses, "iterations": fit.iterations},
+        "body_network": None if surface is None else dict(
+            surface.report(), network=config.body_network.network,
+            sha256=_network_sha(config.body_network.network)),
         "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction},
         "mesh": checks,
         "skeleton": {"joints": len(skeleton.names), "influences": 4},

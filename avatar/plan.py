@@ -62,7 +62,8 @@ def _seen(person: Person, names, threshold: float) -> bool:
 
 
 def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig = PlanConfig(),
-               visibility: float = 0.5, available: frozenset[str] = frozenset()) -> ScenePlan:
+               visibility: float = 0.5, available: frozenset[str] = frozenset(),
+               disabled: frozenset[str] = frozenset()) -> ScenePlan:
     """Decide the stages for one person.
 
     Args:
@@ -71,6 +72,7 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
         config: thresholds.
         visibility: keypoint visibility threshold.
         available: names of the optional model stages installed ("body_network", "face").
+        disabled: names of the optional stages the configuration switches off.
 
     Returns:
         :class:`ScenePlan`.
@@ -104,6 +106,8 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
                          "face_closeup": "head and shoulders only: the body follows the priors"}[framing]))
     if framing == "face_closeup":
         stages.append(Stage("body_network", False, "face close-up: no body to reconstruct"))
+    elif "body_network" in disabled:
+        stages.append(Stage("body_network", False, "switched off in the configuration"))
     elif "body_network" not in available:
         stages.append(Stage("body_network", False, "no body network is installed in this release"))
     else:

@@ -49,6 +49,7 @@ import torch
 from avatar.bodymodel import PHENOTYPES, BodyModel
 from avatar.errors import MeshError
 from avatar.fitting.body import FITTED_BONES, Camera
+from avatar.surface import grid_surface, simplify as _simplify
 
 log = logging.getLogger(__name__)
 
@@ -847,52 +848,6 @@ def _grid_values(body: _BodyField, volumes, lo, h, shape, stride=4):
     return values.reshape(shape), int(len(flat))
 
 
-def _largest(faces: np.ndarray) -> np.ndarray:
-    """The faces of the largest connected component."""
-    from avatar.verify import largest_component
-
-    return faces[largest_component(faces)]
-
-
-def _drop_duplicate_faces(faces):
-    """Remove every face whose three vertices another face also uses (quadric decimation
-    occasionally folds a pocket flat into two coincident faces; removing both closes it)."""
-    key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return faces[counts[inverse.ravel()] == 1]
-
-
-def _collapse_short_edges(vertices, faces, min_length=1e-5, passes=5):
-    """Collapse edges shorter than ``min_length`` metres (quadric decimation leaves a few
-    micrometre edges, which loaders that weld vertices by rounded position would fuse)."""
-    v, f = np.array(vertices, np.float64), np.asarray(faces, np.int64)
-    for _ in range(passes):
-        e = np.unique(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1),
-                      axis=0)
-        short = e[np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) < min_length]
-        if not len(short):
-            break
-        target = np.arange(len(v))
-        used = np.zeros(len(v), bool)
-        for a, b in short:  # an independent set of edges per pass
-            if not (used[a] or used[b]):
-                used[a] = used[b] = True
-                target[b] = a
-                v[a] = 0.5 * (v[a] + v[b])
-        f = target[f]
-        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
-        f = _drop_duplicate_faces(f)
-        v, f = _compact(v, f)
-    return v, f
-
-
-def _compact(vertices, faces):
-    used = np.unique(faces)
-    remap = np.full(len(vertices), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces]
-
-
 def _pattern_colour(g: Garment, pos):
     """(N, 3) float colours of a garment at template rest positions pos (N, 3)."""
     c1 = np.asarray(g.colour, float)
@@ -930,10 +885,6 @@ def _extract_surface(body: _BodyField, volumes, resolution: int, seconds: dict):
     """Marching cubes of the union's implicit function -> (vertices, faces, grid spacing).
 
     The largest component, outward oriented."""
-    from skimage import measure
-
-    from avatar.verify import mesh_checks
-
     t0 = time.perf_counter()
     lo = body.v.min(axis=0) - body.max_off
     hi = body.v.max(axis=0) + body.max_off
@@ -945,39 +896,10 @@ def _extract_surface(body: _BodyField, volumes, resolution: int, seconds: dict):
     values, _ = _grid_values(body, volumes, lo, h, shape)
     seconds["grid"] = seconds.get("grid", 0.0) + time.perf_counter() - t0
     t0 = time.perf_counter()
-    # Keep every grid value at least 1% of a voxel from the level: marching-cubes vertices are
-    # then >= ~50 um apart (a value near 0 puts the vertices of all its edges on its node).
-    eps = 0.01 * h
-    values = np.where(np.abs(values) < eps, np.where(values < 0, -eps, eps), values)
-    verts, faces, _, _ = measure.marching_cubes(values.astype(np.float32), 0.0, spacing=(h, h, h),
-                                                allow_degenerate=False)
-    verts = verts.astype(np.float64) + lo
-    verts, faces = _compact(verts, _largest(faces.astype(np.int64)))
-    if mesh_checks(verts, faces)["volume_m3"] < 0:
-        faces = faces[:, ::-1].copy()
+    # Values at least 1% of a voxel from the level: vertices >= ~50 um apart.
+    verts, faces = grid_surface(values, lo, h, eps=0.01 * h)
     seconds["surface"] = seconds.get("surface", 0.0) + time.perf_counter() - t0
     return verts, faces, h
-
-
-def _simplify(verts, faces, target_faces: int):
-    """Quadric decimation to about ``target_faces``, or None if every try broke the surface.
-
-    Quadric decimation occasionally pinches two nearby sheets into a non-manifold edge;
-    another aggressiveness or target usually avoids it."""
-    import fast_simplification
-
-    from avatar.verify import mesh_checks
-
-    for agg, factor in ((7.0, 1.0), (3.0, 1.0), (7.0, 0.85)):
-        sv, sf = fast_simplification.simplify(verts, faces,
-                                              target_count=int(factor * target_faces), agg=agg)
-        sf = _drop_duplicate_faces(np.asarray(sf, np.int64))
-        sv, sf = _compact(np.asarray(sv, np.float64), _largest(sf))
-        sv, sf = _collapse_short_edges(sv, sf)
-        sc = mesh_checks(sv, sf)
-        if sc["watertight"] and sc["edge_manifold"] and sc["components"] == 1:
-            return sv, sf
-    return None
 
 
 def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: int = 160,

@@ -97,6 +97,8 @@ class BodyFit:
             photo): the initial orientation chosen from the keypoints.
         offsets: (V,) float32 metres, the displacement of each vertex along its normal that
             dresses the body in the silhouette's clothes and hair (0 where unconstrained).
+        body_vertices: (V, 3) float32 metres, world: the naked fitted body (``vertices``
+            without the offsets).
         losses: final values of each loss term.
         iterations: iterations run per stage.
         seconds: wall time of the fit.
@@ -116,6 +118,7 @@ class BodyFit:
     losses: dict = field(default_factory=dict)
     iterations: dict = field(default_factory=dict)
     offsets: np.ndarray | None = None
+    body_vertices: np.ndarray | None = None
     seconds: float = 0.0
     stage_seconds: dict = field(default_factory=dict)
 
@@ -377,6 +380,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         kp3 = out.keypoints[0].numpy()
         rv = (limits * torch.tanh(joints_raw / limits)).numpy()
     cam = Camera(s, cx, cy, w, h)
+    naked = vertices.astype(np.float32)
     offsets = np.zeros(len(vertices), np.float32)
     if config.iterations_offsets > 0:
         t_stage = time.perf_counter()
@@ -397,7 +401,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         pose=pose, camera=cam, facing=facing, losses=losses,
         iterations={"camera": config.iterations_camera, "full": config.iterations_full,
                     "offsets": config.iterations_offsets},
-        offsets=offsets,
+        offsets=offsets, body_vertices=naked,
         seconds=time.perf_counter() - start, stage_seconds=stage_seconds)
 
 

@@ -1,0 +1,379 @@
+"""Train the body network (models/pifu.py) on synthetic people, export it, register it.
+
+Three steps, each resumable and reproducible from its seed:
+
+    # 1. training samples: renders of avatar.synth people, crops, labelled 3D points
+    python scripts/train_body.py prepare --out data/body_train --subjects 240 --seed 0
+    python scripts/train_body.py prepare --out data/body_val --subjects 16 --seed 500000
+    # 2. training (the full network, and the baseline without body features)
+    python scripts/train_body.py train --data data/body_train --val data/body_val \
+        --variant full --minutes 30 --out runs/body_full
+    # 3. ONNX export + registry entry (models/weights/, models/registry.json)
+    python scripts/train_body.py export --run runs/body_full --name body_pifu
+
+The fitted body that conditions the network at run time is imitated in training by the true
+body under the clothes, perturbed (phenotypes, joint rotations, depth): the network learns the
+clothing residual, and to trust the body only as far as a fit deserves.
+
+Subject seeds: training 0..N-1, validation 500000+, the evaluation set (scripts/make_dataset.py)
+1000+: keep the training range below 1000 so the evaluation stays held out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+POINTS_NEAR = 3000  # sigma 1 cm
+POINTS_MID = 3000  # sigma 4 cm
+POINTS_UNIFORM = 2000  # uniform in the extraction volume
+RENDER_SIZE = 512
+
+
+def rotate_person(person, degrees: float):
+    """The ClothedPerson turned by ``degrees`` about +Y through its bounding-box centre."""
+    a = math.radians(degrees)
+    r = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    lo, hi = person.vertices.min(axis=0), person.vertices.max(axis=0)
+    c = 0.5 * (lo + hi)
+    c[1] = 0.0
+
+    def turn(p):
+        return ((np.asarray(p, np.float64) - c) @ r.T + c).astype(np.float32)
+
+    bones = np.array(person.bone_transforms, np.float64).copy()
+    bones[:, :3, :3] = r @ bones[:, :3, :3]
+    bones[:, :3, 3] = (bones[:, :3, 3] - c) @ r.T + c
+    return replace(person, vertices=turn(person.vertices), body_vertices=turn(person.body_vertices),
+                   keypoints_3d=turn(person.keypoints_3d), bone_transforms=bones.astype(np.float32)), turn
+
+
+def perturbed_body(spec, model, rng) -> np.ndarray:
+    """(V, 3) float32: the person's naked body with fit-like errors (phenotypes, joints)."""
+    import torch
+
+    from avatar.synth import pose_tensor
+
+    phen = np.clip(np.asarray(spec.phenotypes) + rng.normal(0, 0.06, 6), 0, 1)
+    pose = {}
+    for bone, rv in spec.pose:
+        sigma = 0.03 if bone == "root" else 0.12
+        pose[bone] = list(np.asarray(rv) + rng.normal(0, sigma, 3))
+    pose_t = model.pose_from_rotvecs(pose)
+    with torch.no_grad():
+        out = model(torch.tensor(phen[None], dtype=torch.float32), pose_t)
+    return out.vertices[0].numpy().astype(np.float32)
+
+
+def _jitter_mask(mask: np.ndarray, rng) -> np.ndarray:
+    """A segmentation-like mask: the true one, sometimes grown or shrunk by a pixel or two."""
+    import cv2
+
+    r = int(rng.integers(-2, 3)) if rng.random() < 0.6 else 0
+    if r == 0:
+        return mask
+    k = np.ones((2 * abs(r) + 1,) * 2, np.uint8)
+    op = cv2.dilate if r > 0 else cv2.erode
+    return op(mask.astype(np.uint8), k) > 0
+
+
+def make_sample(person, proxy_v, faces_body, seed: int, angle: float) -> dict:
+    """One training sample (a dict of arrays) of a person seen turned by ``angle`` degrees."""
+    import igl
+
+    from avatar.bodynet import BodyField, body_point_features, make_normaliser, network_image
+    from avatar.synth import occupancy_samples, render_sample
+
+    rng = np.random.default_rng([seed, int(angle * 10) % 36000, 0xB0D1])
+    turned, turn = rotate_person(person, angle)
+    proxy = turn(proxy_v)
+    # Fit-like depth error of the whole body.
+    proxy = proxy + np.array([0, 0, rng.normal(0, 0.02)], np.float32)
+    sample = render_sample(turned, seed, size=RENDER_SIZE, camera="ortho")
+    cam = sample.camera.fit_camera
+    mask = _jitter_mask(sample.mask, rng)
+    norm = make_normaliser(mask, cam, proxy)
+    image = network_image(sample.rgb, mask, norm, proxy, faces_body)
+    near, _ = occupancy_samples((turned.vertices, turned.faces), POINTS_NEAR, seed,
+                                near_sigma=0.01, uniform_fraction=0.0)
+    mid, _ = occupancy_samples((turned.vertices, turned.faces), POINTS_MID, seed + 7,
+                               near_sigma=0.04, uniform_fraction=0.0)
+    zq = norm.to_crop(proxy)[:, 2]
+    margin = 0.3 / norm.metres_per_unit
+    uni = np.stack((rng.uniform(-1, 1, POINTS_UNIFORM), rng.uniform(-1, 1, POINTS_UNIFORM),
+                    rng.uniform(zq.min() - margin, zq.max() + margin, POINTS_UNIFORM)), axis=1)
+    world = np.concatenate((near, mid, norm.to_world(uni)))
+    inside = igl.fast_winding_number(turned.vertices.astype(np.float64),
+                                     turned.faces.astype(np.int64), world) > 0.5
+    field = BodyField(proxy, faces_body)
+    return {
+        "rgbm": np.round(image[:4].transpose(1, 2, 0) * 255).astype(np.uint8),
+        "body_normal": np.round(image[4:].transpose(1, 2, 0) * 127).astype(np.int8),
+        "points": norm.to_crop(world), "body": body_point_features(field, world).astype(np.float16),
+        "inside": inside, "seed": seed, "angle": angle,
+        "metres_per_unit": norm.metres_per_unit,
+    }
+
+
+def _prepare_subject(args):
+    out, seed, views = args
+    Path(out).mkdir(parents=True, exist_ok=True)
+    target = Path(out) / f"{seed:06d}.npz"
+    if target.exists():
+        return seed, 0.0
+    import torch
+
+    torch.set_num_threads(1)
+    from avatar.bodymodel import load_body_model
+    from avatar.synth import clothed_mesh, sample_person
+
+    t0 = time.perf_counter()
+    model = load_body_model()
+    spec = sample_person(seed)
+    person = clothed_mesh(spec, model, resolution=128, target_faces=30_000)
+    rng = np.random.default_rng([seed, 0xA9])
+    proxy = perturbed_body(spec, model, rng)
+    angles = [0.0] + [float(rng.uniform(-180, 180)) for _ in range(views - 1)]
+    samples = [make_sample(person, proxy, model.faces, seed * 8 + k, a)
+               for k, a in enumerate(angles)]
+    arrays = {key: np.stack([s[key] for s in samples]) for key in samples[0]}
+    tmp = target.with_suffix(".part.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, target)
+    return seed, time.perf_counter() - t0
+
+
+def prepare(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(args.seed, args.seed + args.subjects))
+    tasks = [(str(out), s, args.views) for s in seeds]
+    start = time.perf_counter()
+    import multiprocessing
+
+    done = 0
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        for seed, secs in pool.imap_unordered(_prepare_subject, tasks):
+            done += 1
+            eta = (time.perf_counter() - start) / done * (len(tasks) - done)
+            print(f"[{done}/{len(tasks)}] subject {seed}: {secs:.1f} s  ETA {eta / 60:.1f} min",
+                  flush=True)
+    wall = time.perf_counter() - start
+    n = len(seeds) * args.views
+    (out / "meta.json").write_text(json.dumps({
+        "subjects": args.subjects, "seed": args.seed, "views": args.views, "samples": n,
+        "render_size": RENDER_SIZE, "points": POINTS_NEAR + POINTS_MID + POINTS_UNIFORM,
+        "wall_s": wall, "workers": args.workers}, indent=2))
+    print(f"{n} samples in {wall:.0f} s ({n / wall:.2f} samples/s with {args.workers} workers)")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+
+
+def load_samples(folder: Path) -> dict:
+    files = sorted(folder.glob("[0-9]*.npz"))
+    if not files:
+        raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
+    parts = [dict(np.load(f)) for f in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def to_tensors(data: dict, idx, n_points: int, rng, body_features: bool):
+    import torch
+
+    rgbm = torch.from_numpy(data["rgbm"][idx]).float().div_(255).permute(0, 3, 1, 2)
+    if body_features:
+        bn = torch.from_numpy(data["body_normal"][idx]).float().div_(127).permute(0, 3, 1, 2)
+        image = torch.cat((rgbm, bn), 1)
+    else:
+        image = rgbm
+    total = data["points"].shape[1]
+    pick = np.stack([rng.choice(total, n_points, replace=False) for _ in idx]) if n_points < total \
+        else np.tile(np.arange(total), (len(idx), 1))
+    rows = np.asarray(idx)[:, None]
+    points = torch.from_numpy(data["points"][rows, pick])
+    body = torch.from_numpy(data["body"][rows, pick].astype(np.float32))
+    if not body_features:
+        body = body[..., :0]
+    inside = torch.from_numpy(data["inside"][rows, pick].astype(np.float32))
+    return image, points, body, inside
+
+
+def evaluate_points(net, data, body_features: bool, batch: int = 8) -> dict:
+    """Point IoU and accuracy of the occupancy on every stored point of ``data``."""
+    import torch
+
+    inter = union = correct = total = 0
+    rng = np.random.default_rng(0)
+    with torch.no_grad():
+        for s in range(0, len(data["rgbm"]), batch):
+            idx = list(range(s, min(s + batch, len(data["rgbm"]))))
+            image, points, body, inside = to_tensors(data, idx, 10**9, rng, body_features)
+            pred = net(image, points, body) > 0
+            gt = inside > 0.5
+            inter += int((pred & gt).sum())
+            union += int((pred | gt).sum())
+            correct += int((pred == gt).sum())
+            total += gt.numel()
+    return {"iou": inter / max(union, 1), "accuracy": correct / max(total, 1)}
+
+
+def train(args) -> int:
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    from models.pifu import PifuConfig, PixelAlignedOccupancy
+
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_samples(Path(args.data))
+    val = load_samples(Path(args.val)) if args.val else None
+    config = PifuConfig(body_features=args.variant == "full")
+    net = PixelAlignedOccupancy(config)
+    params = sum(p.numel() for p in net.parameters())
+    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    n = len(data["rgbm"])
+    print(f"{n} training samples, {params:,} parameters, variant {args.variant}", flush=True)
+    log = []
+    start = time.perf_counter()
+    budget = args.minutes * 60.0
+    step = 0
+    while True:
+        elapsed = time.perf_counter() - start
+        if elapsed > budget or (args.steps and step >= args.steps):
+            break
+        frac = min(1.0, elapsed / budget)
+        lr = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        idx = rng.choice(n, args.batch, replace=False)
+        image, points, body, inside = to_tensors(data, idx, args.points, rng, config.body_features)
+        if rng.random() < 0.5:  # colour jitter: the photo's exposure and white balance
+            image = image.clone()
+            image[:, :3] = (image[:, :3] * torch.from_numpy(
+                rng.uniform(0.75, 1.25, (args.batch, 3, 1, 1))).float()).clamp_(0, 1)
+        logits = net(image, points, body)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, inside)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % 50 == 0:
+            entry = {"step": step, "seconds": round(time.perf_counter() - start, 1),
+                     "loss": float(loss), "lr": lr}
+            if val is not None and step % args.val_every == 0:
+                net.eval()
+                entry["val"] = evaluate_points(net, val, config.body_features)
+                net.train()
+            log.append(entry)
+            print(json.dumps(entry), flush=True)
+            torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
+                       out / "checkpoint.pt")
+    net.eval()
+    final = {"steps": step, "seconds": time.perf_counter() - start,
+             "train_subset": evaluate_points(net, {k: v[:32] for k, v in data.items()},
+                                             config.body_features)}
+    if val is not None:
+        final["val"] = evaluate_points(net, val, config.body_features)
+    torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
+               out / "checkpoint.pt")
+    meta = {"variant": args.variant, "config": config.to_dict(), "parameters": params,
+            "data": str(args.data), "data_meta": json.loads((Path(args.data) / "meta.json").read_text())
+            if (Path(args.data) / "meta.json").exists() else None,
+            "val": str(args.val), "seed": args.seed, "batch": args.batch, "points": args.points,
+            "lr": args.lr, "minutes": args.minutes, "threads": args.threads, "final": final,
+            "log": log}
+    (out / "train.json").write_text(json.dumps(meta, indent=2))
+    print(json.dumps(final), flush=True)
+    return 0
+
+
+def export(args) -> int:
+    import hashlib
+
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    from models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
+
+    run = Path(args.run)
+    ckpt = torch.load(run / "checkpoint.pt", map_location="cpu")
+    config = PifuConfig.from_dict(ckpt["config"])
+    net = PixelAlignedOccupancy(config)
+    net.load_state_dict(ckpt["state_dict"])
+    weights = ROOT / "models" / "weights"
+    weights.mkdir(parents=True, exist_ok=True)
+    enc, qry = weights / f"{args.name}_encoder.onnx", weights / f"{args.name}_query.onnx"
+    export_onnx(net, enc, qry)
+    pt = weights / f"{args.name}.pt"
+    torch.save({"config": config.to_dict(), "state_dict": net.state_dict()}, pt)
+    meta = json.loads((run / "train.json").read_text())
+    sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
+    reg_path = ROOT / "models" / "registry.json"
+    registry = json.loads(reg_path.read_text()) if reg_path.exists() else {}
+    registry[args.name] = {
+        "kind": "body",
+        "description": "pixel-aligned implicit body network"
+                       + (" conditioned on the fitted body" if config.body_features
+                          else " without body features (baseline)"),
+        "files": {role: {"file": f"weights/{p.name}", "sha256": sha(p), "bytes": p.stat().st_size}
+                  for role, p in (("encoder", enc), ("query", qry), ("torch", pt))},
+        "config": config.to_dict(),
+        "training": {k: meta[k] for k in ("variant", "parameters", "seed", "batch", "points", "lr",
+                                          "minutes", "threads", "data_meta")},
+        "metrics": meta["final"],
+        "command": "python scripts/train_body.py train " + " ".join(
+            f"--{k} {meta[k]}" for k in ("variant", "minutes", "batch", "points", "lr", "seed")),
+    }
+    reg_path.write_text(json.dumps(registry, indent=2) + "\n")
+    print(json.dumps(registry[args.name], indent=2))
+    return 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("prepare", help="render and label training samples")
+    p.add_argument("--out", required=True)
+    p.add_argument("--subjects", type=int, default=240)
+    p.add_argument("--views", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    t = sub.add_parser("train", help="train one variant")
+    t.add_argument("--data", required=True)
+    t.add_argument("--val", default=None)
+    t.add_argument("--variant", choices=("full", "nobody"), default="full")
+    t.add_argument("--out", required=True)
+    t.add_argument("--minutes", type=float, default=30.0)
+    t.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: time only)")
+    t.add_argument("--batch", type=int, default=4)
+    t.add_argument("--points", type=int, default=2048)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--val-every", type=int, default=500)
+    e = sub.add_parser("export", help="ONNX export and registry entry")
+    e.add_argument("--run", required=True)
+    e.add_argument("--name", required=True)
+    args = parser.parse_args()
+    return {"prepare": prepare, "train": train, "export": export}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""The body-network stage: octree against dense evaluation, surfaces, frames, transfer, ONNX."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from avatar.bodynet import (SDF_RANGE_M, BodyField, CropFrame, Normaliser, OnnxBodyNetwork,
+                            TorchBodyNetwork, crop_frame, crop_image, reconstruct_body,
+                            transfer_skin_weights, transfer_surface_attributes)
+from avatar.config import BodyNetConfig
+from avatar.surface import dense_grid, grid_surface, is_clean, octree_grid
+from avatar.verify import mesh_checks
+
+
+def _icosphere(radius=0.3, subdivisions=4, centre=(0, 0, 0)):
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(s.vertices) + np.asarray(centre), np.asarray(s.faces, np.int64)
+
+
+def _spheres_function(cells, lo, h):
+    """Two spheres; the small one is thinner than a coarse cell (0.32), but holds a coarse
+    grid point, so the coarse level sees it."""
+    def value(idx):
+        p = lo + idx * h
+        a = 0.6 - np.linalg.norm(p - [0.0, 0.0, 0.0], axis=1)
+        b = 0.15 - np.linalg.norm(p - [0.92, 0.28, -0.04], axis=1)  # on a coarse point
+        return np.maximum(a, b).astype(np.float32)
+    return value
+
+
+def test_octree_matches_dense_grid_where_it_matters():
+    cells, levels, h = (12, 10, 10), 3, 0.04
+    lo = np.array([-1.0, -1.0, -1.0])
+    fn = _spheres_function(cells, lo, h)
+    oct_ = octree_grid(fn, cells, levels, band=1)
+    dense = dense_grid(fn, tuple(c * 2 ** levels for c in cells))
+    assert oct_.values.shape == dense.values.shape
+    assert (np.sign(oct_.values) == np.sign(dense.values)).all()
+    v1, f1 = grid_surface(oct_.values, lo, h)
+    v2, f2 = grid_surface(dense.values, lo, h)
+    # The same zero crossings: the same marching-cubes mesh, vertex for vertex.
+    assert len(f1) == len(f2)
+    np.testing.assert_allclose(np.sort(v1, axis=0), np.sort(v2, axis=0), atol=1e-6)
+    assert oct_.queries < dense.queries / 4
+    assert oct_.points == dense.points == int(np.prod([c * 8 + 1 for c in cells]))
+
+
+def test_grid_surface_of_a_sphere_is_clean_and_the_right_size():
+    n, h = 64, 2.0 / 64
+    lo = np.full(3, -1.0)
+    idx = np.stack(np.meshgrid(*[np.arange(n + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    values = (0.5 - np.linalg.norm(lo + idx * h, axis=1)).reshape((n + 1,) * 3)
+    v, f = grid_surface(values, lo, h)
+    checks = mesh_checks(v, f)
+    assert checks["watertight"] and checks["components"] == 1
+    assert checks["volume_m3"] == pytest.approx(4 / 3 * np.pi * 0.5 ** 3, rel=0.01)
+    with pytest.raises(Exception, match="empty or fills"):
+        grid_surface(-np.ones((4, 4, 4)), lo, h)
+
+
+def test_normaliser_round_trip_and_pixel_alignment():
+    frame = CropFrame(cx=300.0, cy=260.0, half=220.0, size=256)
+    norm = Normaliser(scale=250.0, cam_cx=310.0, cam_cy=400.0, frame=frame, z_ref=0.1)
+    p = np.random.default_rng(0).normal(0, 0.5, (100, 3))
+    np.testing.assert_allclose(norm.to_world(norm.to_crop(p)), p, atol=1e-5)
+    # The crop centre is the window centre in photo pixels.
+    u, v = frame.cx, frame.cy
+    world = np.array([[(u - 310.0) / 250.0, -(v - 400.0) / 250.0, 0.1]])
+    np.testing.assert_allclose(norm.to_crop(world), [[0, 0, 0]], atol=1e-6)
+    assert norm.metres_per_unit == pytest.approx(220.0 / 250.0)
+
+
+def test_crop_image_puts_the_mask_in_the_middle():
+    mask = np.zeros((400, 600), bool)
+    mask[100:300, 350:450] = True
+    frame = crop_frame(mask, size=128)
+    crop = crop_image(mask.astype(np.uint8) * 255, frame)
+    ys, xs = np.nonzero(crop > 127)
+    assert abs(xs.mean() - 63.5) < 1.0 and abs(ys.mean() - 63.5) < 1.0
+    # the long side fills 1 / margin of the crop
+    assert (ys.max() - ys.min() + 1) == pytest.approx(128 / 1.12, abs=2)
+    with pytest.raises(Exception, match="mask is empty"):
+        crop_frame(np.zeros((10, 10), bool))
+
+
+def test_body_field_of_a_sphere():
+    v, f = _icosphere(0.3, subdivisions=5)
+    field = BodyField(v, f, spacing=0.01)
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = rng.uniform(0.1, 0.8, 500)
+    sdf, normal = field.query(d * r[:, None])
+    inner = r < 0.4  # inside the grid (10 cm margin): trilinear reads of the distance
+    np.testing.assert_allclose(sdf[inner], r[inner] - 0.3, atol=4e-3)
+    # beyond it: an upper bound (1-Lipschitz), already past the features' clip range
+    assert (sdf[~inner] >= r[~inner] - 0.3 - 4e-3).all() and (sdf[~inner] > 0.09).all()
+    near = inner & (r > 0.15)
+    assert (np.einsum("ij,ij->i", normal[near], d[near]) > 0.99).all()
+
+
+class _OffsetBody:
+    """An analytic 'network': inside where the body's signed distance is below 2 cm."""
+
+    body_features, input_size = True, 128
+
+    def encode(self, image):
+        assert image.shape == (7, 128, 128) and np.isfinite(image).all()
+        return np.zeros((1, 1, 1, 1), np.float32), np.zeros((1, 1, 1, 1), np.float32)
+
+    def query(self, feats, points, body):
+        return (-(body[:, 0] * SDF_RANGE_M - 0.02) * 200.0).astype(np.float32)
+
+
+class _Cam:
+    scale, cx, cy = 200.0, 200.0, 200.0
+
+
+def test_reconstruct_body_of_an_analytic_network_gives_the_offset_surface():
+    from avatar.metrics import chamfer
+
+    v, f = _icosphere(0.4, subdivisions=4)
+    mask = np.zeros((400, 400), bool)
+    yy, xx = np.mgrid[:400, :400]
+    mask[(xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (0.42 * 200) ** 2] = True
+    rgb = np.zeros((400, 400, 3), np.uint8)
+    config = BodyNetConfig(resolution=128, coarse=32, max_faces=8000)
+    surf = reconstruct_body(_OffsetBody(), rgb, mask, _Cam(), v, f, config)
+    assert is_clean(surf.vertices, surf.faces)
+    assert len(surf.faces) <= 1.2 * 8000
+    radius = np.linalg.norm(surf.vertices, axis=1)
+    assert abs(np.median(radius) - 0.42) < 0.005
+    target_v, target_f = _icosphere(0.42, subdivisions=5)
+    assert chamfer(surf.vertices, surf.faces, target_v, target_f) < 0.005
+    dense = reconstruct_body(_OffsetBody(), rgb, mask, _Cam(), v, f,
+                             BodyNetConfig(resolution=128, coarse=32, max_faces=8000, octree=False))
+    assert surf.queries * 4 < dense.queries
+    assert surf.grid_points == dense.grid_points
+
+
+def test_skin_weight_transfer_on_the_body_itself(body_model):
+    m = body_model
+    phen = torch.full((1, 6), 0.5)
+    v = m(phen, m.identity_pose()).vertices[0].numpy().astype(np.float64)
+    j, w = transfer_skin_weights(v, m.faces, v, m.faces, m.skin_indices, m.skin_weights,
+                                 len(m.bone_labels), smooth_iterations=0)
+    from avatar.rig import top_k_weights
+
+    j0, w0 = top_k_weights(m.skin_indices, m.skin_weights, 4)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-5)
+    # Each vertex is its own closest point: the same dominant joint almost everywhere.
+    assert (j[:, 0] == j0[:, 0]).mean() > 0.98
+    j2, w2 = transfer_skin_weights(v * 1.02, m.faces, v, m.faces, m.skin_indices,
+                                   m.skin_weights, len(m.bone_labels))
+    assert np.isfinite(w2).all() and (w2 >= 0).all()
+    np.testing.assert_allclose(w2.sum(axis=1), 1.0, atol=1e-5)
+    uv, face_uv, part = transfer_surface_attributes(v, m.faces, v, m.faces, m.uv, m.face_uv,
+                                                    m.vertex_bone[m.faces[:, 0]])
+    assert uv.shape == (3 * len(m.faces), 2) and face_uv.shape == m.faces.shape
+    assert (part == m.vertex_bone[m.faces[:, 0]]).mean() > 0.98
+    # On the body itself the transferred UVs are the body's.
+    assert np.median(np.abs(uv[face_uv] - m.uv[m.face_uv])) < 1e-6
+
+
+def test_onnx_export_matches_torch(tmp_path):
+    pytest.importorskip("onnx", reason="ONNX export needs the onnx package (the test extra)")
+    from models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
+
+    torch.manual_seed(0)
+    for body in (True, False):
+        cfg = PifuConfig(input_size=64, body_features=body, widths=(8, 8, 16, 16),
+                         half_channels=8, quarter_channels=8, mlp=(16, 16))
+        net = PixelAlignedOccupancy(cfg).eval()
+        export_onnx(net, tmp_path / "enc.onnx", tmp_path / "qry.onnx")
+        onnx_net = OnnxBodyNetwork(tmp_path / "enc.onnx", tmp_path / "qry.onnx", cfg.to_dict(), 1)
+        torch_net = TorchBodyNetwork(net)
+        rng = np.random.default_rng(0)
+        image = rng.random((cfg.image_channels, 64, 64)).astype(np.float32)
+        points = rng.uniform(-1, 1, (3000, 3)).astype(np.float32)
+        feats = rng.uniform(-1, 1, (3000, 4)).astype(np.float32) if body else None
+        a, b = onnx_net.encode(image), torch_net.encode(image)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-4)
+        np.testing.assert_allclose(onnx_net.query(a, points, feats, chunk=1000),
+                                   torch_net.query(b, points, feats), atol=1e-4)
