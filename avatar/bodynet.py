@@ -423,6 +423,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         BodyNetworkError: no surface, or not one clean component.
     """
     from avatar.surface import dense_grid, grid_surface, is_clean, octree_grid, simplify
+    from avatar.verify import mesh_checks
 
     seconds = {}
     t = time.perf_counter()
@@ -432,33 +433,42 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     feats = network.encode(image)
     seconds["encode"] = time.perf_counter() - t
     t = time.perf_counter()
-    field_ = BodyField(body_vertices, body_faces) if use_body else None
+    field_ = BodyField(body_vertices, body_faces)
     seconds["body_field"] = time.perf_counter() - t
 
     t = time.perf_counter()
     res = int(config.resolution)
     h = 2.0 / res  # crop units per cell
-    zq = norm.to_crop(body_vertices)[:, 2]
+    bq = norm.to_crop(body_vertices)
     margin = DEPTH_MARGIN_M / norm.metres_per_unit
-    z_lo, z_hi = zq.min() - margin, zq.max() + margin
+    # The crop, grown to hold the whole fitted body where the photo cuts the person off.
+    lo = np.minimum([-1.0, -1.0, bq[:, 2].min() - margin], bq.min(axis=0) - 0.05)
+    hi = np.maximum([1.0, 1.0, bq[:, 2].max() + margin], bq.max(axis=0) + 0.05)
     coarse = max(2, int(config.coarse))
     levels = max(0, int(round(math.log2(max(res // coarse, 1)))))
     coarse_h = h * 2 ** levels
-    nz = int(math.ceil((z_hi - z_lo) / coarse_h))
-    cells = (res // 2 ** levels, res // 2 ** levels, nz)
-    lo = np.array([-1.0, -1.0, z_lo])
+    cells = tuple(int(math.ceil((hi[i] - lo[i]) / coarse_h)) for i in range(3))
     s = norm.frame.size
     crop_mask = crop_image(mask.astype(np.uint8) * 255, norm.frame) > 64
     crop_mask = cv2.dilate(crop_mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    photo_h, photo_w = mask.shape
+    f = norm.frame
+    # Beyond the photo's edges the image says nothing: the fitted body stands in there.
+    body_logit = 40.0 * norm.metres_per_unit  # logit slope per crop unit of body distance
 
     def evaluate(idx: np.ndarray) -> np.ndarray:
         q = lo + idx * h
         out = np.full(len(q), OUTSIDE_LOGIT, np.float32)
+        u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
+        in_photo = (u >= 0) & (u < photo_w) & (v >= 0) & (v < photo_h)
+        if (~in_photo).any():
+            sdf, _ = field_.query(norm.to_world(q[~in_photo]))
+            out[~in_photo] = np.clip(-body_logit * sdf / norm.metres_per_unit, -8, 8)
+        ask = in_photo
         if config.skip_outside_mask:
             px = np.clip(((q[:, :2] + 1.0) * 0.5 * s).astype(np.int64), 0, s - 1)
-            ask = crop_mask[px[:, 1], px[:, 0]]
-        else:
-            ask = np.ones(len(q), bool)
+            in_crop = (np.abs(q[:, 0]) < 1) & (np.abs(q[:, 1]) < 1)
+            ask = ask & in_crop & crop_mask[px[:, 1], px[:, 0]]
         if ask.any():
             qa = q[ask].astype(np.float32)
             body = body_point_features(field_, norm.to_world(qa)) if use_body else None
@@ -478,28 +488,38 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     t = time.perf_counter()
     # One layer of outside around the grid: the surface is closed even where the person
     # leaves the crop.
-    values = np.pad(grid.values, 1, constant_values=OUTSIDE_LOGIT)
+    inside = grid.values > 0
+    if not inside.any():
+        raise BodyNetworkError("the body network found no surface: is the person visible in "
+                               "the photo?")
+    # Marching cubes only over the occupied box (+1 cell), padded with one layer of outside
+    # so the surface is closed even where the person leaves the crop.
+    box_lo = np.maximum(np.argwhere(inside).min(axis=0) - 1, 0)
+    box_hi = np.minimum(np.argwhere(inside).max(axis=0) + 2, inside.shape)
+    sub = grid.values[tuple(slice(a, b) for a, b in zip(box_lo, box_hi))]
+    values = np.pad(sub, 1, constant_values=OUTSIDE_LOGIT)
     try:
-        vq, f = grid_surface(values, lo - h, h)
+        vq, faces = grid_surface(values, lo + (box_lo - 1) * h, h)
     except MeshError as exc:
         raise BodyNetworkError(f"the body network found no surface ({exc}): is the person "
                                "visible in the photo?") from exc
     v = norm.to_world(vq)
+    faces = faces[:, ::-1].copy()  # the crop frame's y runs down: a reflection of the world
     seconds["surface"] = time.perf_counter() - t
     t = time.perf_counter()
     simplified = False
-    if len(f) > 1.2 * config.max_faces:
-        out = simplify(v, f, int(config.max_faces))
+    if len(faces) > 1.2 * config.max_faces:
+        out = simplify(v, faces, int(config.max_faces))
         if out is not None:
-            v, f = out
+            v, faces = out
             simplified = True
     seconds["simplify"] = time.perf_counter() - t
-    if not is_clean(v, f):
+    if not is_clean(v, faces) or mesh_checks(v, faces)["volume_m3"] <= 0:
         raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
                                "component; nothing was written")
     voxel = h * norm.metres_per_unit
     # Queries of the final grid count once: the octree asks each point at most once.
-    return BodySurface(vertices=v, faces=f, queries=counter[0], grid_points=grid.points,
+    return BodySurface(vertices=v, faces=faces, queries=counter[0], grid_points=grid.points,
                        levels=grid.levels, resolution=res, voxel_m=float(voxel),
                        simplified=simplified, seconds=seconds)
 

@@ -41,6 +41,9 @@ class BuildResult:
         renders: name -> (H, W, 3) uint8 verification images.
         outputs: file name -> path of every file written (empty when ``out_dir`` is None).
         files: file name -> bytes of every output (what ``outputs`` holds, or would).
+        fit: the :class:`~avatar.fitting.body.BodyFit` (world frame, grounded) the avatar
+            was built on.
+        mask: (H, W) bool, the person mask used (at the processed image's size).
     """
 
     mesh: AvatarMesh
@@ -48,6 +51,8 @@ class BuildResult:
     renders: dict
     outputs: dict
     files: dict
+    fit: object = None
+    mask: np.ndarray | None = None
 
 
 def safe_name(stem: str) -> str:
@@ -354,7 +359,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         from avatar.export import write_files
 
         outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
-    return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files)
+    return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files,
+                       fit=fit, mask=person.mask)
 
 
 def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,

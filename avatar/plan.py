@@ -106,6 +106,9 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
                          "face_closeup": "head and shoulders only: the body follows the priors"}[framing]))
     if framing == "face_closeup":
         stages.append(Stage("body_network", False, "face close-up: no body to reconstruct"))
+    elif framing == "upper_body":
+        stages.append(Stage("body_network", False, "legs out of frame or hidden: the body network "
+                            "is trained on whole-body views; the fitted body is used"))
     elif "body_network" in disabled:
         stages.append(Stage("body_network", False, "switched off in the configuration"))
     elif "body_network" not in available:

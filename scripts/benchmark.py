@@ -32,8 +32,14 @@ def configurations():
         base = preset(name)
         base = dataclasses.replace(base, render=dataclasses.replace(base.render, enabled=False))
         out[name] = base
-        out[f"{name} -offsets"] = dataclasses.replace(
-            base, fit=dataclasses.replace(base.fit, iterations_offsets=0))
+        out[f"{name} -network"] = dataclasses.replace(
+            base, body_network=dataclasses.replace(base.body_network, enabled=False))
+        out[f"{name} -network -offsets"] = dataclasses.replace(
+            out[f"{name} -network"], fit=dataclasses.replace(base.fit, iterations_offsets=0))
+        if name == "balanced":  # the dense reference grid of the same network (slow)
+            out[f"{name} dense"] = dataclasses.replace(
+                base, body_network=dataclasses.replace(base.body_network, octree=False,
+                                                       skip_outside_mask=False))
     return out
 
 

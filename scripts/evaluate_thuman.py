@@ -13,11 +13,14 @@ mean depth, since an orthographic photo fixes none), then scored against the sca
   difference over all pixels, summed over the four views.
 * F-score at 1 cm.
 
-Methods: ``avatar`` (the chosen preset), ``fitted-body`` (the same without the clothing
-offsets: the naked fitted Anny body), and two references that need no photo: ``gt-mc`` (the
-scan itself through marching cubes at ``--mc-resolution``: the discretisation floor) and,
-where ``DATA/fits/<id>/body.obj`` exists, ``gt-body`` (the true naked body under the clothes:
-what a perfect body-only fit could reach).
+Methods, all on the same body fit of each view: ``avatar`` (the chosen preset's build, with
+the body network when one is installed), ``network-no-body`` (the body network trained without
+body-relative features, when ``<network>_nobody`` is installed), ``fit+offsets`` (the fitted body
+with its silhouette offsets: the avatar without a body network), ``fitted-body`` (the naked
+fitted Anny body), and two references that need no photo: ``gt-mc`` (the scan itself through
+marching cubes at ``--mc-resolution``: the discretisation floor) and, where
+``DATA/fits/<id>/body.obj`` exists, ``gt-body`` (the true naked body under the clothes: what a
+perfect body-only fit could reach).
 
 Writes ``OUT/subjects/<id>.json`` (resumable: done subjects are skipped), ``OUT/results.csv``,
 ``OUT/report.md`` and ``OUT/report.png``, with provenance (git revision, config, weights).
@@ -163,27 +166,56 @@ def evaluate_subject(data: Path, sid: str, views, config, mc_resolution: int) ->
     mv, mf = marching_cubes_reference(v, f, mc_resolution)
     result["references"]["gt-mc"] = dict(score(mv, mf, v, f, seed=0),
                                          seconds=time.perf_counter() - t)
-    naked = dataclasses.replace(config, fit=dataclasses.replace(config.fit, iterations_offsets=0))
+    from avatar.bodymodel import load_body_model
+
+    faces = load_body_model().faces
+    baseline = _baseline_network(config)
     for angle in views:
         rgba = render_view(v, f, colours, angle, seed=int(angle))
         gt_rot = v @ rotation_y(angle).T
         per_method = {}
-        for method, cfg in (("avatar", config), ("fitted-body", naked)):
+        t = time.perf_counter()
+        try:
+            built = avatar.build(rgba, None, config, name=sid)
+        except avatar.errors.AvatarError as exc:
+            result["views"][str(int(angle))] = {"avatar": {"error": f"{type(exc).__name__}: {exc}"}}
+            continue
+        seconds = time.perf_counter() - t
+        camera = built.report["fit"]["camera"]
+        fit = built.fit
+        # One fit, every method: the build's avatar, the fit alone, and the baseline network.
+        candidates = {"avatar": (built.mesh.vertices, built.mesh.faces, seconds),
+                      "fit+offsets": (fit.vertices, faces, None),
+                      "fitted-body": (fit.body_vertices, faces, None)}
+        if baseline is not None:
+            from avatar.bodynet import reconstruct_body
+
             t = time.perf_counter()
             try:
-                built = avatar.build(rgba, None, cfg, name=sid)
+                surf = reconstruct_body(baseline, rgba[..., :3], built.mask, fit.camera,
+                                        fit.body_vertices, faces, config.body_network)
+                candidates["network-no-body"] = (surf.vertices, surf.faces,
+                                                 time.perf_counter() - t)
             except avatar.errors.AvatarError as exc:
-                per_method[method] = {"error": f"{type(exc).__name__}: {exc}"}
-                continue
-            seconds = time.perf_counter() - t
-            pv = to_scan_frame(built.mesh.vertices.astype(np.float64),
-                               built.report["fit"]["camera"], angle, gt_rot)
-            per_method[method] = dict(score(pv, built.mesh.faces, v, f, seed=int(angle)),
-                                      seconds=seconds,
-                                      silhouette_iou=built.report["verify"]["silhouette_iou"])
+                per_method["network-no-body"] = {"error": f"{type(exc).__name__}: {exc}"}
+        for method, (mv, mf, secs) in candidates.items():
+            pv = to_scan_frame(np.asarray(mv, np.float64), camera, angle, gt_rot)
+            per_method[method] = dict(score(pv, mf, v, f, seed=int(angle)), seconds=secs)
+        per_method["avatar"]["silhouette_iou"] = built.report["verify"]["silhouette_iou"]
+        per_method["avatar"]["body_network"] = built.report.get("body_network")
         result["views"][str(int(angle))] = per_method
     result["seconds"] = time.perf_counter() - t0
     return result
+
+
+def _baseline_network(config):
+    """The body network trained without body features (``<name>_nobody``), when installed."""
+    from avatar.bodynet import available_networks, load_body_network
+
+    name = f"{config.body_network.network}_nobody"
+    if name not in available_networks():
+        return None
+    return load_body_network(name, config.body_network.threads)
 
 
 def _worker(args):
@@ -233,7 +265,8 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
         for k in (*METRICS, "seconds"):
             vals = [r[k] for r in good if r.get(k) is not None]
             table[name][k] = float(np.mean(vals)) if vals else None
-    order = [m for m in ("avatar", "fitted-body", "gt-body", "gt-mc") if m in table]
+    order = [m for m in ("avatar", "network-no-body", "fit+offsets", "fitted-body", "gt-body",
+                         "gt-mc") if m in table]
     lines = ["# THuman-layout evaluation", "",
              f"Data: `{provenance['data']}`, {len(ids)} subjects, views {provenance['views']}, "
              f"preset `{provenance['preset']}`; git {provenance['git']}; {provenance['date']}.",
@@ -248,8 +281,11 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
         lines.append(f"| {name} | {t['n']} | {t['failed']} | {fmt(t['chamfer_icon'])} | "
                      f"{fmt(t['p2s_icon'])} | {fmt(t['normal'], 4)} | {fmt(t['fscore'])} | "
                      f"{fmt(t['chamfer_icon_icp'])} | {fmt(t['p2s_icon_icp'])} | {fmt(t['seconds'], 2)} |")
-    lines += ["", "Methods: `avatar`: the full build; `fitted-body`: the same fit without the "
-              "clothing offsets (the naked Anny body); `gt-body`: the true body under the clothes "
+    lines += ["", "Methods: `avatar`: the full build (with the body network when installed); "
+              "`network-no-body`: the same network architecture trained without the body-relative "
+              "features, on the same fit; `fit+offsets`: the fitted body with its silhouette "
+              "offsets (the avatar without a body network); `fitted-body`: the naked fitted Anny "
+              "body; `gt-body`: the true body under the clothes "
               "(no photo involved: the best a body-only method could do); `gt-mc`: the scan "
               "itself through marching cubes (the discretisation floor).", "",
               "Provenance: " + json.dumps({k: provenance[k] for k in ("config_sha256", "weights",
@@ -265,11 +301,12 @@ def _plot(table: dict, order, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for ax, key, label in zip(axes, ("chamfer_icon", "p2s_icon", "normal"),
                               ("Chamfer (ICON cm)", "P2S (ICON cm)", "Normal error")):
         vals = [table[m][key] or 0.0 for m in order]
-        ax.bar(order, vals, color=["#d9534f", "#f0ad4e", "#5bc0de", "#5cb85c"][:len(order)])
+        ax.bar(order, vals, color=["#d9534f", "#9b59b6", "#f0ad4e", "#e67e22", "#5bc0de",
+                                   "#5cb85c"][:len(order)])
         ax.set_title(label)
         ax.tick_params(axis="x", rotation=20)
         for i, val in enumerate(vals):

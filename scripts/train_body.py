@@ -11,9 +11,9 @@ Three steps, each resumable and reproducible from its seed:
     # 3. ONNX export + registry entry (models/weights/, models/registry.json)
     python scripts/train_body.py export --run runs/body_full --name body_pifu
 
-The fitted body that conditions the network at run time is imitated in training by the true
-body under the clothes, perturbed (phenotypes, joint rotations, depth): the network learns the
-clothing residual, and to trust the body only as far as a fit deserves.
+The fitted body that conditions the network is, in training as at run time, a real body fit
+(to the render's true keypoints with detector-like noise, and its mask): the network learns the
+clothing residual over the fit, and to trust the fit only as far as a fit deserves.
 
 Subject seeds: training 0..N-1, validation 500000+, the evaluation set (scripts/make_dataset.py)
 1000+: keep the training range below 1000 so the evaluation stays held out.
@@ -59,21 +59,19 @@ def rotate_person(person, degrees: float):
                    keypoints_3d=turn(person.keypoints_3d), bone_transforms=bones.astype(np.float32)), turn
 
 
-def perturbed_body(spec, model, rng) -> np.ndarray:
-    """(V, 3) float32: the person's naked body with fit-like errors (phenotypes, joints)."""
-    import torch
+def mediapipe_keypoints(sample, rng, noise_px: float = 2.0):
+    """(33, 2) pixels and (33,) visibility in MediaPipe's layout from a sample's true keypoints
+    (with detector-like noise; keypoints outside the frame are invisible)."""
+    from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT
 
-    from avatar.synth import pose_tensor
-
-    phen = np.clip(np.asarray(spec.phenotypes) + rng.normal(0, 0.06, 6), 0, 1)
-    pose = {}
-    for bone, rv in spec.pose:
-        sigma = 0.03 if bone == "root" else 0.12
-        pose[bone] = list(np.asarray(rv) + rng.normal(0, sigma, 3))
-    pose_t = model.pose_from_rotvecs(pose)
-    with torch.no_grad():
-        out = model(torch.tensor(phen[None], dtype=torch.float32), pose_t)
-    return out.vertices[0].numpy().astype(np.float32)
+    kp = np.zeros((33, 2), np.float32)
+    vis = np.zeros(33, np.float32)
+    for i, label in enumerate(sample.keypoint_labels):
+        j = MEDIAPIPE_FOR_KEYPOINT.get(label)
+        if j is not None and sample.keypoints_in_frame[i]:
+            kp[j] = sample.keypoints_2d[i] + rng.normal(0, noise_px, 2)
+            vis[j] = 1.0
+    return kp, vis
 
 
 def _jitter_mask(mask: np.ndarray, rng) -> np.ndarray:
@@ -88,41 +86,51 @@ def _jitter_mask(mask: np.ndarray, rng) -> np.ndarray:
     return op(mask.astype(np.uint8), k) > 0
 
 
-def make_sample(person, proxy_v, faces_body, seed: int, angle: float) -> dict:
-    """One training sample (a dict of arrays) of a person seen turned by ``angle`` degrees."""
+def make_sample(person, model, seed: int, angle: float) -> dict:
+    """One training sample (a dict of arrays) of a person seen turned by ``angle`` degrees.
+
+    The body that conditions the network is a real fit (``fitting.body``, balanced settings,
+    no offsets) to the sample's keypoints (with detector-like noise) and mask, as at run time.
+    The crop is shared; points are labelled in the true frame and read the fitted body in the
+    fit's frame (depth origins at each body's depth centre: an orthographic photo fixes no
+    depth).
+    """
     import igl
 
     from avatar.bodynet import BodyField, body_point_features, make_normaliser, network_image
+    from avatar.config import FitConfig
+    from avatar.fitting.body import fit_body
     from avatar.synth import occupancy_samples, render_sample
 
     rng = np.random.default_rng([seed, int(angle * 10) % 36000, 0xB0D1])
-    turned, turn = rotate_person(person, angle)
-    proxy = turn(proxy_v)
-    # Fit-like depth error of the whole body.
-    proxy = proxy + np.array([0, 0, rng.normal(0, 0.02)], np.float32)
+    turned, _ = rotate_person(person, angle)
     sample = render_sample(turned, seed, size=RENDER_SIZE, camera="ortho")
-    cam = sample.camera.fit_camera
     mask = _jitter_mask(sample.mask, rng)
-    norm = make_normaliser(mask, cam, proxy)
-    image = network_image(sample.rgb, mask, norm, proxy, faces_body)
+    kp, vis = mediapipe_keypoints(sample, rng)
+    fit = fit_body(model, kp, vis, mask, FitConfig(iterations_offsets=0, seed=seed))
+    norm_fit = make_normaliser(mask, fit.camera, fit.body_vertices)
+    norm_gt = make_normaliser(mask, sample.camera.fit_camera, turned.body_vertices)
+    image = network_image(sample.rgb, mask, norm_fit, fit.body_vertices, model.faces)
     near, _ = occupancy_samples((turned.vertices, turned.faces), POINTS_NEAR, seed,
                                 near_sigma=0.01, uniform_fraction=0.0)
     mid, _ = occupancy_samples((turned.vertices, turned.faces), POINTS_MID, seed + 7,
                                near_sigma=0.04, uniform_fraction=0.0)
-    zq = norm.to_crop(proxy)[:, 2]
-    margin = 0.3 / norm.metres_per_unit
+    zq = norm_gt.to_crop(turned.body_vertices)[:, 2]
+    margin = 0.3 / norm_gt.metres_per_unit
     uni = np.stack((rng.uniform(-1, 1, POINTS_UNIFORM), rng.uniform(-1, 1, POINTS_UNIFORM),
                     rng.uniform(zq.min() - margin, zq.max() + margin, POINTS_UNIFORM)), axis=1)
-    world = np.concatenate((near, mid, norm.to_world(uni)))
+    world = np.concatenate((near, mid, norm_gt.to_world(uni)))
     inside = igl.fast_winding_number(turned.vertices.astype(np.float64),
                                      turned.faces.astype(np.int64), world) > 0.5
-    field = BodyField(proxy, faces_body)
+    q = norm_gt.to_crop(world)
+    field = BodyField(fit.body_vertices, model.faces)
     return {
         "rgbm": np.round(image[:4].transpose(1, 2, 0) * 255).astype(np.uint8),
         "body_normal": np.round(image[4:].transpose(1, 2, 0) * 127).astype(np.int8),
-        "points": norm.to_crop(world), "body": body_point_features(field, world).astype(np.float16),
+        "points": q, "body": body_point_features(field, norm_fit.to_world(q)).astype(np.float16),
         "inside": inside, "seed": seed, "angle": angle,
-        "metres_per_unit": norm.metres_per_unit,
+        "metres_per_unit": norm_gt.metres_per_unit,
+        "fit_keypoint_px": fit.keypoint_error()["median_px"] or 0.0,
     }
 
 
@@ -143,10 +151,8 @@ def _prepare_subject(args):
     spec = sample_person(seed)
     person = clothed_mesh(spec, model, resolution=128, target_faces=30_000)
     rng = np.random.default_rng([seed, 0xA9])
-    proxy = perturbed_body(spec, model, rng)
     angles = [0.0] + [float(rng.uniform(-180, 180)) for _ in range(views - 1)]
-    samples = [make_sample(person, proxy, model.faces, seed * 8 + k, a)
-               for k, a in enumerate(angles)]
+    samples = [make_sample(person, model, seed * 8 + k, a) for k, a in enumerate(angles)]
     arrays = {key: np.stack([s[key] for s in samples]) for key in samples[0]}
     tmp = target.with_suffix(".part.npz")
     np.savez(tmp, **arrays)
@@ -172,7 +178,7 @@ def prepare(args) -> int:
     wall = time.perf_counter() - start
     n = len(seeds) * args.views
     (out / "meta.json").write_text(json.dumps({
-        "subjects": args.subjects, "seed": args.seed, "views": args.views, "samples": n,
+        "folder": str(out), "subjects": args.subjects, "seed": args.seed, "views": args.views, "samples": n,
         "render_size": RENDER_SIZE, "points": POINTS_NEAR + POINTS_MID + POINTS_UNIFORM,
         "wall_s": wall, "workers": args.workers}, indent=2))
     print(f"{n} samples in {wall:.0f} s ({n / wall:.2f} samples/s with {args.workers} workers)")
@@ -183,12 +189,28 @@ def prepare(args) -> int:
 # Training
 
 
-def load_samples(folder: Path) -> dict:
-    files = sorted(folder.glob("[0-9]*.npz"))
-    if not files:
-        raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
-    parts = [dict(np.load(f)) for f in files]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+KEYS = ("rgbm", "body_normal", "points", "body", "inside")
+
+
+def load_samples(folders) -> dict:
+    """The samples of one or more prepared folders (a path, or paths joined by commas)."""
+    parts = []
+    for folder in str(folders).split(","):
+        files = sorted(Path(folder).glob("[0-9]*.npz"))
+        if not files:
+            raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
+        for f in files:
+            with np.load(f) as z:
+                parts.append({k: z[k] for k in KEYS})
+    return {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
+
+
+def _data_meta(folders) -> list:
+    out = []
+    for folder in str(folders).split(","):
+        meta = Path(folder) / "meta.json"
+        out.append(dict(json.loads(meta.read_text()) if meta.exists() else {}, folder=folder))
+    return out
 
 
 def to_tensors(data: dict, idx, n_points: int, rng, body_features: bool):
@@ -242,8 +264,8 @@ def train(args) -> int:
     rng = np.random.default_rng(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    data = load_samples(Path(args.data))
-    val = load_samples(Path(args.val)) if args.val else None
+    data = load_samples(args.data)
+    val = load_samples(args.val) if args.val else None
     config = PifuConfig(body_features=args.variant == "full")
     net = PixelAlignedOccupancy(config)
     params = sum(p.numel() for p in net.parameters())
@@ -276,7 +298,7 @@ def train(args) -> int:
         step += 1
         if step % 50 == 0:
             entry = {"step": step, "seconds": round(time.perf_counter() - start, 1),
-                     "loss": float(loss), "lr": lr}
+                     "loss": float(loss.detach()), "lr": lr}
             if val is not None and step % args.val_every == 0:
                 net.eval()
                 entry["val"] = evaluate_points(net, val, config.body_features)
@@ -294,8 +316,7 @@ def train(args) -> int:
     torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
                out / "checkpoint.pt")
     meta = {"variant": args.variant, "config": config.to_dict(), "parameters": params,
-            "data": str(args.data), "data_meta": json.loads((Path(args.data) / "meta.json").read_text())
-            if (Path(args.data) / "meta.json").exists() else None,
+            "data": str(args.data), "data_meta": _data_meta(args.data),
             "val": str(args.val), "seed": args.seed, "batch": args.batch, "points": args.points,
             "lr": args.lr, "minutes": args.minutes, "threads": args.threads, "final": final,
             "log": log}

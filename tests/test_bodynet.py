@@ -131,6 +131,8 @@ def test_reconstruct_body_of_an_analytic_network_gives_the_offset_surface():
     config = BodyNetConfig(resolution=128, coarse=32, max_faces=8000)
     surf = reconstruct_body(_OffsetBody(), rgb, mask, _Cam(), v, f, config)
     assert is_clean(surf.vertices, surf.faces)
+    assert mesh_checks(surf.vertices, surf.faces)["volume_m3"] == pytest.approx(
+        4 / 3 * np.pi * 0.42 ** 3, rel=0.03)  # outward normals, the right size
     assert len(surf.faces) <= 1.2 * 8000
     radius = np.linalg.norm(surf.vertices, axis=1)
     assert abs(np.median(radius) - 0.42) < 0.005

@@ -31,10 +31,15 @@ def test_outputs_and_report(built):
     report = json.loads((out / "ryota.report.json").read_text())
     assert report["plan"]["framing"] == "full_body"
     assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1
+    assert report["mesh"]["volume_m3"] > 0  # outward normals
     assert report["verify"]["silhouette_iou"] > 0.85
     assert report["verify"]["keypoints"]["median_px"] < 10
     stages = {s["name"]: s for s in report["plan"]["stages"]}
-    assert not stages["body_network"]["run"] and stages["body_network"]["reason"]
+    assert stages["body_network"]["run"], stages["body_network"]["reason"]
+    net = report["body_network"]
+    assert net["network"] == "body_pifu" and set(net["sha256"]) == {"encoder", "query"}
+    assert 0 < net["queries"] < net["grid_points"] / 8  # the octree skips most of the grid
+    assert report["mesh"]["faces"] <= 1.2 * preset("balanced").body_network.max_faces
     for name in ("front", "side", "back", "overlay"):
         assert (out / "ryota_renders" / f"{name}.png").is_file()
     assert set(report["timings_s"]) >= {"detect", "body_fit", "texture", "verify", "total"}
@@ -102,3 +107,19 @@ def test_upper_body_portrait(tmp_path):
     assert report["mesh"]["watertight"]
     assert report["verify"]["silhouette_iou"] > 0.8
     assert (tmp_path / "astronaut.glb").is_file()
+    stages = {s["name"]: s for s in report["plan"]["stages"]}
+    assert not stages["body_network"]["run"] and "whole-body" in stages["body_network"]["reason"]
+
+
+def test_body_network_switched_off(tmp_path):
+    import dataclasses
+
+    cfg = preset("fast")
+    cfg = dataclasses.replace(cfg, body_network=dataclasses.replace(cfg.body_network, enabled=False),
+                              render=dataclasses.replace(cfg.render, enabled=False))
+    result = avatar.build(SAMPLE, None, cfg)
+    stages = {s["name"]: s for s in result.report["plan"]["stages"]}
+    assert not stages["body_network"]["run"]
+    assert stages["body_network"]["reason"] == "switched off in the configuration"
+    assert result.report["body_network"] is None
+    assert len(result.mesh.faces) == 26692  # the fitted Anny body

@@ -1,0 +1,74 @@
+"""Stress: the shipped body network on 200 random synthetic inputs (slow).
+
+50 random people (every pose family, extreme phenotypes included) x 4 variants: as rendered,
+tiny (1/6 of the size), truncated (the lower 40% of the photo cut away) and degraded (noisy
+photo, eroded mask). Every input gives a clean surface (finite, one watertight edge-manifold
+component, inside the grid) or a BodyNetworkError that says why; never NaN, a crash or an
+empty mesh.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import cv2
+import numpy as np
+import pytest
+
+from avatar.bodynet import BodyNetworkError, available_networks, load_body_network, reconstruct_body
+from avatar.config import BodyNetConfig
+from avatar.fitting.body import Camera
+from avatar.surface import is_clean
+
+pytestmark = pytest.mark.slow
+
+
+def _variants(sample, rng):
+    rgb, mask, cam = sample.rgb, sample.mask, sample.camera.fit_camera
+    yield "as_rendered", rgb, mask, cam
+    k = 1 / 6
+    small = cv2.resize(rgb, None, fx=k, fy=k, interpolation=cv2.INTER_AREA)
+    small_mask = cv2.resize(mask.astype(np.uint8), (small.shape[1], small.shape[0]),
+                            interpolation=cv2.INTER_NEAREST) > 0
+    yield "tiny", small, small_mask, Camera(cam.scale * k, cam.cx * k, cam.cy * k,
+                                            small.shape[1], small.shape[0])
+    cut = int(0.6 * rgb.shape[0])
+    yield "truncated", rgb[:cut].copy(), mask[:cut].copy(), Camera(cam.scale, cam.cx, cam.cy,
+                                                                    rgb.shape[1], cut)
+    noisy = np.clip(rgb + rng.normal(0, 25, rgb.shape), 0, 255).astype(np.uint8)
+    eroded = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    yield "degraded", noisy, eroded, cam
+
+
+@pytest.mark.skipif("body_pifu" not in available_networks(), reason="no body network installed")
+def test_body_network_on_200_random_inputs(body_model):
+    from avatar.synth import clothed_mesh, render_sample, sample_person
+
+    net = load_body_network("body_pifu", 2)
+    config = BodyNetConfig(resolution=128, coarse=32, max_faces=10_000)
+    outcomes = collections.Counter()
+    rng = np.random.default_rng(0)
+    for seed in range(50):
+        spec = sample_person(20_000 + seed)
+        person = clothed_mesh(spec, body_model, resolution=96, target_faces=20_000)
+        sample = render_sample(person, seed, size=384)
+        for name, rgb, mask, cam in _variants(sample, rng):
+            if not mask.any():
+                outcomes[f"{name}: empty mask"] += 1
+                continue
+            try:
+                surf = reconstruct_body(net, rgb, mask, cam, person.body_vertices,
+                                        person.body_faces, config)
+            except BodyNetworkError as exc:
+                assert str(exc)  # a reason, not a bare error
+                outcomes[f"{name}: error"] += 1
+                continue
+            assert np.isfinite(surf.vertices).all()
+            assert is_clean(surf.vertices, surf.faces), (seed, name)
+            assert len(surf.faces) > 100
+            height = np.ptp(surf.vertices[:, 1])
+            assert 0.2 < height < 3.0, (seed, name, height)
+            outcomes[f"{name}: ok"] += 1
+    print(dict(outcomes))
+    assert sum(outcomes.values()) == 200
+    assert sum(v for k, v in outcomes.items() if k.endswith("ok")) >= 190, outcomes
