@@ -3,17 +3,21 @@
 Three steps, each resumable and reproducible from its seed:
 
     # 1. training samples: renders of avatar.synth people, crops, labelled 3D points
-    python scripts/train_body.py prepare --out data/body_train --subjects 240 --seed 0
-    python scripts/train_body.py prepare --out data/body_val --subjects 16 --seed 500000
+    python scripts/train_body.py prepare --out data/body_train --subjects 170 --seed 0
+    python scripts/train_body.py prepare --out data/body_train_perturbed --subjects 200 --seed 0 \
+        --body perturbed
+    python scripts/train_body.py prepare --out data/body_val --subjects 10 --seed 500000
     # 2. training (the full network, and the baseline without body features)
-    python scripts/train_body.py train --data data/body_train --val data/body_val \
-        --variant full --minutes 30 --out runs/body_full
+    python scripts/train_body.py train --data data/body_train,data/body_train_perturbed \
+        --val data/body_val --variant full --minutes 35 --out runs/body_full
     # 3. ONNX export + registry entry (models/weights/, models/registry.json)
     python scripts/train_body.py export --run runs/body_full --name body_pifu
 
 The fitted body that conditions the network is, in training as at run time, a real body fit
 (to the render's true keypoints with detector-like noise, and its mask): the network learns the
-clothing residual over the fit, and to trust the fit only as far as a fit deserves.
+clothing residual over the fit, and to trust the fit only as far as a fit deserves. The shipped
+network also saw ``--body perturbed`` samples (the true body with coarse random errors, several
+cm in 2D too), which teach it to fall back on the image where the body is off.
 
 Subject seeds: training 0..N-1, validation 500000+, the evaluation set (scripts/make_dataset.py)
 1000+: keep the training range below 1000 so the evaluation stays held out.
@@ -74,6 +78,24 @@ def mediapipe_keypoints(sample, rng, noise_px: float = 2.0):
     return kp, vis
 
 
+def perturbed_body(spec, model, rng) -> np.ndarray:
+    """(V, 3) float32: the person's naked body with coarse fit-like errors (phenotypes, joint
+    rotations; several cm, in 2D too): the ``--body perturbed`` conditioning."""
+    import torch
+
+    from avatar.synth import pose_tensor  # noqa: F401  (the spec's pose, perturbed below)
+
+    phen = np.clip(np.asarray(spec.phenotypes) + rng.normal(0, 0.06, 6), 0, 1)
+    pose = {}
+    for bone, rv in spec.pose:
+        sigma = 0.03 if bone == "root" else 0.12
+        pose[bone] = list(np.asarray(rv) + rng.normal(0, sigma, 3))
+    pose_t = model.pose_from_rotvecs(pose)
+    with torch.no_grad():
+        out = model(torch.tensor(phen[None], dtype=torch.float32), pose_t)
+    return out.vertices[0].numpy().astype(np.float32)
+
+
 def _jitter_mask(mask: np.ndarray, rng) -> np.ndarray:
     """A segmentation-like mask: the true one, sometimes grown or shrunk by a pixel or two."""
     import cv2
@@ -86,14 +108,15 @@ def _jitter_mask(mask: np.ndarray, rng) -> np.ndarray:
     return op(mask.astype(np.uint8), k) > 0
 
 
-def make_sample(person, model, seed: int, angle: float) -> dict:
+def make_sample(person, model, seed: int, angle: float, proxy=None) -> dict:
     """One training sample (a dict of arrays) of a person seen turned by ``angle`` degrees.
 
     The body that conditions the network is a real fit (``fitting.body``, balanced settings,
     no offsets) to the sample's keypoints (with detector-like noise) and mask, as at run time.
     The crop is shared; points are labelled in the true frame and read the fitted body in the
     fit's frame (depth origins at each body's depth centre: an orthographic photo fixes no
-    depth).
+    depth). With ``proxy`` ((V, 3), the unturned body of :func:`perturbed_body`) that body
+    conditions the network instead, in the true frame.
     """
     import igl
 
@@ -103,19 +126,26 @@ def make_sample(person, model, seed: int, angle: float) -> dict:
     from avatar.synth import occupancy_samples, render_sample
 
     rng = np.random.default_rng([seed, int(angle * 10) % 36000, 0xB0D1])
-    turned, _ = rotate_person(person, angle)
+    turned, turn = rotate_person(person, angle)
+    if proxy is not None:
+        body_v = turn(proxy) + np.array([0, 0, rng.normal(0, 0.02)], np.float32)
     sample = render_sample(turned, seed, size=RENDER_SIZE, camera="ortho")
     mask = _jitter_mask(sample.mask, rng)
-    kp, vis = mediapipe_keypoints(sample, rng)
-    fit = fit_body(model, kp, vis, mask, FitConfig(iterations_offsets=0, seed=seed))
-    norm_fit = make_normaliser(mask, fit.camera, fit.body_vertices)
-    norm_gt = make_normaliser(mask, sample.camera.fit_camera, turned.body_vertices)
-    image = network_image(sample.rgb, mask, norm_fit, fit.body_vertices, model.faces)
+    fit_px = 0.0
+    if proxy is None:
+        kp, vis = mediapipe_keypoints(sample, rng)
+        fit = fit_body(model, kp, vis, mask, FitConfig(iterations_offsets=0, seed=seed))
+        body_v, fit_px = fit.body_vertices, fit.keypoint_error()["median_px"] or 0.0
+        norm_fit = make_normaliser(mask, fit.camera, body_v)
+        norm_gt = make_normaliser(mask, sample.camera.fit_camera, turned.body_vertices)
+    else:
+        norm_fit = norm_gt = make_normaliser(mask, sample.camera.fit_camera, body_v)
+    image = network_image(sample.rgb, mask, norm_fit, body_v, model.faces)
     near, _ = occupancy_samples((turned.vertices, turned.faces), POINTS_NEAR, seed,
                                 near_sigma=0.01, uniform_fraction=0.0)
     mid, _ = occupancy_samples((turned.vertices, turned.faces), POINTS_MID, seed + 7,
                                near_sigma=0.04, uniform_fraction=0.0)
-    zq = norm_gt.to_crop(turned.body_vertices)[:, 2]
+    zq = norm_gt.to_crop(turned.body_vertices if proxy is None else body_v)[:, 2]
     margin = 0.3 / norm_gt.metres_per_unit
     uni = np.stack((rng.uniform(-1, 1, POINTS_UNIFORM), rng.uniform(-1, 1, POINTS_UNIFORM),
                     rng.uniform(zq.min() - margin, zq.max() + margin, POINTS_UNIFORM)), axis=1)
@@ -123,19 +153,19 @@ def make_sample(person, model, seed: int, angle: float) -> dict:
     inside = igl.fast_winding_number(turned.vertices.astype(np.float64),
                                      turned.faces.astype(np.int64), world) > 0.5
     q = norm_gt.to_crop(world)
-    field = BodyField(fit.body_vertices, model.faces)
+    field = BodyField(body_v, model.faces)
     return {
         "rgbm": np.round(image[:4].transpose(1, 2, 0) * 255).astype(np.uint8),
         "body_normal": np.round(image[4:].transpose(1, 2, 0) * 127).astype(np.int8),
         "points": q, "body": body_point_features(field, norm_fit.to_world(q)).astype(np.float16),
         "inside": inside, "seed": seed, "angle": angle,
         "metres_per_unit": norm_gt.metres_per_unit,
-        "fit_keypoint_px": fit.keypoint_error()["median_px"] or 0.0,
+        "fit_keypoint_px": fit_px,
     }
 
 
 def _prepare_subject(args):
-    out, seed, views = args
+    out, seed, views, body = args
     Path(out).mkdir(parents=True, exist_ok=True)
     target = Path(out) / f"{seed:06d}.npz"
     if target.exists():
@@ -151,8 +181,9 @@ def _prepare_subject(args):
     spec = sample_person(seed)
     person = clothed_mesh(spec, model, resolution=128, target_faces=30_000)
     rng = np.random.default_rng([seed, 0xA9])
+    proxy = perturbed_body(spec, model, rng) if body == "perturbed" else None
     angles = [0.0] + [float(rng.uniform(-180, 180)) for _ in range(views - 1)]
-    samples = [make_sample(person, model, seed * 8 + k, a) for k, a in enumerate(angles)]
+    samples = [make_sample(person, model, seed * 8 + k, a, proxy) for k, a in enumerate(angles)]
     arrays = {key: np.stack([s[key] for s in samples]) for key in samples[0]}
     tmp = target.with_suffix(".part.npz")
     np.savez(tmp, **arrays)
@@ -164,7 +195,7 @@ def prepare(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seed, args.seed + args.subjects))
-    tasks = [(str(out), s, args.views) for s in seeds]
+    tasks = [(str(out), s, args.views, args.body) for s in seeds]
     start = time.perf_counter()
     import multiprocessing
 
@@ -178,7 +209,8 @@ def prepare(args) -> int:
     wall = time.perf_counter() - start
     n = len(seeds) * args.views
     (out / "meta.json").write_text(json.dumps({
-        "folder": str(out), "subjects": args.subjects, "seed": args.seed, "views": args.views, "samples": n,
+        "folder": str(out), "body": args.body, "subjects": args.subjects, "seed": args.seed,
+        "views": args.views, "samples": n,
         "render_size": RENDER_SIZE, "points": POINTS_NEAR + POINTS_MID + POINTS_UNIFORM,
         "wall_s": wall, "workers": args.workers}, indent=2))
     print(f"{n} samples in {wall:.0f} s ({n / wall:.2f} samples/s with {args.workers} workers)")
@@ -360,7 +392,8 @@ def export(args) -> int:
                                           "minutes", "threads", "data_meta")},
         "metrics": meta["final"],
         "command": "python scripts/train_body.py train " + " ".join(
-            f"--{k} {meta[k]}" for k in ("variant", "minutes", "batch", "points", "lr", "seed")),
+            f"--{k} {meta[k]}" for k in ("data", "val", "variant", "minutes", "batch", "points",
+                                         "lr", "seed", "threads")),
     }
     reg_path.write_text(json.dumps(registry, indent=2) + "\n")
     print(json.dumps(registry[args.name], indent=2))
@@ -376,6 +409,9 @@ def main() -> int:
     p.add_argument("--views", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--body", choices=("fit", "perturbed"), default="fit",
+                   help="what conditions the network: a real fit (as at run time), or the true "
+                        "body with coarse random errors (cheaper, noisier)")
     t = sub.add_parser("train", help="train one variant")
     t.add_argument("--data", required=True)
     t.add_argument("--val", default=None)
