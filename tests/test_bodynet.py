@@ -188,3 +188,49 @@ def test_onnx_export_matches_torch(tmp_path):
         np.testing.assert_allclose(a[0], b[0], atol=1e-4)
         np.testing.assert_allclose(onnx_net.query(a, points, feats, chunk=1000),
                                    torch_net.query(b, points, feats), atol=1e-4)
+
+
+def test_shipped_network_matches_its_torch_weights():
+    from avatar.bodynet import _models_dir, load_body_network, registry
+    from models.pifu import PifuConfig, PixelAlignedOccupancy
+
+    for name in ("body_pifu", "body_pifu_nobody"):
+        entry = registry()[name]
+        ckpt = torch.load(_models_dir() / entry["files"]["torch"]["file"], map_location="cpu")
+        net = PixelAlignedOccupancy(PifuConfig.from_dict(ckpt["config"]))
+        net.load_state_dict(ckpt["state_dict"])
+        onnx_net, torch_net = load_body_network(name, 1), TorchBodyNetwork(net)
+        assert onnx_net.body_features == (name == "body_pifu")
+        rng = np.random.default_rng(1)
+        c = net.config.image_channels
+        image = rng.random((c, 256, 256)).astype(np.float32)
+        points = rng.uniform(-1, 1, (5000, 3)).astype(np.float32)
+        feats = rng.uniform(-1, 1, (5000, 4)).astype(np.float32) if onnx_net.body_features else None
+        a, b = onnx_net.encode(image), torch_net.encode(image)
+        la, lb = onnx_net.query(a, points, feats), torch_net.query(b, points, feats)
+        # Occupancy within 1e-4; logits (up to ~100 in magnitude) to float32 precision.
+        sig = lambda x: 1 / (1 + np.exp(-x.astype(np.float64)))  # noqa: E731
+        assert np.abs(sig(la) - sig(lb)).max() < 1e-4
+        np.testing.assert_allclose(la, lb, rtol=1e-5, atol=1e-4)
+
+
+def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
+    import json
+
+    import avatar.bodynet as bodynet
+    from avatar.errors import DependencyError
+
+    (tmp_path / "weights").mkdir()
+    (tmp_path / "weights" / "e.onnx").write_bytes(b"not a network")
+    entry = {"kind": "body", "config": {}, "files": {
+        "encoder": {"file": "weights/e.onnx", "sha256": "0" * 64},
+        "query": {"file": "weights/q.onnx", "sha256": "0" * 64}}}
+    (tmp_path / "registry.json").write_text(json.dumps({"broken": entry}))
+    monkeypatch.setattr(bodynet, "_models_dir", lambda: tmp_path)
+    bodynet.load_body_network.cache_clear()
+    with pytest.raises(DependencyError, match="damaged"):
+        bodynet.load_body_network("broken")
+    with pytest.raises(DependencyError, match="no body network 'nope'"):
+        bodynet.load_body_network("nope")
+    assert bodynet.available_networks() == frozenset()  # q.onnx is missing
+    bodynet.load_body_network.cache_clear()
