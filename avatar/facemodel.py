@@ -74,7 +74,7 @@ MEDIAPIPE_LANDMARKS = {
 }
 
 _KEYS = ("mean", "identity_basis", "identity_std", "expression_basis", "faces", "face_part",
-         "anny_vertex", "body_vertex", "jaw_weights", "eye_weights", "expression_labels",
+         "anny_vertex", "body_vertex", "body_face", "jaw_weights", "eye_weights", "expression_labels",
          "landmark_face", "landmark_bary", "landmark_valid", "landmark_views",
          "landmark_spread_mm", "format_version", "provenance")
 
@@ -99,6 +99,9 @@ class FaceModel:
         anny_vertex: (V,) int64 index of each vertex in Anny's full mesh (13,718 vertices).
         body_vertex: (Vh,) int64 index of each head-surface vertex (the first Vh of V) in
             :class:`~avatar.bodymodel.BodyModel`'s compact body mesh.
+        body_face: (Fh,) int64 index in ``BodyModel.faces`` of each head-surface face (the
+            first Fh faces; the eyeballs' come after): ``body.faces[body_face] ==
+            body_vertex[faces[:Fh]]``, and ``body.face_uv[body_face]`` gives their UVs.
         jaw_weights: (V,) float32 in [0, 1], how much each vertex follows the jaw.
         eye_weights: (2, V) float32 in [0, 1], how much each vertex follows the left / right
             eye (nonzero on the eyeballs only).
@@ -121,6 +124,7 @@ class FaceModel:
     face_part: np.ndarray
     anny_vertex: np.ndarray
     body_vertex: np.ndarray
+    body_face: np.ndarray
     jaw_weights: np.ndarray
     eye_weights: np.ndarray
     landmark_face: np.ndarray
@@ -173,7 +177,8 @@ class FaceModel:
             arrays["identity_std"] = arrays["identity_std"][:k]
         arrays["expression_labels"] = tuple(str(s) for s in arrays["expression_labels"])
         arrays["provenance"] = json.loads(str(arrays["provenance"]))
-        for k in ("faces", "anny_vertex", "body_vertex", "landmark_face", "landmark_views"):
+        for k in ("faces", "anny_vertex", "body_vertex", "body_face", "landmark_face",
+                  "landmark_views"):
             arrays[k] = arrays[k].astype(np.int64)
         return cls(**arrays)
 

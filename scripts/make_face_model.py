@@ -133,6 +133,7 @@ def head_topology(model, body) -> dict:
         raise DependencyError("head topology: a face uses a vertex outside the head")
     return {"region": region, "anny_vertex": anny_vertex, "faces": faces,
             "face_part": np.concatenate(part).astype(np.uint8), "body_faces_idx": body_faces_idx,
+            "body_face": np.flatnonzero(in_head),
             "num_head": len(region)}
 
 
@@ -651,7 +652,7 @@ def build(args) -> dict:
         mean=mean.astype(np.float32), identity_basis=identity_basis.astype(np.float32),
         identity_std=std.astype(np.float32), expression_basis=expression_basis.astype(np.float32),
         expression_labels=tuple(heads.actions), faces=topo["faces"], face_part=topo["face_part"],
-        anny_vertex=topo["anny_vertex"], body_vertex=topo["region"],
+        anny_vertex=topo["anny_vertex"], body_vertex=topo["region"], body_face=topo["body_face"],
         jaw_weights=jaw_w.astype(np.float32), eye_weights=eye_w.astype(np.float32),
         landmark_face=np.zeros(NUM_LANDMARKS, np.int64),
         landmark_bary=np.full((NUM_LANDMARKS, 3), 1 / 3, np.float32),
@@ -775,7 +776,8 @@ def build(args) -> dict:
         "expression_basis": fm.expression_basis,
         "expression_labels": np.array(heads.actions), "faces": topo["faces"].astype(np.int32),
         "face_part": topo["face_part"], "anny_vertex": topo["anny_vertex"].astype(np.int32),
-        "body_vertex": topo["region"].astype(np.int32), "jaw_weights": fm.jaw_weights,
+        "body_vertex": topo["region"].astype(np.int32),
+        "body_face": topo["body_face"].astype(np.int32), "jaw_weights": fm.jaw_weights,
         "eye_weights": fm.eye_weights, "landmark_face": lm["face"].astype(np.int32),
         "landmark_bary": lm["bary"], "landmark_valid": valid,
         "landmark_views": lm["views"].astype(np.int32),

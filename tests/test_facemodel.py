@@ -82,6 +82,8 @@ def test_shapes(fm):
     assert fm.face_part.shape == (len(fm.faces),) and fm.face_part.max() < len(PARTS)
     assert fm.anny_vertex.shape == (v,) and len(np.unique(fm.anny_vertex)) == v
     assert fm.body_vertex.shape == (fm.num_head_vertices,)
+    assert fm.body_face.shape == ((fm.face_part < EYE_LEFT).sum(),)
+    assert (fm.face_part[:len(fm.body_face)] < EYE_LEFT).all()
     assert fm.jaw_weights.shape == (v,) and fm.eye_weights.shape == (2, v)
     assert fm.landmark_face.shape == (NUM_LANDMARKS,)
     assert fm.landmark_bary.shape == (NUM_LANDMARKS, 3)
@@ -260,6 +262,8 @@ def test_head_matches_the_body_model(fm, body_model):
     rows = np.zeros(fm.num_vertices, bool)
     rows[:fm.num_head_vertices] = weight[fm.body_vertex] > 0.999
     assert rows.sum() > 1000
+    nf = len(fm.body_face)
+    np.testing.assert_array_equal(body_model.faces[fm.body_face], fm.body_vertex[fm.faces[:nf]])
     padded = fm.mean[None, :fm.num_vertices].copy()
     padded[0, :fm.num_head_vertices] = v
     fit = fm.vertices(fm.fit_identity(padded, mask=rows))[0]
