@@ -375,9 +375,10 @@ class BodySurface:
             edge-manifold component, outward normals).
         queries: network evaluations; grid_points: points of the equivalent dense grid;
             levels: evaluations per octree level.
-        resolution: grid cells across the crop; voxel_m: grid spacing, metres.
-        simplified: whether decimation to the face budget kept the surface clean (if not, the
-            marching-cubes surface is kept and this says so).
+        resolution: grid cells across the crop of the grid meshed (half the configured one
+            when decimation could not keep the full-resolution surface clean); voxel_m: its
+            spacing, metres.
+        simplified: whether the surface was decimated to the face budget.
         seconds: wall time per step (encode, body_field, grid, surface, simplify).
     """
 
@@ -422,7 +423,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     Raises:
         BodyNetworkError: no surface, or not one clean component.
     """
-    from avatar.surface import dense_grid, grid_surface, is_clean, octree_grid, simplify
+    from avatar.surface import dense_grid, octree_grid
     from avatar.verify import mesh_checks
 
     seconds = {}
@@ -488,40 +489,62 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     t = time.perf_counter()
     # One layer of outside around the grid: the surface is closed even where the person
     # leaves the crop.
-    inside = grid.values > 0
+    v, faces, simplified, step = _surface(grid.values, lo, h, norm, int(config.max_faces), seconds)
+    checks = mesh_checks(v, faces)
+    if not (checks["finite"] and checks["watertight"] and checks["edge_manifold"]
+            and checks["components"] == 1 and checks["volume_m3"] > 0):
+        raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
+                               "component; nothing was written")
+    voxel = step * norm.metres_per_unit
+    # Queries of the final grid count once: the octree asks each point at most once.
+    return BodySurface(vertices=v, faces=faces, queries=counter[0], grid_points=grid.points,
+                       levels=grid.levels, resolution=int(round(2.0 / step)),
+                       voxel_m=float(voxel),
+                       simplified=simplified, seconds=seconds)
+
+
+def _surface(values: np.ndarray, lo: np.ndarray, h: float, norm: Normaliser, max_faces: int,
+             seconds: dict):
+    """Occupancy grid -> (world vertices, outward faces, simplified?, grid step used).
+
+    Marching cubes runs over the occupied box (+1 cell), padded with one layer of outside so
+    the surface is closed even where the person leaves the crop; the surface is simplified to
+    ``max_faces``. Should decimation break the surface at every try (it can pinch two close
+    sheets), the surface is extracted again from the grid at half the resolution, and so on.
+    """
+    from avatar.surface import grid_surface, simplify
+
+    inside = values > 0
     if not inside.any():
         raise BodyNetworkError("the body network found no surface: is the person visible in "
                                "the photo?")
-    # Marching cubes only over the occupied box (+1 cell), padded with one layer of outside
-    # so the surface is closed even where the person leaves the crop.
-    box_lo = np.maximum(np.argwhere(inside).min(axis=0) - 1, 0)
-    box_hi = np.minimum(np.argwhere(inside).max(axis=0) + 2, inside.shape)
-    sub = grid.values[tuple(slice(a, b) for a, b in zip(box_lo, box_hi))]
-    values = np.pad(sub, 1, constant_values=OUTSIDE_LOGIT)
-    try:
-        vq, faces = grid_surface(values, lo + (box_lo - 1) * h, h)
-    except MeshError as exc:
-        raise BodyNetworkError(f"the body network found no surface ({exc}): is the person "
-                               "visible in the photo?") from exc
-    v = norm.to_world(vq)
-    faces = faces[:, ::-1].copy()  # the crop frame's y runs down: a reflection of the world
-    seconds["surface"] = time.perf_counter() - t
-    t = time.perf_counter()
-    simplified = False
-    if len(faces) > 1.2 * config.max_faces:
-        out = simplify(v, faces, int(config.max_faces))
+    where = np.argwhere(inside)
+    box_lo = np.maximum(where.min(axis=0) - 1, 0)
+    box_hi = np.minimum(where.max(axis=0) + 2, inside.shape)
+    sub = values[tuple(slice(a, b) for a, b in zip(box_lo, box_hi))]
+    origin = lo + box_lo * h
+    step = h
+    for attempt in range(3):
+        t = time.perf_counter()
+        padded = np.pad(sub, 1, constant_values=OUTSIDE_LOGIT)
+        try:
+            vq, faces = grid_surface(padded, origin - step, step)
+        except MeshError as exc:
+            raise BodyNetworkError(f"the body network found no surface ({exc}): is the person "
+                                   "visible in the photo?") from exc
+        v = norm.to_world(vq)
+        faces = faces[:, ::-1].copy()  # the crop frame's y runs down: a reflection of the world
+        seconds["surface"] = seconds.get("surface", 0.0) + time.perf_counter() - t
+        if len(faces) <= 1.2 * max_faces:
+            return v, faces, False, step
+        t = time.perf_counter()
+        out = simplify(v, faces, max_faces)
+        seconds["simplify"] = seconds.get("simplify", 0.0) + time.perf_counter() - t
         if out is not None:
-            v, faces = out
-            simplified = True
-    seconds["simplify"] = time.perf_counter() - t
-    if not is_clean(v, faces) or mesh_checks(v, faces)["volume_m3"] <= 0:
-        raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
-                               "component; nothing was written")
-    voxel = h * norm.metres_per_unit
-    # Queries of the final grid count once: the octree asks each point at most once.
-    return BodySurface(vertices=v, faces=faces, queries=counter[0], grid_points=grid.points,
-                       levels=grid.levels, resolution=res, voxel_m=float(voxel),
-                       simplified=simplified, seconds=seconds)
+            return out[0], out[1], True, step
+        sub, step = sub[::2, ::2, ::2], 2 * step
+    raise BodyNetworkError(f"the body network's surface could not be simplified to about "
+                           f"{max_faces} faces without breaking it; raise max_faces")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -222,8 +222,6 @@ def grid_surface(values: np.ndarray, lo: np.ndarray, h, eps: float = 1e-4
     """
     from skimage import measure
 
-    from avatar.verify import mesh_checks
-
     values = np.asarray(values, np.float32)
     if not (values.max() > 0 > values.min()):
         raise MeshError("the implicit surface is empty or fills its whole grid: nothing to mesh")
@@ -233,6 +231,12 @@ def grid_surface(values: np.ndarray, lo: np.ndarray, h, eps: float = 1e-4
                                                 allow_degenerate=False)
     verts = verts.astype(np.float64) + np.asarray(lo, np.float64)
     verts, faces = compact(verts, largest(faces.astype(np.int64)))
-    if mesh_checks(verts, faces)["volume_m3"] < 0:
+    if signed_volume(verts, faces) < 0:
         faces = faces[:, ::-1].copy()
     return verts, faces
+
+
+def signed_volume(vertices, faces) -> float:
+    """Enclosed volume of a closed mesh (positive when its faces wind outwards)."""
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
