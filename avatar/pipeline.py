@@ -149,10 +149,14 @@ def _peak_rss_mb() -> float:
 
 def _ground(fit, model):
     """Move the fitted body so its lowest point is at y = 0 and its pelvis above the origin."""
+    pelvis = fit.bone_transforms[0, :3, 3]
+    return _translate(fit, np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]]))
+
+
+def _translate(fit, offset: np.ndarray):
+    """The fit moved by ``offset`` (3,) metres (vertices, bones, keypoints and camera)."""
     from dataclasses import replace
 
-    pelvis = fit.bone_transforms[0, :3, 3]
-    offset = np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]])
     bones = fit.bone_transforms.copy()
     bones[:, :3, 3] += offset
     naked = None if fit.body_vertices is None else (fit.body_vertices + offset).astype(np.float32)
@@ -290,7 +294,10 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         surface = reconstruct_body(network, rgb, person.mask, fit.camera, fit.body_vertices,
                                    model.faces, config.body_network)
         done("body_network")
-        vertices, faces = surface.vertices.astype(np.float32), surface.faces
+        # The clothed surface stands on the ground (shoes and hems move the lowest point).
+        lift = np.array([0.0, -float(surface.vertices[:, 1].min()), 0.0])
+        fit = _translate(fit, lift)
+        vertices, faces = (surface.vertices + lift).astype(np.float32), surface.faces
         joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
                                                 model.skin_indices, model.skin_weights,
                                                 len(model.bone_labels))
