@@ -113,7 +113,7 @@ def _build(args) -> int:
 
     def progress(stage: str, seconds: float) -> None:
         if not args.quiet:
-            print(f"  {stage:<11} {seconds:6.2f} s", file=sys.stderr, flush=True)
+            print(f"  {stage:<12} {seconds:6.2f} s", file=sys.stderr, flush=True)
 
     if not args.quiet:
         print(f"avatar build {args.photo} (preset {args.preset})", file=sys.stderr, flush=True)
