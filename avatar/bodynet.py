@@ -27,20 +27,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from avatar.errors import AvatarError, DependencyError, MeshError
+from avatar.errors import BodyNetworkError, DependencyError, MeshError
 
 #: Signed distances are clipped to this many metres and divided by it (so in [-1, 1]).
 SDF_RANGE_M = 0.15
 #: Body-SDF grid spacing, metres.
 SDF_SPACING_M = 0.015
-#: Margin of the body-SDF grid and of the extraction volume around the body's depth, metres.
+#: Margin of the extraction volume (and of training's uniform points) around the body's depth,
+#: metres.
 DEPTH_MARGIN_M = 0.3
-
-
-class BodyNetworkError(AvatarError):
-    """The body network gave no usable surface."""
-
-    exit_code = 4
 
 
 @dataclass(frozen=True)
@@ -423,8 +418,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     Raises:
         BodyNetworkError: no surface, or not one clean component.
     """
-    from avatar.surface import dense_grid, octree_grid
-    from avatar.verify import mesh_checks
+    from avatar.surface import dense_grid, is_clean, octree_grid, signed_volume
 
     seconds = {}
     t = time.perf_counter()
@@ -455,7 +449,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     photo_h, photo_w = mask.shape
     f = norm.frame
     # Beyond the photo's edges the image says nothing: the fitted body stands in there.
-    body_logit = 40.0 * norm.metres_per_unit  # logit slope per crop unit of body distance
+    body_logit_per_m = 40.0
 
     def evaluate(idx: np.ndarray) -> np.ndarray:
         q = lo + idx * h
@@ -464,7 +458,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         in_photo = (u >= 0) & (u < photo_w) & (v >= 0) & (v < photo_h)
         if (~in_photo).any():
             sdf, _ = field_.query(norm.to_world(q[~in_photo]))
-            out[~in_photo] = np.clip(-body_logit * sdf / norm.metres_per_unit, -8, 8)
+            out[~in_photo] = np.clip(-body_logit_per_m * sdf, -8, 8)
         ask = in_photo
         if config.skip_outside_mask:
             px = np.clip(((q[:, :2] + 1.0) * 0.5 * s).astype(np.int64), 0, s - 1)
@@ -486,13 +480,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     if not np.isfinite(grid.values).all():
         raise BodyNetworkError("the body network returned non-finite occupancy: the input "
                                "photo or fit is degenerate")
-    t = time.perf_counter()
-    # One layer of outside around the grid: the surface is closed even where the person
-    # leaves the crop.
     v, faces, simplified, step = _surface(grid.values, lo, h, norm, int(config.max_faces), seconds)
-    checks = mesh_checks(v, faces)
-    if not (checks["finite"] and checks["watertight"] and checks["edge_manifold"]
-            and checks["components"] == 1 and checks["volume_m3"] > 0):
+    if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
         raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
                                "component; nothing was written")
     voxel = step * norm.metres_per_unit
@@ -553,13 +542,12 @@ def _surface(values: np.ndarray, lo: np.ndarray, h: float, norm: Normaliser, max
 
 def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
     """Closest point on the mesh: (face index (N,), barycentric (N, 3) clipped to the face)."""
-    import igl
+    from avatar.metrics import closest_points
 
-    v = np.ascontiguousarray(vertices, np.float64)
-    f = np.ascontiguousarray(faces, np.int64)
-    _, face, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64),
-                                                       v, f)
-    return face.astype(np.int64), _bary3(closest, v[f[face]])
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    _, face, closest = closest_points(points, v, f)
+    return face, _bary3(closest, v[f[face]])
 
 
 def _bary3(p: np.ndarray, tri: np.ndarray, clip: tuple = (0.0, 1.0)) -> np.ndarray:

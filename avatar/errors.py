@@ -65,6 +65,12 @@ class MeshError(AvatarError):
     exit_code = 4
 
 
+class BodyNetworkError(AvatarError):
+    """The body network gave no usable surface."""
+
+    exit_code = 4
+
+
 class OutputError(AvatarError):
     """The output cannot be written."""
 

@@ -300,7 +300,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         vertices, faces = (surface.vertices + lift).astype(np.float32), surface.faces
         joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
                                                 model.skin_indices, model.skin_weights,
-                                                len(model.bone_labels))
+                                                model.num_bones)
         uv, face_uv, face_part = transfer_surface_attributes(
             vertices, faces, fit.vertices, model.faces, model.uv, model.face_uv, body_face_part)
         done("rig")

@@ -83,8 +83,6 @@ def perturbed_body(spec, model, rng) -> np.ndarray:
     rotations; several cm, in 2D too): the ``--body perturbed`` conditioning."""
     import torch
 
-    from avatar.synth import pose_tensor  # noqa: F401  (the spec's pose, perturbed below)
-
     phen = np.clip(np.asarray(spec.phenotypes) + rng.normal(0, 0.06, 6), 0, 1)
     pose = {}
     for bone, rv in spec.pose:

@@ -149,7 +149,7 @@ def test_skin_weight_transfer_on_the_body_itself(body_model):
     phen = torch.full((1, 6), 0.5)
     v = m(phen, m.identity_pose()).vertices[0].numpy().astype(np.float64)
     j, w = transfer_skin_weights(v, m.faces, v, m.faces, m.skin_indices, m.skin_weights,
-                                 len(m.bone_labels), smooth_iterations=0)
+                                 m.num_bones, smooth_iterations=0)
     from avatar.rig import top_k_weights
 
     j0, w0 = top_k_weights(m.skin_indices, m.skin_weights, 4)
@@ -157,7 +157,7 @@ def test_skin_weight_transfer_on_the_body_itself(body_model):
     # Each vertex is its own closest point: the same dominant joint almost everywhere.
     assert (j[:, 0] == j0[:, 0]).mean() > 0.98
     j2, w2 = transfer_skin_weights(v * 1.02, m.faces, v, m.faces, m.skin_indices,
-                                   m.skin_weights, len(m.bone_labels))
+                                   m.skin_weights, m.num_bones)
     assert np.isfinite(w2).all() and (w2 >= 0).all()
     np.testing.assert_allclose(w2.sum(axis=1), 1.0, atol=1e-5)
     uv, face_uv, part = transfer_surface_attributes(v, m.faces, v, m.faces, m.uv, m.face_uv,

@@ -7,9 +7,7 @@ selected: ``python -m pytest tests/test_synth.py -m slow``.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +17,7 @@ from avatar import synth
 from avatar.fitting.body import FITTED_BONES
 from avatar.raster import face_id_buffer
 from avatar.verify import mesh_checks, silhouette_iou
+from script_loader import load_script
 
 RES = 112  # a coarser grid than the default keeps the tests fast
 
@@ -230,11 +229,7 @@ def test_no_nan_over_random_seeds_and_extremes(model):
 
 
 def _load_make_dataset():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "make_dataset.py"
-    spec = importlib.util.spec_from_file_location("make_dataset", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("make_dataset")
 
 
 def test_dataset_subject_layout(tmp_path, person):

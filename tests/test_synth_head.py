@@ -7,8 +7,6 @@ selected: ``python -m pytest tests/test_synth_head.py -m slow``.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ import torch
 
 from avatar import synth_head as sh
 from avatar.verify import mesh_checks
+from script_loader import load_script
 
 
 @pytest.fixture(scope="module")
@@ -198,11 +197,7 @@ def test_extreme_expressions_stay_finite(head_model):
 
 
 def _evaluate_faces():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "evaluate_faces.py"
-    spec = importlib.util.spec_from_file_location("evaluate_faces", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("evaluate_faces")
 
 
 def test_evaluation_scores_the_ground_truth_near_zero_and_pools_like_numpy(head):
