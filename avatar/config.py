@@ -84,6 +84,33 @@ class BodyNetConfig:
 
 
 @dataclass(frozen=True)
+class FaceConfig:
+    """The face stages: regressor, landmark fit, detail displacement and fusion into the body."""
+
+    enabled: bool = True  #: run the face stages where the plan allows
+    regressor: str = "face_regressor"  #: registry name of the regressor (``models/registry.json``)
+    detail_network: str = "face_detail"  #: registry name of the detail network
+    detail: bool = True  #: predict the detail displacement where the face is large enough
+    identity_components: int = 40  #: identity coefficients the landmark fit may move
+    iterations_rigid: int = 30  #: fit stage 1: head rotation and position only
+    iterations: int = 120  #: fit stage 2: everything
+    learning_rate: float = 0.04
+    landmark_sigma: float = 0.02  #: expected landmark noise, fraction of the inter-ocular distance
+    robust_rho: float = 0.08  #: Geman-McClure scale, fraction of the inter-ocular distance
+    w_depth: float = 0.2  #: weight of MediaPipe's relative landmark depths
+    w_identity: float = 1.0  #: Gaussian prior on the identity coefficients (~N(0, 1))
+    w_expression: float = 3.0  #: Gaussian prior on the facial-action weights
+    w_eyes: float = 10.0  #: prior on the gaze rotations (radians)
+    max_gaze: float = 0.6  #: radians, bound of each gaze rotation component
+    threads: int | None = 1  #: torch threads of the fit
+    min_crop_inside: float = 0.5  #: skip the face when less of its crop than this is in the photo
+    morph_targets: tuple[str, ...] = (
+        "jawOpen", "mouthSmileLeft", "mouthSmileRight", "eyeBlinkLeft", "eyeBlinkRight",
+        "browInnerUp", "mouthPucker", "mouthFunnel")  #: facial actions exported as glTF morph targets
+    blend_width: float = 0.025  #: metres over which the fused face blends into the body
+
+
+@dataclass(frozen=True)
 class TextureConfig:
     """UV texture baking."""
 
@@ -118,6 +145,7 @@ class BuildConfig:
     plan: PlanConfig = field(default_factory=PlanConfig)
     fit: FitConfig = field(default_factory=FitConfig)
     body_network: BodyNetConfig = field(default_factory=BodyNetConfig)
+    face: FaceConfig = field(default_factory=FaceConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
