@@ -127,6 +127,24 @@ def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) ->
     a_wgt = add_accessor(weights, g.FLOAT, g.VEC4, ab)
     a_idx = add_accessor(indices, g.UNSIGNED_INT, g.SCALAR, eab)
     a_ibm = add_accessor(ibm_cols.reshape(-1, 16), g.FLOAT, g.MAT4)
+    targets = []
+    for delta in ([] if mesh.morph_deltas is None else mesh.morph_deltas):
+        # Sparse: only the moved vertices are stored (the face's, of the whole body).
+        d = np.asarray(delta, np.float32)[source]
+        moved = np.flatnonzero(np.abs(d).max(axis=1) > 0).astype(np.uint32)
+        if len(moved) == 0:
+            moved = np.zeros(1, np.uint32)
+        v_i = add_view(moved.tobytes())
+        v_v = add_view(np.ascontiguousarray(d[moved]).tobytes())
+        acc = g.Accessor(componentType=g.FLOAT, count=len(positions), type=g.VEC3,
+                         min=np.minimum(d.min(axis=0), 0).tolist(),
+                         max=np.maximum(d.max(axis=0), 0).tolist(),
+                         sparse=g.Sparse(count=len(moved),
+                                         indices=g.AccessorSparseIndices(
+                                             bufferView=v_i, componentType=g.UNSIGNED_INT),
+                                         values=g.AccessorSparseValues(bufferView=v_v)))
+        accessors.append(acc)
+        targets.append(g.Attributes(POSITION=len(accessors) - 1))
     v_img = add_view(image)
 
     n_joints = len(mesh.skeleton.names)
@@ -147,7 +165,9 @@ def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) ->
         meshes=[g.Mesh(name=name, primitives=[g.Primitive(
             attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm, TEXCOORD_0=a_uv,
                                     JOINTS_0=a_jnt, WEIGHTS_0=a_wgt),
-            indices=a_idx, material=0, mode=g.TRIANGLES)])],
+            indices=a_idx, material=0, mode=g.TRIANGLES, targets=targets or None)],
+            weights=[0.0] * len(targets) or None,
+            extras={"targetNames": list(mesh.morph_names)} if targets else None)],
         skins=[g.Skin(name="skeleton", joints=list(range(n_joints)), skeleton=roots[0],
                       inverseBindMatrices=a_ibm)],
         materials=[g.Material(name="skin", doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
@@ -287,6 +307,18 @@ def read_skinned_glb(path: str | os.PathLike) -> dict:
         data = np.frombuffer(blob, dtype=dtypes[acc.componentType], count=count, offset=start)
         return data.reshape(acc.count, widths[acc.type])
 
+    def read_sparse(index: int) -> np.ndarray:
+        acc = gltf.accessors[index]
+        out = np.zeros((acc.count, widths[acc.type]), np.float32)
+        sp = acc.sparse
+        iv, vv = gltf.bufferViews[sp.indices.bufferView], gltf.bufferViews[sp.values.bufferView]
+        idx = np.frombuffer(blob, dtype=dtypes[sp.indices.componentType], count=sp.count,
+                            offset=iv.byteOffset or 0)
+        val = np.frombuffer(blob, dtype=np.float32, count=sp.count * widths[acc.type],
+                            offset=vv.byteOffset or 0).reshape(sp.count, -1)
+        out[idx] = val
+        return out
+
     prim = gltf.meshes[0].primitives[0]
     skin_ = gltf.skins[0]
     joints = skin_.joints
@@ -309,6 +341,9 @@ def read_skinned_glb(path: str | os.PathLike) -> dict:
         "inverse_bind": read(skin_.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1),
         "local": local, "parents": parents,
         "names": [gltf.nodes[n].name for n in joints],
+        "morph_names": list((gltf.meshes[0].extras or {}).get("targetNames", [])),
+        "morph_deltas": np.stack([read_sparse(t.POSITION) for t in prim.targets])
+        if prim.targets else np.zeros((0, 0, 3), np.float32),
     }
 
 

@@ -129,11 +129,32 @@ def _versions() -> dict:
 
 
 def _available_stages(config: BuildConfig) -> frozenset[str]:
-    """The optional model stages installed for this config ("body_network")."""
+    """The optional model stages installed for this config ("body_network", "face",
+    "face_detail")."""
     from avatar.bodynet import available_networks
+    from avatar.face import detail_available
+    from avatar.facemodel import MODEL_PATH
 
-    return frozenset({"body_network"}) if config.body_network.network in available_networks() \
-        else frozenset()
+    out = set()
+    if config.body_network.network in available_networks():
+        out.add("body_network")
+    if MODEL_PATH.is_file():
+        out.add("face")
+    if config.face.enabled and config.face.detail and detail_available(config.face):
+        out.add("face_detail")
+    return frozenset(out)
+
+
+def _disabled_stages(config: BuildConfig) -> frozenset[str]:
+    """The optional stages the configuration switches off."""
+    out = set()
+    if not config.body_network.enabled:
+        out.add("body_network")
+    if not config.face.enabled:
+        out.update(("face", "face_detail"))
+    if not config.face.detail:
+        out.add("face_detail")
+    return frozenset(out)
 
 
 def _network_sha(name: str) -> dict:
@@ -200,6 +221,31 @@ def _renders(mesh: AvatarMesh, camera, rgb, size: int):
     out = {"front": front, "overlay": _overlay(rgb, front, front_mask), "side": side[0],
            "back": back[0], "front_shaded": shaded_front[0], "side_shaded": shaded_side[0]}
     return out, front_mask
+
+
+def _face_renders(mesh: AvatarMesh, placed, size: int) -> dict:
+    """The fused head, textured, from the front, at 3/4 (45 degrees) and in profile (90), and
+    shaded from the front with the ``jawOpen`` morph target at weight 1 (if exported)."""
+    from avatar.render import get_renderer, look_from
+
+    source, uv, faces = mesh.split_by_uv()
+    lo, hi = placed.vertices.min(axis=0), placed.vertices.max(axis=0)
+    centre = (lo + hi) / 2
+    half = 0.6 * float(np.max(hi - lo))
+    square = (size, size)
+    r = get_renderer()
+    views = [(look_from(centre, yaw), half, half, square) for yaw in (0, 45, 90)]
+    out = {}
+    for label, (img, _, _) in zip(("face_front", "face_34", "face_profile"),
+                                  r.render_views(mesh.vertices[source], faces, views, uv=uv,
+                                                 texture=mesh.texture)):
+        out[label] = img
+    if "jawOpen" in mesh.morph_names:
+        opened = mesh.vertices + mesh.morph_deltas[list(mesh.morph_names).index("jawOpen")]
+        pair = r.render_views(mesh.vertices, mesh.faces, views[:1], flat=False) + \
+            r.render_views(opened, mesh.faces, views[:1], flat=False)
+        out["face_jaw_open"] = np.concatenate([p[0] for p in pair], axis=1)
+    return out
 
 
 def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESETS["balanced"],
@@ -275,8 +321,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     done("detect")
 
     plan = plan_scene(person, detections.image_size, config.plan, config.detect.keypoint_visibility,
-                      available=_available_stages(config),
-                      disabled=frozenset() if config.body_network.enabled else {"body_network"})
+                      available=_available_stages(config), disabled=_disabled_stages(config))
     done("plan")
 
     done("body_model")
@@ -308,13 +353,31 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         vertices, faces, uv, face_uv = fit.vertices, model.faces, model.uv, model.face_uv
         joints, weights = top_k_weights(model.skin_indices, model.skin_weights, 4)
         face_part = body_face_part
+    face_stage, fusion, morph_names, morph_deltas = None, None, (), None
+    if plan.runs("face"):
+        from avatar.face import run_face
+        from avatar.facemodel import load_face_model
+        from avatar.fuse import fuse_face
+
+        face_stage = run_face(rgb, person.face.landmarks, fit.camera,
+                              fit.bone_transforms[model.bone("head"), :3, 3], config.face,
+                              detail=plan.runs("face_detail"))
+        head_vertex = load_face_model().body_vertex if surface is None else None
+        fusion = fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights,
+                           face_stage.placed, head_vertex=head_vertex,
+                           levels=2 if face_stage.detail is not None else 1)
+        vertices, faces, uv, face_uv = fusion.vertices, fusion.faces, fusion.uv, fusion.face_uv
+        face_part, joints, weights = fusion.face_part, fusion.joints, fusion.weights
+        morph_names, morph_deltas = fusion.morph_names, fusion.morph_deltas
+        done("face")
     skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                         transforms=fit.bone_transforms)
     texture = bake_texture(rgb, person.mask, vertices, faces, uv, face_uv, face_part, fit.camera,
                            head_part=model.bone("head"), config=config.texture)
     mesh = AvatarMesh(vertices=vertices, faces=faces, uv=texture.uv,
                       face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
-                      joints=joints, weights=weights)
+                      joints=joints, weights=weights, morph_names=morph_names,
+                      morph_deltas=morph_deltas)
     done("texture")
 
     checks = mesh_checks(mesh.vertices, mesh.faces)
@@ -323,6 +386,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     renders, front_mask = {}, None
     if config.render.enabled:
         renders, front_mask = _renders(mesh, fit.camera, rgb, config.render.size)
+        if face_stage is not None:
+            renders.update(_face_renders(mesh, face_stage.placed, config.render.size))
     iou = silhouette_iou(front_mask, person.mask) if front_mask is not None else None
     done("verify")
 
@@ -348,6 +413,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         "body_network": None if surface is None else dict(
             surface.report(), network=config.body_network.network,
             sha256=_network_sha(config.body_network.network)),
+        "face": None if face_stage is None else dict(face_stage.report(), fusion=fusion.stats),
         "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction},
         "mesh": checks,
         "skeleton": {"joints": len(skeleton.names), "influences": 4},

@@ -115,19 +115,32 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
         stages.append(Stage("body_network", False, "no body network is installed in this release"))
     else:
         stages.append(Stage("body_network", True, f"{framing.replace('_', ' ')} in view"))
+    face_why = None
     if not face_visible:
-        why = "back view: the face is not visible" if view == "back" else "no face was detected"
-        stages.append(Stage("face", False, why))
-        stages.append(Stage("face_detail", False, why))
+        face_why = "back view: the face is not visible" if view == "back" else "no face was detected"
+    elif "face" in disabled:
+        face_why = "switched off in the configuration"
     elif "face" not in available:
-        stages.append(Stage("face", False, "no face model is installed in this release"))
-        stages.append(Stage("face_detail", False, "no face model is installed in this release"))
+        face_why = "no face model is installed in this release"
+    elif person.face.landmarks is None:
+        face_why = "the face mesh found no landmarks on the detected face"
+    if face_why is not None:
+        stages.append(Stage("face", False, face_why))
+        stages.append(Stage("face_detail", False, face_why))
     else:
         stages.append(Stage("face", True, f"face visible, {face_h:.0f} px high"))
         small = face_h < config.face_detail_min_px
-        stages.append(Stage("face_detail", not small,
-                            f"face {face_h:.0f} px high, {'under' if small else 'at least'} "
-                            f"{config.face_detail_min_px:.0f} px"))
+        if "face_detail" in disabled:
+            stages.append(Stage("face_detail", False, "switched off in the configuration"))
+        elif small:
+            stages.append(Stage("face_detail", False, f"face {face_h:.0f} px high, under "
+                                f"{config.face_detail_min_px:.0f} px: too small for detail"))
+        elif "face_detail" not in available:
+            stages.append(Stage("face_detail", False, "no face detail network is installed in "
+                                "this release"))
+        else:
+            stages.append(Stage("face_detail", True, f"face {face_h:.0f} px high, at least "
+                                f"{config.face_detail_min_px:.0f} px"))
     for name in ("texture", "export", "verify"):
         stages.append(Stage(name, True, "always"))
     return ScenePlan(framing=framing, view=view, face_visible=face_visible,

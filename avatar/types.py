@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,6 +22,9 @@ class AvatarMesh:
         skeleton: the joints; their transforms are the bind pose.
         joints: (V, 4) uint16 joint indices per vertex.
         weights: (V, 4) float32 skin weights per vertex, rows summing to 1.
+        morph_names: names of the morph targets (facial actions), T of them (may be empty).
+        morph_deltas: (T, V, 3) float32 metres, world frame: each target's vertex offsets at
+            weight 1, or None when T = 0.
     """
 
     vertices: np.ndarray
@@ -32,6 +35,8 @@ class AvatarMesh:
     skeleton: Skeleton
     joints: np.ndarray
     weights: np.ndarray
+    morph_names: tuple = field(default_factory=tuple)
+    morph_deltas: np.ndarray | None = None
 
     def split_by_uv(self):
         """Vertices split where the UV layout has seams (one UV per vertex, as glTF needs).

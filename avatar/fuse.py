@@ -1,0 +1,391 @@
+"""Fusing the fitted (and detailed) face into the body: one watertight, rigged surface.
+
+The avatar's surface (the fitted body's own mesh, or the body network's) keeps its topology
+round the face; only its face region moves, so the result stays one closed, edge-manifold
+component by construction:
+
+1. **Placement**: the face model's head, with the fitted identity, facial actions and gaze, goes
+   into the world through the build's orthographic camera (:func:`place_face`): the view
+   frame's axes are the world's, the face's landmarks fix x and y, the body's head joint the
+   depth.
+2. **Coarse blend**: each avatar vertex of the face region moves onto the placed head,
+   weighted by a region weight that is 1 over the face (within ``core`` of MediaPipe's
+   landmarks on the head) and falls smoothly to 0 over ``blend_width`` beyond (scalp, ears,
+   neck keep the body's surface, hair included). Vertices of the fitted body's mesh *are* face
+   model vertices (by index, :attr:`FaceModel.body_vertex`); any other surface (the body
+   network's) is matched by closest points (libigl), and also fades out with the distance to
+   the head.
+3. **Refinement**: the face region is subdivided (red-green: 1-to-4 inside, edge bisection on
+   the rim, no T-junction), so the surface can carry the face's shape and detail finer than the
+   body's grid.
+4. **Snap**: every region vertex moves onto the detailed face surface (or the coarse one),
+   weighted as in 2; the moves are millimetres.
+5. **Attributes**: new vertices inherit UVs, the body part, skin weights (renormalised top 4) by
+   midpoint; the facial actions become morph targets (the face model's expression offsets at
+   each vertex's closest head point, times its region weight), world frame, metres.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avatar.config import FaceConfig
+from avatar.errors import MeshError
+from avatar.facemodel import EYE_CAVITY, MOUTH_CAVITY, SKIN, FaceModel
+from avatar.faceparams import FaceParams
+
+#: Region weight is 1 within this distance (metres, on the mean head) of a face landmark.
+REGION_CORE = 0.008
+#: Avatar vertices this far (metres) from the placed head or nearer blend fully; the weight
+#: falls to 0 at twice the distance (a hand or hat in front of the face is not pulled onto it).
+SNAP_DISTANCE = 0.02
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
+class PlacedFace:
+    """The fitted head in the world frame (metres, +Y up).
+
+    Attributes:
+        vertices: (Vh, 3) float64 head-surface vertices (the face model's first Vh).
+        faces: (Fh, 3) int64 head-surface faces (skin and cavities, no eyeballs).
+        region: (Vh,) float64 in [0, 1], the face-region weight of each vertex.
+        detail_vertices, detail_faces: the detailed face surface in the world (or None).
+        morph_names: the facial actions carried as morph targets; morph_basis: (T, Vh, 3)
+            float64 their world-frame offsets per unit weight.
+        transform: (4, 4) head frame -> world (a similarity: rotation times ``scale``).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    region: np.ndarray
+    morph_names: tuple
+    morph_basis: np.ndarray
+    transform: np.ndarray
+    detail_vertices: np.ndarray | None = None
+    detail_faces: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class FusedSurface:
+    """The avatar surface with the face fused in (world frame, metres).
+
+    Attributes:
+        vertices (V, 3) float32, faces (F, 3) int64, uv (T, 2) float32, face_uv (F, 3) int64,
+        face_part (F,) per-face body part, joints (V, 4) uint16, weights (V, 4) float32 (rows
+        sum to 1), morph_names (T,), morph_deltas (T, V, 3) float32.
+        stats: what the fusion did (moved vertices, distances in mm, refined faces, seconds).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    face_uv: np.ndarray
+    face_part: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    morph_names: tuple
+    morph_deltas: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    t = np.clip(x, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@functools.lru_cache(maxsize=4)
+def region_weights(model: FaceModel, blend_width: float = 0.025) -> np.ndarray:
+    """(Vh,) float64 face-region weight of the head-surface vertices, on the mean head: 1
+    within :data:`REGION_CORE` of a valid landmark, 0 beyond ``blend_width`` more."""
+    from scipy.spatial import cKDTree
+
+    vh = model.num_head_vertices
+    mean = model.mean[:vh].astype(np.float64)
+    lm = model.landmarks(model.mean[None, :model.num_vertices])[0].astype(np.float64)
+    d = cKDTree(lm[model.landmark_valid]).query(mean)[0]
+    return 1.0 - _smoothstep((d - REGION_CORE) / max(blend_width, 1e-6))
+
+
+def place_face(model: FaceModel, params: FaceParams, camera, head_origin: np.ndarray,
+               config: FaceConfig = FaceConfig(), detail=None) -> PlacedFace:
+    """The fitted head in the world.
+
+    Args:
+        model: the face model; params: the fitted :class:`FaceParams` in photo pixels.
+        camera: the build's :class:`avatar.fitting.body.Camera` (orthographic, down -Z).
+        head_origin: (3,) metres, world: the body's head joint (sets the depth).
+        config: :class:`~avatar.config.FaceConfig` (morph targets, blend width).
+        detail: an object with ``vertices`` (N, 3) head frame and ``faces`` (the detailed face
+            surface), or None.
+
+    Returns:
+        :class:`PlacedFace`.
+    """
+    vh = model.num_head_vertices
+    head = model.vertices(params.identity[None], params.expression[None], params.jaw[None],
+                          params.eyes[None])[0, :vh].astype(np.float64)
+    k = float(params.scale) / float(camera.scale)
+    m = np.eye(4)
+    m[:3, :3] = k * np.asarray(params.rotation, np.float64)
+    m[0, 3] = (float(params.translation[0]) - camera.cx) / camera.scale
+    m[1, 3] = -(float(params.translation[1]) - camera.cy) / camera.scale
+    m[2, 3] = float(head_origin[2])
+    to_world = lambda p: p @ m[:3, :3].T + m[:3, 3]  # noqa: E731
+    names = tuple(n for n in config.morph_targets if n in model.expression_labels)
+    idx = [model.expression_labels.index(n) for n in names]
+    basis = model.expression_basis[idx, :vh].astype(np.float64) @ m[:3, :3].T
+    keep = np.isin(model.face_part[:len(model.body_face)], (SKIN, EYE_CAVITY, MOUTH_CAVITY))
+    faces = model.faces[:len(model.body_face)][keep]
+    dv = df = None
+    if detail is not None:
+        dv, df = to_world(np.asarray(detail.vertices, np.float64)), np.asarray(detail.faces)
+    return PlacedFace(vertices=to_world(head), faces=faces,
+                      region=region_weights(model, config.blend_width), morph_names=names,
+                      morph_basis=basis, transform=m, detail_vertices=dv, detail_faces=df)
+
+
+# -- refinement ------------------------------------------------------------------------------
+
+def _edges(faces: np.ndarray) -> np.ndarray:
+    """(F, 3, 2) the directed edges (a, b), (b, c), (c, a) of each face."""
+    return np.stack((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]), axis=1)
+
+
+def refine(faces: np.ndarray, n_vertices: int, marked: np.ndarray):
+    """One level of red-green refinement.
+
+    Marked faces are split 1-to-4 (their edges' midpoints); a face with two split edges is
+    split 1-to-4 too (repeatedly, until none is left), a face with one is bisected: no
+    T-junction, so a closed, edge-manifold surface stays so.
+
+    Args:
+        faces: (F, 3) int64; n_vertices: V; marked: (F,) bool.
+
+    Returns:
+        faces (F', 3) int64 (orientation kept), edges (E, 2) int64 the split edges (new
+        vertex V + i is the midpoint of edges[i]), parent (F',) int64 the face each came from,
+        corner (F', 3, 2) int64 the new faces' corners as pairs of the parent's corner slots
+        (i, j) in 0..2: the corner is the midpoint of slots i and j (i == j: the corner itself).
+    """
+    faces = np.asarray(faces, np.int64)
+    e = _edges(faces)
+    key = np.sort(e, axis=2)
+    flat = key[:, :, 0] * n_vertices + key[:, :, 1]
+    uniq, inv = np.unique(flat.ravel(), return_inverse=True)
+    inv = inv.reshape(-1, 3)
+    split = np.zeros(len(uniq), bool)
+    marked = np.asarray(marked, bool).copy()
+    while True:
+        split[inv[marked].ravel()] = True
+        count = split[inv].sum(axis=1)
+        grow = (count == 2) & ~marked
+        if not grow.any():
+            break
+        marked |= grow
+    count = split[inv].sum(axis=1)
+    new_id = np.full(len(uniq), -1, np.int64)
+    new_id[split] = n_vertices + np.arange(int(split.sum()))
+    mid = new_id[inv]  # (F, 3): midpoint vertex of edge slot k (a-b, b-c, c-a) or -1
+    out, parent, corner = [], [], []
+    keep = count == 0
+    out.append(faces[keep])
+    parent.append(np.flatnonzero(keep))
+    corner.append(np.broadcast_to(np.array([[0, 0], [1, 1], [2, 2]]), (int(keep.sum()), 3, 2)))
+    full = count == 3
+    a, b, c = faces[full, 0], faces[full, 1], faces[full, 2]
+    ab, bc, ca = mid[full, 0], mid[full, 1], mid[full, 2]
+    pf = np.flatnonzero(full)
+    for tri, cor in (((a, ab, ca), [[0, 0], [0, 1], [2, 0]]), ((b, bc, ab), [[1, 1], [1, 2], [0, 1]]),
+                     ((c, ca, bc), [[2, 2], [2, 0], [1, 2]]), ((ab, bc, ca), [[0, 1], [1, 2], [2, 0]])):
+        out.append(np.stack(tri, axis=1))
+        parent.append(pf)
+        corner.append(np.broadcast_to(np.array(cor), (len(pf), 3, 2)))
+    one = count == 1
+    for slot in range(3):  # the split edge is slot s: (corner s, corner s+1)
+        sel = one & (mid[:, slot] >= 0)
+        if not sel.any():
+            continue
+        s0, s1, s2 = slot, (slot + 1) % 3, (slot + 2) % 3
+        x, y, z, m = faces[sel, s0], faces[sel, s1], faces[sel, s2], mid[sel, slot]
+        ps = np.flatnonzero(sel)
+        out += [np.stack((x, m, z), axis=1), np.stack((m, y, z), axis=1)]
+        parent += [ps, ps]
+        corner += [np.broadcast_to(np.array([[s0, s0], [s0, s1], [s2, s2]]), (len(ps), 3, 2)),
+                   np.broadcast_to(np.array([[s0, s1], [s1, s1], [s2, s2]]), (len(ps), 3, 2))]
+    edges = np.stack((uniq[split] // n_vertices, uniq[split] % n_vertices), axis=1)
+    return (np.concatenate(out).astype(np.int64), edges, np.concatenate(parent).astype(np.int64),
+            np.concatenate(corner).astype(np.int64))
+
+
+def _blend_skin(joints: np.ndarray, weights: np.ndarray, edges: np.ndarray):
+    """Skin weights of edge midpoints: the mean of the ends' influences, top 4, renormalised."""
+    from avatar.rig import top_k_weights
+
+    j = np.concatenate((joints[edges[:, 0]], joints[edges[:, 1]]), axis=1)
+    w = np.concatenate((weights[edges[:, 0]], weights[edges[:, 1]]), axis=1) * 0.5
+    # Merge duplicate joints within a row before choosing the top 4.
+    order = np.argsort(j, axis=1, kind="stable")
+    j = np.take_along_axis(j, order, axis=1)
+    w = np.take_along_axis(w, order, axis=1)
+    same = np.zeros_like(j, bool)
+    same[:, 1:] = j[:, 1:] == j[:, :-1]
+    for col in range(j.shape[1] - 1, 0, -1):  # fold each duplicate into its left neighbour
+        dup = same[:, col]
+        w[dup, col - 1] += w[dup, col]
+        w[dup, col] = 0.0
+    return top_k_weights(j, w, 4)
+
+
+# -- closest points --------------------------------------------------------------------------
+
+def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) points, (N, 3, 3) triangles -> (N, 3) barycentric coordinates (clipped, sum 1)."""
+    v0, v1 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    v2 = p - tri[:, 0]
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 ** 2) > 1e-30, d00 * d11 - d01 ** 2, 1e-30)
+    b1 = (d11 * d20 - d01 * d21) / den
+    b2 = (d00 * d21 - d01 * d20) / den
+    bary = np.clip(np.stack((1 - b1 - b2, b1, b2), axis=1), 0.0, 1.0)
+    return bary / np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)
+
+
+def _on_head(points: np.ndarray, face: PlacedFace):
+    """Closest points of ``points`` (N, 3) on the placed head: (distance (N,), closest (N, 3),
+    vertex index (N, 3), barycentric (N, 3))."""
+    from avatar.metrics import closest_points
+
+    dist, fi, cp = closest_points(points, face.vertices, face.faces)
+    tri_idx = face.faces[fi]
+    bary = _barycentric(cp, face.vertices[tri_idx])
+    return dist, cp, tri_idx, bary
+
+
+def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: PlacedFace,
+              head_vertex: np.ndarray | None = None, levels: int = 1) -> FusedSurface:
+    """Fuse a placed face into an avatar surface (see the module docstring).
+
+    Args:
+        vertices: (V, 3) world metres; faces: (F, 3) int64, closed and edge-manifold.
+        uv, face_uv: the surface's texture coordinates ((T, 2), (F, 3)); face_part: (F,) ints.
+        joints, weights: (V, 4) skin influences.
+        face: from :func:`place_face`.
+        head_vertex: (Vh,) int64 avatar vertex of each face-model head vertex when the surface
+            is the fitted body's own mesh (:attr:`FaceModel.body_vertex`), else None (closest
+            points).
+        levels: red-green refinement levels of the face region (0: none).
+
+    Returns:
+        :class:`FusedSurface`.
+
+    Raises:
+        MeshError: the fused surface is not finite (nothing is returned half-made).
+    """
+    t0 = time.perf_counter()
+    v = np.array(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    uv = np.asarray(uv, np.float32)
+    face_uv = np.asarray(face_uv, np.int64)
+    face_part = np.asarray(face_part)
+    joints, weights = np.asarray(joints), np.asarray(weights, np.float32)
+    lo = face.vertices.min(axis=0) - 2 * SNAP_DISTANCE
+    hi = face.vertices.max(axis=0) + 2 * SNAP_DISTANCE
+
+    def region_of(points, use_index=None):
+        """(w (N,), closest (N, 3), tri (N, 3), bary (N, 3)) for points near the head."""
+        w = np.zeros(len(points))
+        cp = points.copy()
+        tri = np.zeros((len(points), 3), np.int64)
+        bary = np.zeros((len(points), 3))
+        near = np.all((points >= lo) & (points <= hi), axis=1)
+        if near.any():
+            d, c, t, bc = _on_head(points[near], face)
+            fade = 1.0 - _smoothstep((d - SNAP_DISTANCE) / SNAP_DISTANCE)
+            w[near] = (face.region[t] * bc).sum(axis=1) * fade
+            cp[near], tri[near], bary[near] = c, t, bc
+        return w, cp, tri, bary
+
+    # 2. Coarse blend.
+    if head_vertex is not None:
+        hv = np.asarray(head_vertex, np.int64)
+        w0 = np.zeros(len(v))
+        w0[hv] = face.region
+        target = v.copy()
+        target[hv] = face.vertices
+    else:
+        w0, target, _, _ = region_of(v)
+    coarse_move = np.linalg.norm(target - v, axis=1)
+    v = v + w0[:, None] * (target - v)
+    moved = w0 > 1e-6
+
+    # 3. Refinement of the face region.
+    n_before = len(f)
+    for _ in range(levels):
+        in_region = np.zeros(len(v), bool)
+        in_region[: len(w0)] = w0 > 1e-6
+        marked = in_region[f].any(axis=1)
+        if not marked.any():
+            break
+        nf, edges, parent, corner = refine(f, len(v), marked)
+        v = np.concatenate((v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])))
+        j_new, w_new = _blend_skin(joints, weights, edges)
+        joints = np.concatenate((joints, j_new))
+        weights = np.concatenate((weights, w_new))
+        # Per-face UVs: corner (i, j) of a new face is the midpoint of its parent's slots i, j.
+        puv = uv[face_uv[parent]]  # (F', 3, 2)
+        new_uv = 0.5 * (np.take_along_axis(puv, corner[:, :, 0:1].repeat(2, 2), axis=1)
+                        + np.take_along_axis(puv, corner[:, :, 1:2].repeat(2, 2), axis=1))
+        same = corner[:, :, 0] == corner[:, :, 1]
+        old_idx = np.take_along_axis(face_uv[parent], corner[:, :, 0], axis=1)
+        extra = new_uv[~same]
+        ext_idx = np.full(same.shape, -1, np.int64)
+        if len(extra):
+            uq, inv = np.unique(extra.reshape(-1, 2), axis=0, return_inverse=True)
+            ext_idx[~same] = len(uv) + inv.ravel()
+            uv = np.concatenate((uv, uq.astype(np.float32)))
+        face_uv = np.where(same, old_idx, ext_idx)
+        face_part = face_part[parent]
+        f = nf
+        w0 = np.concatenate((w0, 0.5 * (w0[edges[:, 0]] + w0[edges[:, 1]])))
+    # 4. Snap onto the detailed (or coarse) surface.
+    w, cp, tri, bary = region_of(v)
+    if face.detail_vertices is not None:
+        from avatar.metrics import closest_points
+
+        sel = w > 1e-6
+        if sel.any():
+            _, _, dcp = closest_points(v[sel], face.detail_vertices, face.detail_faces)
+            cp[sel] = dcp
+    snap = np.linalg.norm(cp - v, axis=1)
+    v = v + w[:, None] * (cp - v)
+    if not np.isfinite(v).all():
+        raise MeshError("fusing the face produced non-finite vertices; rebuild with the face "
+                        "stage switched off (--no-face) and report the photo")
+    # 5. Morph targets.
+    deltas = np.zeros((len(face.morph_names), len(v), 3), np.float32)
+    sel = w > 1e-6
+    if sel.any() and len(face.morph_names):
+        basis = (face.morph_basis[:, tri[sel]] * bary[sel][None, :, :, None]).sum(axis=2)
+        deltas[:, sel] = (basis * w[sel][None, :, None]).astype(np.float32)
+    stats = {"region_vertices": int(sel.sum()), "faces_before": int(n_before),
+             "faces_after": int(len(f)), "refine_levels": int(levels),
+             "coarse_move_mm": _mm_stats(coarse_move[moved]),
+             "snap_mm": _mm_stats(snap[sel]), "detail": face.detail_vertices is not None,
+             "seconds": round(time.perf_counter() - t0, 4)}
+    return FusedSurface(vertices=v.astype(np.float32), faces=f, uv=uv.astype(np.float32),
+                        face_uv=face_uv, face_part=face_part, joints=joints.astype(np.uint16),
+                        weights=weights.astype(np.float32), morph_names=face.morph_names,
+                        morph_deltas=deltas, stats=stats)
+
+
+def _mm_stats(d: np.ndarray) -> dict:
+    if len(d) == 0:
+        return {"median": 0.0, "p95": 0.0, "max": 0.0}
+    return {"median": round(float(np.median(d)) * 1000, 2),
+            "p95": round(float(np.percentile(d, 95)) * 1000, 2),
+            "max": round(float(d.max()) * 1000, 2)}
