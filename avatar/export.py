@@ -143,6 +143,7 @@ def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) ->
                                          indices=g.AccessorSparseIndices(
                                              bufferView=v_i, componentType=g.UNSIGNED_INT),
                                          values=g.AccessorSparseValues(bufferView=v_v)))
+        acc.byteOffset = None  # no bufferView: the base is zeros (glTF forbids an offset)
         accessors.append(acc)
         targets.append(g.Attributes(POSITION=len(accessors) - 1))
     v_img = add_view(image)
@@ -342,7 +343,8 @@ def read_skinned_glb(path: str | os.PathLike) -> dict:
         "local": local, "parents": parents,
         "names": [gltf.nodes[n].name for n in joints],
         "morph_names": list((gltf.meshes[0].extras or {}).get("targetNames", [])),
-        "morph_deltas": np.stack([read_sparse(t.POSITION) for t in prim.targets])
+        "morph_deltas": np.stack([read_sparse(t["POSITION"] if isinstance(t, dict) else t.POSITION)
+                                 for t in prim.targets])
         if prim.targets else np.zeros((0, 0, 3), np.float32),
     }
 
