@@ -1,0 +1,97 @@
+"""The face detail network: a small U-Net from the unwrapped photo to a UV displacement map.
+
+``forward(image (B, 7, H, W) float32) -> displacement (B, 1, H, W) float32 mm`` along the coarse
+surface's outward normal, bounded to ``±max_mm`` by a tanh. The input channels and the map's
+UV domain are :mod:`avatar.facedetail`'s (:func:`avatar.facedetail.network_input`); the network
+is fully convolutional, so it trains on crops of the map and runs on the whole map (H and W
+multiples of 2**(levels - 1) = 8).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclass(frozen=True)
+class DetailConfig:
+    """Architecture of :class:`DetailUNet`.
+
+    Attributes:
+        width, height: the UV map's size (texels) it runs on (the registry's preprocessing).
+        in_channels: input channels (7, :data:`avatar.facedetail.INPUT_CHANNELS`).
+        widths: channels at full, 1/2, 1/4 and 1/8 resolution.
+        max_mm: the output bound, mm.
+    """
+
+    width: int = 256
+    height: int = 224
+    in_channels: int = 7
+    widths: tuple = (16, 32, 48, 64)
+    max_mm: float = 2.0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["widths"] = list(self.widths)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DetailConfig:
+        d = dict(d)
+        d["widths"] = tuple(d["widths"])
+        return cls(**d)
+
+
+def _block(cin: int, cout: int) -> nn.Sequential:
+    groups = 4 if cout % 4 == 0 else 1
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, padding=1), nn.GroupNorm(groups, cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1), nn.GroupNorm(groups, cout), nn.ReLU(inplace=True))
+
+
+class DetailUNet(nn.Module):
+    """U-Net: encoder blocks with max-pooling, decoder with bilinear upsampling and skips."""
+
+    def __init__(self, config: DetailConfig = DetailConfig()):
+        super().__init__()
+        self.config = config
+        w = list(config.widths)
+        self.down = nn.ModuleList()
+        cin = config.in_channels
+        for c in w:
+            self.down.append(_block(cin, c))
+            cin = c
+        self.up = nn.ModuleList(_block(w[i + 1] + w[i], w[i]) for i in reversed(range(len(w) - 1)))
+        self.head = nn.Conv2d(w[0], 1, 1)
+        nn.init.zeros_(self.head.weight)  # starts at the zero map
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) -> (B, 1, H, W) displacement, mm."""
+        if image.ndim != 4 or image.shape[1] != self.config.in_channels:
+            raise ValueError(f"image must be (B, {self.config.in_channels}, H, W), got "
+                             f"{tuple(image.shape)}")
+        skips = []
+        x = image
+        for i, block in enumerate(self.down):
+            if i:
+                x = F.max_pool2d(x, 2)
+            x = block(x)
+            skips.append(x)
+        for block, skip in zip(self.up, reversed(skips[:-1])):
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = block(torch.cat((x, skip), dim=1))
+        return self.config.max_mm * torch.tanh(self.head(x))
+
+
+def export_onnx(net: DetailUNet, path) -> None:
+    """Write the network as ONNX (input ``image`` (1, C, H, W), output ``displacement``)."""
+    cfg = net.config
+    dummy = torch.zeros(1, cfg.in_channels, cfg.height, cfg.width)
+    net.eval()
+    with torch.no_grad():
+        torch.onnx.export(net, (dummy,), str(path), input_names=["image"],
+                          output_names=["displacement"], opset_version=17, dynamo=False)
