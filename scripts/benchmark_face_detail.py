@@ -86,6 +86,8 @@ def main() -> int:
     parser.add_argument("--without-detail", type=int, default=10)
     parser.add_argument("--seed", type=int, default=410000)
     parser.add_argument("--network", default="face_detail")
+    parser.add_argument("--checkpoint", default=None,
+                        help="a training run's checkpoint.pt instead (torch; before export)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--scan-points", type=int, default=10_000)
     parser.add_argument("--crop-radius", type=float, default=0.095)
@@ -105,7 +107,24 @@ def main() -> int:
     ev = _evaluate_faces()
     model = load_head_model()
     dom = detail_domain()
-    net = load_detail_network(args.network, threads=args.threads)
+    if args.checkpoint:
+        import torch
+
+        from avatar.facedetail import TorchDetailNetwork
+        from models.face_detail import DetailConfig, DetailUNet
+
+        torch.set_num_threads(args.threads)
+        ck = torch.load(args.checkpoint, map_location="cpu")
+        unet = DetailUNet(DetailConfig.from_dict(ck["config"]))
+        unet.load_state_dict(ck["state"])
+        net = TorchDetailNetwork(unet)
+        weights = {"checkpoint": args.checkpoint, "step": ck.get("step")}
+    else:
+        from avatar.bodynet import registry
+
+        net = load_detail_network(args.network, threads=args.threads)
+        weights = {"network": args.network,
+                   "sha256": registry()[args.network]["files"]["onnx"]["sha256"]}
     valid = dom.table(2).valid
     want = {True: args.with_detail, False: args.without_detail}
     got = {True: 0, False: 0}
@@ -164,14 +183,10 @@ def main() -> int:
                                       < h["methods"]["coarse"]["mean_mm"] for h in rows))}
     rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
                          capture_output=True, text=True, check=False).stdout.strip()
-    from avatar.bodynet import registry
-
-    entry = registry()[args.network]
     result = {"summary": summary, "heads": heads,
               "latency_s": {"median": float(np.median(latency)), "mean": float(np.mean(latency)),
                             "threads": args.threads},
-              "provenance": {"git": rev, "network": args.network,
-                             "sha256": entry["files"]["onnx"]["sha256"],
+              "provenance": {"git": rev, **weights,
                              "seeds": f"{args.seed}..{seed - 1} (the first {args.with_detail} with "
                                       f"and {args.without_detail} without detail)",
                              "render": "224 px, orthographic, crop drawn from the seed",
@@ -183,14 +198,17 @@ def main() -> int:
     lines = ["# Face detail branch (detail displacement) on held-out synthetic heads", "",
              ("The network's displacement applied to the ground-truth coarse head (isolates the "
               "detail branch); 224 px orthographic crops; NoW-style scan-to-mesh error (mm, "
-              "pooled over heads: median / mean / std) and the displacement error (mm, mean "
+              "pooled over heads: mean / std; the pooled median's 0.02 mm bins are too coarse "
+              "here, so the mean of the per-head medians instead) and the displacement error (mm, "
+              "mean "
               "absolute) on the UV map's island texels and on the scan's vertices."), "",
-             "| heads | method | median | mean | std | per-head mean |", "|---|---|---|---|---|---|"]
+             "| heads | method | mean | std | per-head median | per-head mean |",
+             "|---|---|---|---|---|---|"]
     for group, s in summary.items():
         for k, m in s["methods"].items():
             lines.append(f"| {group.replace('_', ' ')} ({s['heads']}) | {k} | "
-                         f"{m['median_mm']:.3f} | {m['mean_mm']:.4f} | {m['std_mm']:.4f} | "
-                         f"{m['per_head_mean_mm']:.4f} |")
+                         f"{m['mean_mm']:.4f} | {m['std_mm']:.4f} | "
+                         f"{m['per_head_median_mm']:.4f} | {m['per_head_mean_mm']:.4f} |")
     lines += ["", ("| heads | map MAE net | map MAE zero | vertex MAE net | vertex MAE zero | "
                    "heads improved |"), "|---|---|---|---|---|---|"]
     for group, s in summary.items():
@@ -198,10 +216,10 @@ def main() -> int:
                      f"{s['zero_map_mae_mm']:.4f} | {s['vertex_mae_mm']:.4f} | "
                      f"{s['vertex_zero_mae_mm']:.4f} | {s['improved_heads']} / {s['heads']} |")
     lines += ["", (f"`detail_surface` latency (unwrap + network + subdivision, {args.threads} "
-                   f"onnxruntime threads, shared CPU): median {np.median(latency):.2f} s."),
-              "", (f"Seeds {result['provenance']['seeds']}; git {rev}; network {args.network} "
-                   f"({entry['files']['onnx']['sha256'][:12]}…). `oracle`: the true displacement "
-                   "through the same UV map (the map's own resolution limit).")]
+                   f"threads, shared CPU): median {np.median(latency):.2f} s."),
+              "", (f"Seeds {result['provenance']['seeds']}; git {rev}; weights "
+                   f"{json.dumps(weights)}. `oracle`: the true displacement through the same UV "
+                   "map (the map's own resolution limit).")]
     (out / "detail.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
