@@ -93,13 +93,15 @@ class FaceConfig:
     detail: bool = True  #: predict the detail displacement where the face is large enough
     identity_components: int = 40  #: identity coefficients the landmark fit may move
     iterations_rigid: int = 30  #: fit stage 1: head rotation and position only
-    iterations: int = 120  #: fit stage 2: everything
+    iterations: int = 90  #: fit stage 2: everything
     learning_rate: float = 0.04
     landmark_sigma: float = 0.02  #: expected landmark noise, fraction of the inter-ocular distance
     robust_rho: float = 0.08  #: Geman-McClure scale, fraction of the inter-ocular distance
-    w_depth: float = 0.2  #: weight of MediaPipe's relative landmark depths
-    w_identity: float = 1.0  #: Gaussian prior on the identity coefficients (~N(0, 1))
-    w_expression: float = 3.0  #: Gaussian prior on the facial-action weights
+    #: weight of MediaPipe's relative landmark depths; 0 (unused): 0.05-0.2 raised the NoW error
+    #: on synthetic heads (benchmarks/faces/fit_tuning.md)
+    w_depth: float = 0.0
+    w_identity: float = 20.0  #: Gaussian prior on the identity coefficients (~N(0, 1))
+    w_expression: float = 10.0  #: Gaussian prior on the facial-action weights
     w_eyes: float = 10.0  #: prior on the gaze rotations (radians)
     max_gaze: float = 0.6  #: radians, bound of each gaze rotation component
     threads: int | None = 1  #: torch threads of the fit

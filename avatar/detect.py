@@ -39,6 +39,10 @@ POSE_LANDMARKS = (
 )
 _TORSO = (11, 12, 23, 24)
 TILE_FACE_SCORE = 0.8  #: minimum score of a face found only in a tile
+#: Face-mesh landmark standing in for each face landmark of the pose model (pose index ->
+#: face-mesh index), for a person seen only by the face detectors (a close-up).
+FACE_MESH_FOR_POSE = {0: 1, 1: 362, 2: 473, 3: 263, 4: 133, 5: 468, 6: 33, 7: 454, 8: 234,
+                      9: 291, 10: 61}
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
@@ -72,6 +76,8 @@ class Person:
         box: (4,) float32 pixels (u0, v0, u1, v1) of the mask and visible keypoints.
         prominence: box area (pixels) times mean torso visibility; people are sorted by it.
         face: the face assigned to this person, or None.
+        source: "pose" (found by the pose model) or "face" (a close-up the pose model missed:
+            the face keypoints come from the face mesh, the mask from selfie segmentation).
     """
 
     keypoints: np.ndarray
@@ -80,6 +86,7 @@ class Person:
     box: np.ndarray
     prominence: float
     face: Face | None = None
+    source: str = "pose"
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,10 +178,24 @@ class Detector:
         self._face_mesh = solutions.face_mesh.FaceMesh(
             static_image_mode=True, max_num_faces=1, refine_landmarks=True,
             min_detection_confidence=config.min_face_confidence)
+        self._solutions = solutions
+        self._selfie = None  # made on first use (close-ups only)
 
     def close(self) -> None:
-        for graph in (self._pose, self._face_det, self._face_mesh):
-            graph.close()
+        for graph in (self._pose, self._face_det, self._face_mesh, self._selfie):
+            if graph is not None:
+                graph.close()
+
+    def _selfie_mask(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W) bool person pixels from MediaPipe's selfie segmentation (general model)."""
+        if self._selfie is None:
+            with native_stderr_silenced():
+                self._selfie = self._solutions.selfie_segmentation.SelfieSegmentation(
+                    model_selection=0)
+        result = self._selfie.process(np.ascontiguousarray(rgb))
+        if result.segmentation_mask is None:
+            return np.zeros(rgb.shape[:2], bool)
+        return result.segmentation_mask > 0.5
 
     def __enter__(self) -> "Detector":
         return self
@@ -312,6 +333,17 @@ class Detector:
             if alpha is not None and len(found) == 1:
                 mask, mask_source = alpha >= 128, "alpha"
             persons.append(_make_person(kp, vis, mask, faces, self.config.keypoint_visibility))
+        if not found and any(f.landmarks is not None for f in faces):
+            # A close-up: the pose model needs shoulders in view; the face mesh does not.
+            t = time.perf_counter()
+            if alpha is not None:
+                mask, mask_source = alpha >= 128, "alpha"
+            else:
+                mask = self._selfie_mask(rgb)
+            for face in faces:
+                if face.landmarks is not None:
+                    persons.append(_face_person(face, mask, (h, w)))
+            seconds["selfie"] = time.perf_counter() - t
         persons.sort(key=lambda p: -p.prominence)
         return Detections(persons=tuple(persons), faces=tuple(faces), image_size=(h, w),
                           mask_source=mask_source, seconds=seconds)
@@ -358,6 +390,35 @@ def _face_explained(face: Face, kp: np.ndarray, vis: np.ndarray) -> bool:
     pts = kp[[0, 2, 5]]
     inside = (pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1]) & (pts[:, 1] <= box[3])
     return bool(inside.any())
+
+
+def _face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
+    """A person seen only through its face: the pose's face keypoints from the face mesh, the
+    mask's connected part that holds the face (or the face box when segmentation missed it)."""
+    import cv2
+
+    h, w = size
+    kp = np.zeros((len(POSE_LANDMARKS), 2), np.float32)
+    vis = np.zeros(len(POSE_LANDMARKS), np.float32)
+    for pose_i, mesh_i in FACE_MESH_FOR_POSE.items():
+        kp[pose_i] = face.landmarks[mesh_i, :2]
+    inside = (kp[:, 0] >= 0) & (kp[:, 0] < w) & (kp[:, 1] >= 0) & (kp[:, 1] < h)
+    vis[list(FACE_MESH_FOR_POSE)] = 1.0
+    vis = np.where(inside, vis, 0.0).astype(np.float32)
+    cu, cv = np.clip(face.landmarks[1, :2], 0, [w - 1, h - 1]).astype(int)
+    own = np.zeros((h, w), bool)
+    if mask.any():
+        _, labels = cv2.connectedComponents(mask.astype(np.uint8))
+        if labels[cv, cu] > 0:
+            own = labels == labels[cv, cu]
+    if not own.any():
+        u0, v0, u1, v1 = np.round(face.box).astype(int)
+        own[max(v0, 0):max(v1, 0), max(u0, 0):max(u1, 0)] = True
+    rows, cols = np.nonzero(own.any(axis=1))[0], np.nonzero(own.any(axis=0))[0]
+    box = np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], np.float32)
+    area = float((box[2] - box[0]) * (box[3] - box[1]))
+    return Person(keypoints=kp, visibility=vis, mask=own, box=box, prominence=0.1 * area,
+                  face=face, source="face")
 
 
 def _make_person(kp, vis, mask, faces, min_vis) -> Person:

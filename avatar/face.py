@@ -7,7 +7,6 @@ face, no detail network) the fused face is the fitted head's coarse surface.
 
 from __future__ import annotations
 
-import importlib.util
 import time
 from dataclasses import dataclass, field
 
@@ -48,22 +47,24 @@ class FaceStage:
         return out
 
 
+def _installed(name: str) -> bool:
+    """Whether the registry (``models/registry.json``) lists ``name`` and its files exist (the
+    loader checks their sha256)."""
+    from avatar.bodynet import _models_dir, registry
+
+    entry = registry().get(name)
+    return entry is not None and all((_models_dir() / item["file"]).exists()
+                                     for item in entry.get("files", {}).values())
+
+
 def regressor_available(config: FaceConfig) -> bool:
     """Whether the configured face regressor is installed."""
-    if importlib.util.find_spec("avatar.faceregress") is None:
-        return False
-    from avatar import faceregress
-
-    return config.regressor in faceregress.available()
+    return _installed(config.regressor)
 
 
 def detail_available(config: FaceConfig) -> bool:
     """Whether the configured face detail network is installed."""
-    if importlib.util.find_spec("avatar.facedetail") is None:
-        return False
-    from avatar import facedetail
-
-    return config.detail_network in facedetail.available()
+    return _installed(config.detail_network)
 
 
 def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.ndarray,

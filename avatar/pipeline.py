@@ -44,6 +44,7 @@ class BuildResult:
         fit: the :class:`~avatar.fitting.body.BodyFit` (world frame, grounded) the avatar
             was built on.
         mask: (H, W) bool, the person mask used (at the processed image's size).
+        face: the :class:`~avatar.face.FaceStage` (fit, placed head) or None (no face stage).
     """
 
     mesh: AvatarMesh
@@ -53,6 +54,7 @@ class BuildResult:
     files: dict
     fit: object = None
     mask: np.ndarray | None = None
+    face: object = None
 
 
 def safe_name(stem: str) -> str:
@@ -433,7 +435,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
 
         outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
     return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files,
-                       fit=fit, mask=person.mask)
+                       fit=fit, mask=person.mask, face=face_stage)
 
 
 def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,

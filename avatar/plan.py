@@ -81,7 +81,7 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
     legs = any(_seen(person, (f"{s}_knee",), visibility) for s in ("left", "right"))
     hips = any(_seen(person, (f"{s}_hip",), visibility) for s in ("left", "right"))
     face_h = person.face.height if person.face is not None else 0.0
-    if face_h > config.closeup_face_fraction * h and not hips:
+    if person.source == "face" or (face_h > config.closeup_face_fraction * h and not hips):
         framing = "face_closeup"
     elif legs:
         framing = "full_body"

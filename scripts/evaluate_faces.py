@@ -64,7 +64,10 @@ from evaluate_thuman import git_revision  # noqa: E402  (a script beside this on
 
 from avatar.synth_head import STRENGTHS  # noqa: E402
 
-METHODS = ("avatar", "fitted-body", "gt-coarse", "gt-neutral", "mean-neutral")
+METHODS = ("avatar", "fitted-body", "face-regressor", "face-fit", "face-detail", "gt-coarse",
+           "gt-neutral", "mean-neutral")
+#: The face stage alone on the photo (no body): regressor; regressor + landmark fit; + detail.
+FACE_METHODS = ("face-regressor", "face-fit", "face-detail")
 REFERENCES = ("gt-coarse", "gt-neutral", "mean-neutral")
 BIN_MM = 0.02
 MAX_MM = 40.0
@@ -143,6 +146,14 @@ def _predicted_landmarks(built, lm_body: np.ndarray):
     mesh = built.mesh
     if mesh.faces.shape == body.faces.shape and np.array_equal(mesh.faces, body.faces):
         return mesh.vertices[lm_body].astype(np.float64), "the fitted body's topology"
+    face = getattr(built, "face", None)
+    if face is not None:  # the fused face: its landmarks, on the surface
+        from avatar.facemodel import load_face_model
+
+        index = {int(b): i for i, b in enumerate(load_face_model().body_vertex)}
+        points = face.placed.vertices[[index[int(b)] for b in lm_body]]
+        _, _, closest = closest_points(points, mesh.vertices, mesh.faces)
+        return closest, "the fused face (landmarks: closest points of the fitted head's)"
     fit = getattr(built, "fit", None)
     if fit is None:
         raise ValueError("the built mesh does not have the body model's topology and the build "
@@ -169,6 +180,84 @@ def _predictions(rgb, config, methods, lm_body):
                     visible_keypoints=built.report["detections"]["visible_keypoints"],
                     surface=surface, stages_run=stages)
         yield name, built.mesh.vertices.astype(np.float64), built.mesh.faces, lm, info
+
+
+def _face_predictions(rgb, config, methods, lm_body):
+    """(method, vertices, faces, landmarks, info) for the face stage alone (no body): the
+    regressor's head, the landmark-fitted head and the detailed one, in the photo's view frame
+    (metres; NoW's alignment removes the frame)."""
+    from avatar.errors import AvatarError
+    from avatar.face import detail_available, regressor_available
+    from avatar.facemodel import load_face_model
+    from avatar.faceparams import crop_window, face_crop
+    from avatar.fitting.face import fit_face
+    from avatar.pipeline import get_detector
+
+    wanted = [m for m in FACE_METHODS if m in methods]
+    if not wanted:
+        return
+    model = load_face_model()
+    index = {int(b): i for i, b in enumerate(model.body_vertex)}
+    lm_idx = np.array([index[int(b)] for b in lm_body])
+    vh = model.num_head_vertices
+    faces = model.faces[:len(model.body_face)]
+    t = time.perf_counter()
+    found = [f for f in get_detector(config.detect).detect(rgb).faces if f.landmarks is not None]
+    detect_s = time.perf_counter() - t
+    if not found:
+        for name in wanted:
+            yield name, None, None, None, {"error": "no face landmarks were detected",
+                                           "seconds": detect_s}
+        return
+    lm = found[0].landmarks
+    crop = face_crop(rgb, *crop_window(lm[:, :2]))
+
+    def head_of(p):
+        v = model.vertices(p.identity[None], p.expression[None], p.jaw[None], p.eyes[None])[0]
+        return v.astype(np.float64) @ np.asarray(p.rotation, np.float64).T
+
+    start = None
+    t = time.perf_counter()
+    if regressor_available(config.face):
+        from avatar.faceregress import load_face_regressor
+
+        start = crop.to_photo(load_face_regressor(config.face.regressor).predict(crop))
+    reg_s = time.perf_counter() - t
+    if "face-regressor" in wanted:
+        if start is None:
+            yield "face-regressor", None, None, None, {"error": "no face regressor installed"}
+        else:
+            v = head_of(start)
+            yield "face-regressor", v, faces, v[lm_idx], {"seconds": detect_s + reg_s}
+    if "face-fit" not in wanted and "face-detail" not in wanted:
+        return
+    t = time.perf_counter()
+    try:
+        fit = fit_face(model, lm, start, config.face)
+    except AvatarError as exc:
+        for name in ("face-fit", "face-detail"):
+            if name in wanted:
+                yield name, None, None, None, {"error": f"{type(exc).__name__}: {exc}"}
+        return
+    fit_s = time.perf_counter() - t
+    v = head_of(fit.params)
+    info = {"seconds": detect_s + reg_s + fit_s, "landmark_error_iod": fit.error_iod,
+            "start": fit.start}
+    if "face-fit" in wanted:
+        yield "face-fit", v, faces, v[lm_idx], dict(info)
+    if "face-detail" in wanted:
+        if not detail_available(config.face):
+            yield "face-detail", None, None, None, {"error": "no face detail network installed"}
+            return
+        from avatar.facedetail import detail_surface, load_detail_network
+
+        t = time.perf_counter()
+        head = model.vertices(fit.params.identity[None], fit.params.expression[None],
+                              fit.params.jaw[None], fit.params.eyes[None])[0]
+        d = detail_surface(load_detail_network(config.face.detail_network), rgb, fit.params, head)
+        dv = np.asarray(d.vertices, np.float64) @ np.asarray(fit.params.rotation, np.float64).T
+        info["seconds"] += time.perf_counter() - t
+        yield "face-detail", dv, np.asarray(d.faces), dv[lm_idx], info
 
 
 def _mean_neutral(head, model):
@@ -202,7 +291,11 @@ def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, d
                             "max_abs": float(np.abs(head.displacement).max() * 1e3)},
               "landmarks_visible": int(sample.landmarks_visible.sum()),
               "generate_seconds": gen, "methods": {}}
-    for name, pv, pf, lm, info in _predictions(sample.rgb, config, methods, lm_body):
+    import itertools
+
+    for name, pv, pf, lm, info in itertools.chain(
+            _predictions(sample.rgb, config, methods, lm_body),
+            _face_predictions(sample.rgb, config, methods, lm_body)):
         if pv is not None:
             t = time.perf_counter()
             info.update(score(pv, pf, lm, points, gt_lm, args.crop_radius),
