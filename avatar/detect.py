@@ -51,7 +51,8 @@ class Face:
 
     Attributes:
         box: (4,) float32 pixels (u0, v0, u1, v1).
-        score: detector confidence in [0, 1].
+        score: detector confidence in [0, 1]; 0 for a face found by the face mesh alone (a
+            close-up the face detector missed).
         landmarks: (478, 3) float32 face-mesh landmarks (u, v in pixels; z in pixels relative
             to the face centre, smaller is nearer), or None when the mesh was not found.
     """
@@ -258,7 +259,31 @@ class Detector:
             faces.append(Face(box=box, score=score, landmarks=self._face_mesh_in(rgb, box)))
             if len(faces) == self.config.max_people:
                 break
+        if not faces:
+            whole = self._face_mesh_whole(rgb)
+            if whole is not None:
+                faces.append(whole)
         return faces
+
+    def _face_mesh_whole(self, rgb: np.ndarray) -> Face | None:
+        """The face mesh on the whole photo (its own short-range detector finds close-ups the
+        full-range one misses); the face's box is its landmarks' eyes-to-mouth extent."""
+        h, w = rgb.shape[:2]
+        side = self.config.face_mesh_crop
+        scale = side / max(h, w)
+        small = cv2.resize(rgb, (max(1, round(w * scale)), max(1, round(h * scale))),
+                           interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        result = self._face_mesh.process(np.ascontiguousarray(small))
+        if not result.multi_face_landmarks:
+            return None
+        sh, sw = small.shape[:2]
+        pts = np.array([[p.x * sw, p.y * sh, p.z * sw] for p in
+                        result.multi_face_landmarks[0].landmark], np.float32) / scale
+        # A box like the detector's: the face oval's width, brows to chin.
+        lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+        box = np.clip(np.array([lo[0], lo[1] + 0.2 * (hi[1] - lo[1]), hi[0], hi[1]], np.float32),
+                      0, [w, h, w, h])
+        return Face(box=box.astype(np.float32), score=0.0, landmarks=pts)
 
     def _face_mesh_in(self, rgb: np.ndarray, box: np.ndarray) -> np.ndarray | None:
         """478 landmarks of the face in ``box``, from a square crop twice the box's size."""

@@ -274,7 +274,9 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
         if iterations <= 0:
             continue
         opt = torch.optim.Adam(params, lr=config.learning_rate)
-        for _ in range(iterations):
+        for i in range(iterations):
+            for group in opt.param_groups:  # linear decay to a tenth: the fit settles
+                group["lr"] = config.learning_rate * (1.0 - 0.9 * i / iterations)
             opt.zero_grad()
             parts, _ = terms()
             loss = sum(parts.values())
