@@ -116,10 +116,46 @@ def test_body_network_switched_off(tmp_path):
 
     cfg = preset("fast")
     cfg = dataclasses.replace(cfg, body_network=dataclasses.replace(cfg.body_network, enabled=False),
+                              face=dataclasses.replace(cfg.face, enabled=False),
                               render=dataclasses.replace(cfg.render, enabled=False))
     result = avatar.build(SAMPLE, None, cfg)
     stages = {s["name"]: s for s in result.report["plan"]["stages"]}
-    assert not stages["body_network"]["run"]
-    assert stages["body_network"]["reason"] == "switched off in the configuration"
-    assert result.report["body_network"] is None
+    for name in ("body_network", "face", "face_detail"):
+        assert not stages[name]["run"]
+        assert stages[name]["reason"] == "switched off in the configuration"
+    assert result.report["body_network"] is None and result.report["face"] is None
     assert len(result.mesh.faces) == 26692  # the fitted Anny body
+    assert result.mesh.morph_deltas is None
+
+
+def test_the_face_is_fused_into_the_body(built):
+    result, out = built
+    face = result.report["face"]
+    stages = {s["name"]: s for s in result.report["plan"]["stages"]}
+    assert stages["face"]["run"], stages["face"]["reason"]
+    assert face["fit"]["landmark_error_iod"] < 0.05
+    assert face["fusion"]["faces_after"] > face["fusion"]["faces_before"]
+    checks = mesh_checks(result.mesh.vertices, result.mesh.faces)
+    assert checks["watertight"] and checks["edge_manifold"] and checks["components"] == 1
+    glb = read_skinned_glb(out / "ryota.glb")
+    assert glb["morph_names"] == list(preset("balanced").face.morph_targets)
+    jaw = glb["morph_deltas"][glb["morph_names"].index("jawOpen")]
+    moved = np.abs(jaw).max(axis=1) > 0
+    # Only the face moves; the chin goes down.
+    assert 0 < moved.mean() < 0.3 and jaw[:, 1].min() < -0.003
+    assert glb["positions"][moved, 1].min() > 1.2  # above the shoulders of a standing adult
+    for name in ("face_front", "face_34", "face_profile", "face_jaw_open"):
+        assert (out / "ryota_renders" / f"{name}.png").is_file()
+
+
+def test_face_closeup_builds_a_head_without_the_body_network(tmp_path):
+    import skimage.data
+
+    face = skimage.data.astronaut()[20:240, 120:320]  # the face and some hair, no shoulders
+    result = avatar.build(face, tmp_path, preset("fast"), name="closeup")
+    report = result.report
+    assert report["plan"]["framing"] == "face_closeup"
+    stages = {s["name"]: s for s in report["plan"]["stages"]}
+    assert not stages["body_network"]["run"]
+    assert stages["face"]["run"]
+    assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1
