@@ -401,7 +401,8 @@ OUTSIDE_LOGIT = -8.0
 
 
 def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
-                     body_vertices: np.ndarray, body_faces: np.ndarray, config) -> BodySurface:
+                     body_vertices: np.ndarray, body_faces: np.ndarray, config,
+                     blend=None) -> BodySurface:
     """The clothed surface of the person from the photo and the fitted body.
 
     Args:
@@ -411,6 +412,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         camera: the fit's orthographic camera (``scale``, ``cx``, ``cy``), world frame.
         body_vertices: (V, 3) world metres, the fitted (naked) body; body_faces: (F, 3).
         config: :class:`avatar.config.BodyNetConfig`.
+        blend: None, or a field blended into the network's occupancy: called with (N, 3)
+            world points, returns (weight (N,) in [0, 1], logit (N,)); the grid takes
+            ``(1 - weight) * network + weight * logit`` (e.g. :class:`avatar.fuse.FaceField`).
 
     Returns:
         :class:`BodySurface`.
@@ -469,6 +473,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             body = body_point_features(field_, norm.to_world(qa)) if use_body else None
             out[ask] = network.query(feats, qa, body)
         counter[0] += int(ask.sum())
+        if blend is not None:
+            w, other = blend(norm.to_world(q))
+            out = (1.0 - w) * out + w * other
         return out
 
     counter = [0]
@@ -542,33 +549,12 @@ def _surface(values: np.ndarray, lo: np.ndarray, h: float, norm: Normaliser, max
 
 def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
     """Closest point on the mesh: (face index (N,), barycentric (N, 3) clipped to the face)."""
-    from avatar.metrics import closest_points
+    from avatar.metrics import barycentric, closest_points
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     _, face, closest = closest_points(points, v, f)
-    return face, _bary3(closest, v[f[face]])
-
-
-def _bary3(p: np.ndarray, tri: np.ndarray, clip: tuple = (0.0, 1.0)) -> np.ndarray:
-    """Barycentric coordinates (N, 3) of points p (N, 3) in the planes of triangles (N, 3, 3),
-    each clipped to ``clip`` and renormalised (degenerate triangles: 1/3 each)."""
-    e0, e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], p - tri[:, 0]
-    d00 = (e0 * e0).sum(1)
-    d01 = (e0 * e1).sum(1)
-    d11 = (e1 * e1).sum(1)
-    d20 = (e2 * e0).sum(1)
-    d21 = (e2 * e1).sum(1)
-    den = d00 * d11 - d01 * d01
-    ok = den > 1e-18
-    den = np.where(ok, den, 1.0)
-    b1 = (d11 * d20 - d01 * d21) / den
-    b2 = (d00 * d21 - d01 * d20) / den
-    bary = np.clip(np.stack((1 - b1 - b2, b1, b2), axis=1), *clip)
-    total = bary.sum(axis=1, keepdims=True)
-    bary = np.where(np.abs(total) > 1e-12, bary / np.where(np.abs(total) > 1e-12, total, 1), 1 / 3)
-    bary[~ok] = 1.0 / 3.0
-    return bary
+    return face, barycentric(closest, v[f[face]])
 
 
 def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
@@ -633,13 +619,15 @@ def transfer_surface_attributes(vertices: np.ndarray, faces: np.ndarray,
     Returns:
         uv (3F, 2) float32 (the body's convention), face_uv (F, 3) int64, face_part (F,) int.
     """
+    from avatar.metrics import barycentric
+
     tri = np.asarray(vertices, np.float64)[faces]
     face, _ = _closest(tri.mean(axis=1), body_vertices, body_faces)
     bt = np.asarray(body_vertices, np.float64)[np.asarray(body_faces)[face]]
     uv_tri = np.asarray(body_uv, np.float64)[np.asarray(body_face_uv)[face]]  # (F, 3, 2)
     uv = np.empty((len(faces), 3, 2))
     for c in range(3):
-        b = _bary3(tri[:, c], bt, clip=(-0.5, 1.5))
+        b = barycentric(tri[:, c], bt, clip=(-0.5, 1.5))
         uv[:, c] = np.einsum("nk,nkd->nd", b, uv_tri)
     uv = np.clip(uv, 0.0, 1.0).reshape(-1, 2).astype(np.float32)
     return uv, np.arange(3 * len(faces), dtype=np.int64).reshape(-1, 3), \

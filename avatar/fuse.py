@@ -51,7 +51,8 @@ class PlacedFace:
 
     Attributes:
         vertices: (Vh, 3) float64 head-surface vertices (the face model's first Vh).
-        faces: (Fh, 3) int64 head-surface faces (skin and cavities, no eyeballs).
+        faces: (Fh, 3) int64 head-surface faces (skin and cavities, no eyeballs);
+        pocket: (Fh,) bool, the faces of the mouth and eye pockets.
         region: (Vh,) float64 in [0, 1], the face-region weight of each vertex.
         detail_vertices, detail_faces: the detailed face surface in the world (or None).
         morph_names: the facial actions carried as morph targets; morph_basis: (T, Vh, 3)
@@ -61,12 +62,22 @@ class PlacedFace:
 
     vertices: np.ndarray
     faces: np.ndarray
+    pocket: np.ndarray
     region: np.ndarray
     morph_names: tuple
     morph_basis: np.ndarray
     transform: np.ndarray
     detail_vertices: np.ndarray | None = None
     detail_faces: np.ndarray | None = None
+
+    def translated(self, offset: np.ndarray) -> "PlacedFace":
+        """The same face moved by ``offset`` (3,) metres."""
+        from dataclasses import replace
+
+        m = self.transform.copy()
+        m[:3, 3] += offset
+        dv = None if self.detail_vertices is None else self.detail_vertices + offset
+        return replace(self, vertices=self.vertices + offset, transform=m, detail_vertices=dv)
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,14 +149,75 @@ def place_face(model: FaceModel, params: FaceParams, camera, head_origin: np.nda
     names = tuple(n for n in config.morph_targets if n in model.expression_labels)
     idx = [model.expression_labels.index(n) for n in names]
     basis = model.expression_basis[idx, :vh].astype(np.float64) @ m[:3, :3].T
-    keep = np.isin(model.face_part[:len(model.body_face)], (SKIN, EYE_CAVITY, MOUTH_CAVITY))
+    part = model.face_part[:len(model.body_face)]
+    keep = np.isin(part, (SKIN, EYE_CAVITY, MOUTH_CAVITY))
     faces = model.faces[:len(model.body_face)][keep]
     dv = df = None
     if detail is not None:
         dv, df = to_world(np.asarray(detail.vertices, np.float64)), np.asarray(detail.faces)
-    return PlacedFace(vertices=to_world(head), faces=faces,
+    return PlacedFace(vertices=to_world(head), faces=faces, pocket=part[keep] != SKIN,
                       region=region_weights(model, config.blend_width), morph_names=names,
                       morph_basis=basis, transform=m, detail_vertices=dv, detail_faces=df)
+
+
+#: Occupancy logit per metre of signed distance that the face field gives the body network's
+#: grid (1 per 5 mm; clipped to +-8 like the network's own).
+FACE_LOGIT_PER_M = 200.0
+
+
+class FaceField:
+    """The fitted face as an occupancy field, blended into the body network's grid.
+
+    Where :meth:`__call__`'s weight is 1 the grid takes the face's occupancy (from the signed
+    distance to a closed surface that carries the face: the fitted body with the face fused in
+    by index), where it is 0 the network's; the weight is the region weight at the closest
+    point of the placed head's skin, faded out from :data:`SNAP_DISTANCE` to twice that. The
+    surface marching cubes then extracts is one closed component that follows the face.
+
+    The mouth and eye pockets of that surface count as inside (``filled``): the body network's
+    surface has no eyeballs or mouth interior, and a pocket marched at the grid's resolution
+    would leave holes for eyes and mouth.
+
+    Args:
+        face: the :class:`PlacedFace`.
+        closed_vertices: (V, 3) world metres, closed_faces: (F, 3) int64: a watertight
+            surface with the face (e.g. :func:`fuse_face` of the fitted body, ``levels=0``).
+        filled: (F,) bool, the faces of pockets to fill (points nearest to them are inside).
+    """
+
+    def __init__(self, face: PlacedFace, closed_vertices: np.ndarray, closed_faces: np.ndarray,
+                 filled: np.ndarray | None = None):
+        self.face = face
+        self.filled = np.zeros(len(closed_faces), bool) if filled is None else \
+            np.asarray(filled, bool)
+        self.vertices = np.ascontiguousarray(closed_vertices, np.float64)
+        self.faces = np.ascontiguousarray(closed_faces, np.int64)
+        self.lo = face.vertices.min(axis=0) - 2 * SNAP_DISTANCE
+        self.hi = face.vertices.max(axis=0) + 2 * SNAP_DISTANCE
+        self.points = 0
+
+    def __call__(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) world metres -> (weight (N,) in [0, 1], occupancy logit (N,)) float32."""
+        import igl
+
+        p = np.asarray(points, np.float64)
+        w = np.zeros(len(p))
+        logit = np.zeros(len(p))
+        near = np.flatnonzero(np.all((p >= self.lo) & (p <= self.hi), axis=1))
+        if len(near):
+            d, _, tri, bary, _ = _on_head(p[near], self.face)
+            wn = (self.face.region[tri] * bary).sum(axis=1) \
+                * (1.0 - _smoothstep((d - SNAP_DISTANCE) / SNAP_DISTANCE))
+            ask = near[wn > 1e-6]
+            w[near] = wn
+            if len(ask):
+                sd, nearest = igl.signed_distance(
+                    np.ascontiguousarray(p[ask]), self.vertices, self.faces,
+                    igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[:2]
+                sd = np.where(self.filled[nearest], -np.abs(sd), sd)
+                logit[ask] = np.clip(-FACE_LOGIT_PER_M * sd, -8.0, 8.0)
+            self.points += len(ask)
+        return w.astype(np.float32), logit.astype(np.float32)
 
 
 # -- refinement ------------------------------------------------------------------------------
@@ -242,28 +314,16 @@ def _blend_skin(joints: np.ndarray, weights: np.ndarray, edges: np.ndarray):
 
 # -- closest points --------------------------------------------------------------------------
 
-def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(N, 3) points, (N, 3, 3) triangles -> (N, 3) barycentric coordinates (clipped, sum 1)."""
-    v0, v1 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    v2 = p - tri[:, 0]
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    den = np.where(np.abs(d00 * d11 - d01 ** 2) > 1e-30, d00 * d11 - d01 ** 2, 1e-30)
-    b1 = (d11 * d20 - d01 * d21) / den
-    b2 = (d00 * d21 - d01 * d20) / den
-    bary = np.clip(np.stack((1 - b1 - b2, b1, b2), axis=1), 0.0, 1.0)
-    return bary / np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)
-
-
 def _on_head(points: np.ndarray, face: PlacedFace):
     """Closest points of ``points`` (N, 3) on the placed head: (distance (N,), closest (N, 3),
-    vertex index (N, 3), barycentric (N, 3))."""
-    from avatar.metrics import closest_points
+    vertex index (N, 3), barycentric (N, 3), in a pocket (N,) bool: the closest face is of the
+    mouth or an eye pocket, where a closed surface must not be pulled in)."""
+    from avatar.metrics import barycentric, closest_points
 
     dist, fi, cp = closest_points(points, face.vertices, face.faces)
     tri_idx = face.faces[fi]
-    bary = _barycentric(cp, face.vertices[tri_idx])
-    return dist, cp, tri_idx, bary
+    bary = barycentric(cp, face.vertices[tri_idx])
+    return dist, cp, tri_idx, bary, face.pocket[fi]
 
 
 def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: PlacedFace,
@@ -296,19 +356,22 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
     lo = face.vertices.min(axis=0) - 2 * SNAP_DISTANCE
     hi = face.vertices.max(axis=0) + 2 * SNAP_DISTANCE
 
-    def region_of(points, use_index=None):
-        """(w (N,), closest (N, 3), tri (N, 3), bary (N, 3)) for points near the head."""
+    def region_of(points):
+        """(snap weight (N,), morph weight (N,), closest (N, 3), tri (N, 3), bary (N, 3)) of
+        points near the head; the snap weight is 0 where the closest point is in a pocket."""
         w = np.zeros(len(points))
+        snap_w = np.zeros(len(points))
         cp = points.copy()
         tri = np.zeros((len(points), 3), np.int64)
         bary = np.zeros((len(points), 3))
         near = np.all((points >= lo) & (points <= hi), axis=1)
         if near.any():
-            d, c, t, bc = _on_head(points[near], face)
+            d, c, t, bc, pocket = _on_head(points[near], face)
             fade = 1.0 - _smoothstep((d - SNAP_DISTANCE) / SNAP_DISTANCE)
             w[near] = (face.region[t] * bc).sum(axis=1) * fade
+            snap_w[near] = np.where(pocket, 0.0, w[near])
             cp[near], tri[near], bary[near] = c, t, bc
-        return w, cp, tri, bary
+        return snap_w, w, cp, tri, bary
 
     # 2. Coarse blend.
     if head_vertex is not None:
@@ -318,7 +381,7 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         target = v.copy()
         target[hv] = face.vertices
     else:
-        w0, target, _, _ = region_of(v)
+        w0, _, target, _, _ = region_of(v)
     coarse_move = np.linalg.norm(target - v, axis=1)
     v = v + w0[:, None] * (target - v)
     moved = w0 > 1e-6
@@ -353,7 +416,9 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         f = nf
         w0 = np.concatenate((w0, 0.5 * (w0[edges[:, 0]] + w0[edges[:, 1]])))
     # 4. Snap onto the detailed (or coarse) surface.
-    w, cp, tri, bary = region_of(v)
+    w, w_morph, cp, tri, bary = region_of(v)
+    if head_vertex is not None:  # the body's own mesh: its pockets are the face's, kept
+        w_morph = np.maximum(w_morph, w0)
     if face.detail_vertices is not None:
         from avatar.metrics import closest_points
 
@@ -368,14 +433,14 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
                         "stage switched off (--no-face) and report the photo")
     # 5. Morph targets.
     deltas = np.zeros((len(face.morph_names), len(v), 3), np.float32)
-    sel = w > 1e-6
+    sel = w_morph > 1e-6
     if sel.any() and len(face.morph_names):
         basis = (face.morph_basis[:, tri[sel]] * bary[sel][None, :, :, None]).sum(axis=2)
-        deltas[:, sel] = (basis * w[sel][None, :, None]).astype(np.float32)
-    stats = {"region_vertices": int(sel.sum()), "faces_before": int(n_before),
+        deltas[:, sel] = (basis * w_morph[sel][None, :, None]).astype(np.float32)
+    stats = {"region_vertices": int(sel.sum()), "snapped_vertices": int((w > 1e-6).sum()), "faces_before": int(n_before),
              "faces_after": int(len(f)), "refine_levels": int(levels),
              "coarse_move_mm": _mm_stats(coarse_move[moved]),
-             "snap_mm": _mm_stats(snap[sel]), "detail": face.detail_vertices is not None,
+             "snap_mm": _mm_stats(snap[w > 1e-6]), "detail": face.detail_vertices is not None,
              "seconds": round(time.perf_counter() - t0, 4)}
     return FusedSurface(vertices=v.astype(np.float32), faces=f, uv=uv.astype(np.float32),
                         face_uv=face_uv, face_part=face_part, joints=joints.astype(np.uint16),

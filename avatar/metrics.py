@@ -196,6 +196,27 @@ def closest_points(points, vertices, faces) -> tuple[np.ndarray, np.ndarray, np.
     return _Surface(v, f).closest(p)
 
 
+def barycentric(p: np.ndarray, tri: np.ndarray, clip: tuple = (0.0, 1.0)) -> np.ndarray:
+    """Barycentric coordinates (N, 3) of points p (N, 3) in the planes of triangles (N, 3, 3),
+    each clipped to ``clip`` and renormalised (degenerate triangles: 1/3 each)."""
+    e0, e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], p - tri[:, 0]
+    d00 = (e0 * e0).sum(1)
+    d01 = (e0 * e1).sum(1)
+    d11 = (e1 * e1).sum(1)
+    d20 = (e2 * e0).sum(1)
+    d21 = (e2 * e1).sum(1)
+    den = d00 * d11 - d01 * d01
+    ok = den > 1e-18
+    den = np.where(ok, den, 1.0)
+    b1 = (d11 * d20 - d01 * d21) / den
+    b2 = (d00 * d21 - d01 * d20) / den
+    bary = np.clip(np.stack((1 - b1 - b2, b1, b2), axis=1), *clip)
+    total = bary.sum(axis=1, keepdims=True)
+    bary = np.where(np.abs(total) > 1e-12, bary / np.where(np.abs(total) > 1e-12, total, 1), 1 / 3)
+    bary[~ok] = 1.0 / 3.0
+    return bary
+
+
 def point_to_surface(points, vertices, faces) -> np.ndarray:
     """Exact distance from each point to a triangle mesh's surface.
 

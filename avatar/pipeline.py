@@ -332,18 +332,48 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     done("body_fit")
 
     body_face_part = model.vertex_bone[model.faces[:, 0]]
+    face_stage = face_model = None
+    if plan.runs("face"):
+        from avatar.face import run_face
+        from avatar.facemodel import load_face_model
+
+        face_model = load_face_model()
+        face_stage = run_face(rgb, person.face.landmarks, fit.camera,
+                              fit.bone_transforms[model.bone("head"), :3, 3], config.face,
+                              detail=plan.runs("face_detail"))
+        done("face")
     surface = None
     if plan.runs("body_network"):
         from avatar.bodynet import (load_body_network, reconstruct_body,
                                     transfer_skin_weights, transfer_surface_attributes)
 
+        blend = None
+        if face_stage is not None:
+            # The network's grid takes the face's occupancy over the face region.
+            from avatar.fuse import FaceField, fuse_face
+
+            bj, bw = top_k_weights(model.skin_indices, model.skin_weights, 4)
+            closed = fuse_face(fit.body_vertices, model.faces, model.uv, model.face_uv,
+                               body_face_part, bj, bw, face_stage.placed,
+                               head_vertex=face_model.body_vertex, levels=0)
+            from avatar.facemodel import EYE_CAVITY, MOUTH_CAVITY
+
+            pockets = np.zeros(len(model.faces), bool)
+            head_part = face_model.face_part[:len(face_model.body_face)]
+            pockets[face_model.body_face[np.isin(head_part, (EYE_CAVITY, MOUTH_CAVITY))]] = True
+            blend = FaceField(face_stage.placed, closed.vertices, closed.faces, filled=pockets)
         network = load_body_network(config.body_network.network, config.body_network.threads)
         surface = reconstruct_body(network, rgb, person.mask, fit.camera, fit.body_vertices,
-                                   model.faces, config.body_network)
+                                   model.faces, config.body_network, blend=blend)
         done("body_network")
         # The clothed surface stands on the ground (shoes and hems move the lowest point).
         lift = np.array([0.0, -float(surface.vertices[:, 1].min()), 0.0])
         fit = _translate(fit, lift)
+        if face_stage is not None:
+            import dataclasses
+
+            face_stage = dataclasses.replace(face_stage,
+                                             placed=face_stage.placed.translated(lift))
         vertices, faces = (surface.vertices + lift).astype(np.float32), surface.faces
         joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
                                                 model.skin_indices, model.skin_weights,
@@ -355,23 +385,18 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         vertices, faces, uv, face_uv = fit.vertices, model.faces, model.uv, model.face_uv
         joints, weights = top_k_weights(model.skin_indices, model.skin_weights, 4)
         face_part = body_face_part
-    face_stage, fusion, morph_names, morph_deltas = None, None, (), None
-    if plan.runs("face"):
-        from avatar.face import run_face
-        from avatar.facemodel import load_face_model
+    fusion, morph_names, morph_deltas = None, (), None
+    if face_stage is not None:
         from avatar.fuse import fuse_face
 
-        face_stage = run_face(rgb, person.face.landmarks, fit.camera,
-                              fit.bone_transforms[model.bone("head"), :3, 3], config.face,
-                              detail=plan.runs("face_detail"))
-        head_vertex = load_face_model().body_vertex if surface is None else None
+        head_vertex = face_model.body_vertex if surface is None else None
         fusion = fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights,
                            face_stage.placed, head_vertex=head_vertex,
                            levels=2 if face_stage.detail is not None else 1)
         vertices, faces, uv, face_uv = fusion.vertices, fusion.faces, fusion.uv, fusion.face_uv
         face_part, joints, weights = fusion.face_part, fusion.joints, fusion.weights
         morph_names, morph_deltas = fusion.morph_names, fusion.morph_deltas
-        done("face")
+        done("fuse")
     skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                         transforms=fit.bone_transforms)
     texture = bake_texture(rgb, person.mask, vertices, faces, uv, face_uv, face_part, fit.camera,
