@@ -26,6 +26,7 @@ class FaceStage:
         detail: the detailed face surface (head frame) or None.
         placed: the :class:`~avatar.fuse.PlacedFace` (world frame).
         seconds: wall time per step (crop, regressor, fit, detail, place).
+        landmarks: (478, 3) float32 the MediaPipe landmarks fitted (photo pixels).
         notes: why an optional step did not run (step -> reason).
     """
 
@@ -34,6 +35,7 @@ class FaceStage:
     detail: object
     placed: object
     crop_inside: float
+    landmarks: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
     notes: dict = field(default_factory=dict)
 
@@ -127,4 +129,5 @@ def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.nda
     placed = place_face(model, fit.params, camera, head_origin, config, surface)
     done("place")
     return FaceStage(fit=fit, start_params=start, detail=surface, placed=placed,
-                     crop_inside=crop.inside, seconds=seconds, notes=notes)
+                     crop_inside=crop.inside, landmarks=np.asarray(landmarks, np.float32),
+                     seconds=seconds, notes=notes)

@@ -194,12 +194,14 @@ class FaceField:
         self.faces = np.ascontiguousarray(closed_faces, np.int64)
         self.lo = face.vertices.min(axis=0) - 2 * SNAP_DISTANCE
         self.hi = face.vertices.max(axis=0) + 2 * SNAP_DISTANCE
-        self.points = 0
+        self.points = 0  #: points whose signed distance was asked
+        self.seconds = 0.0  #: time spent in calls
 
     def __call__(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) world metres -> (weight (N,) in [0, 1], occupancy logit (N,)) float32."""
         import igl
 
+        t0 = time.perf_counter()
         p = np.asarray(points, np.float64)
         w = np.zeros(len(p))
         logit = np.zeros(len(p))
@@ -217,6 +219,7 @@ class FaceField:
                 sd = np.where(self.filled[nearest], -np.abs(sd), sd)
                 logit[ask] = np.clip(-FACE_LOGIT_PER_M * sd, -8.0, 8.0)
             self.points += len(ask)
+        self.seconds += time.perf_counter() - t0
         return w.astype(np.float32), logit.astype(np.float32)
 
 

@@ -342,12 +342,11 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                               fit.bone_transforms[model.bone("head"), :3, 3], config.face,
                               detail=plan.runs("face_detail"))
         done("face")
-    surface = None
+    surface = blend = None
     if plan.runs("body_network"):
         from avatar.bodynet import (load_body_network, reconstruct_body,
                                     transfer_skin_weights, transfer_surface_attributes)
 
-        blend = None
         if face_stage is not None:
             # The network's grid takes the face's occupancy over the face region.
             from avatar.fuse import FaceField, fuse_face
@@ -440,7 +439,11 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         "body_network": None if surface is None else dict(
             surface.report(), network=config.body_network.network,
             sha256=_network_sha(config.body_network.network)),
-        "face": None if face_stage is None else dict(face_stage.report(), fusion=fusion.stats),
+        "face": None if face_stage is None else dict(
+            face_stage.report(), fusion=dict(
+                fusion.stats, **({} if blend is None else
+                                 {"network_field_points": blend.points,
+                                  "network_field_seconds": round(blend.seconds, 4)}))),
         "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction},
         "mesh": checks,
         "skeleton": {"joints": len(skeleton.names), "influences": 4},
