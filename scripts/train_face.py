@@ -388,17 +388,22 @@ def losses(pred: dict, target: dict, geo: Geometry, size: int) -> dict:
     }
 
 
-def evaluate(net, data: dict, geo: Geometry, batch: int = 25) -> dict:
+def mean_parameters(data: dict) -> dict:
+    """Field -> the samples' mean (numpy), the "mean_params" baseline of :func:`evaluate`."""
+    return {k: np.asarray(data[k], np.float32).mean(axis=0) for k in FIELDS}
+
+
+def evaluate(net, data: dict, geo: Geometry, prior: dict | None = None, batch: int = 25) -> dict:
     """Validation figures: vertex error (mm, view frame, the face's skin vertices; raw and
-    with the mean offset removed), 2D landmark error (crop px), and the same for the mean head
+    with the mean offset removed), shape error (mm, head frame: the pose left out, the mean
+    offset removed), 2D landmark error (crop px), and the same for the mean head
     with the true pose and camera ("mean_head") and for the training-mean parameters
-    ("mean_params")."""
+    ("mean_params": ``prior``, default the samples' own means)."""
     import torch
 
     n = len(data["image"])
     rows: dict[str, list] = {}
-    mean_params = {k: torch.as_tensor(np.asarray(data[k], np.float32).mean(axis=0))
-                   for k in FIELDS}
+    mean_params = {k: torch.as_tensor(v) for k, v in (prior or mean_parameters(data)).items()}
     with torch.no_grad():
         for s in range(0, n, batch):
             idx = np.arange(s, min(n, s + batch))
@@ -413,9 +418,16 @@ def evaluate(net, data: dict, geo: Geometry, batch: int = 25) -> dict:
             u, _, vt = torch.linalg.svd(const["rotation"])
             const["rotation"] = u @ vt
             v_t, uv_t = geo.evaluate(target, geo.all_front)
+            h_t = geo.points(target["identity"], target["expression"], target["eyes"])
+            h_t = h_t[:, geo.all_front]
             for name, p in (("net", pred), ("mean_head", mean_head), ("mean_params", const)):
                 v_p, uv_p = geo.evaluate(p, geo.all_front)
                 d = v_p - v_t
+                # Shape alone: head-frame vertices (no pose), mean offset removed.
+                h = geo.points(p["identity"], p["expression"], p["eyes"])[:, geo.all_front]
+                dh = h - h_t
+                rows.setdefault(f"{name}_shape_centred_mm", []).append(
+                    (dh - dh.mean(dim=1, keepdim=True)).norm(dim=-1).mean(dim=1) * 1000)
                 rows.setdefault(f"{name}_vertex_mm", []).append(
                     d.norm(dim=-1).mean(dim=1) * 1000)
                 rows.setdefault(f"{name}_vertex_centred_mm", []).append(
@@ -450,6 +462,7 @@ def train(args) -> int:
     config = FaceRegressorConfig(identity=args.identity)
     net = FaceRegressor(config)
     geo = Geometry()
+    prior = mean_parameters(data)
     params = sum(p.numel() for p in net.parameters())
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     n = len(data["image"])
@@ -491,7 +504,7 @@ def train(args) -> int:
                      **{k: round(float(v.detach()), 4) for k, v in terms.items()}}
             if val is not None and step % args.val_every == 0:
                 net.eval()
-                entry["val"] = evaluate(net, val, geo)
+                entry["val"] = evaluate(net, val, geo, prior)
                 net.train()
             log.append(entry)
             print(json.dumps(entry), flush=True)
@@ -501,9 +514,9 @@ def train(args) -> int:
     net.eval()
     seconds = time.perf_counter() - start
     final = {"steps": step, "seconds": seconds,
-             "train_subset": evaluate(net, {k: v[:50] for k, v in data.items()}, geo)}
+             "train_subset": evaluate(net, {k: v[:50] for k, v in data.items()}, geo, prior)}
     if val is not None:
-        final["val"] = evaluate(net, val, geo)
+        final["val"] = evaluate(net, val, geo, prior)
     torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
                out / "checkpoint.pt")
     meta = {"config": config.to_dict(), "parameters": params, "data": str(args.data),
@@ -561,6 +574,10 @@ def export(args) -> int:
     pt = weights / f"{args.name}.pt"
     torch.save({"config": config.to_dict(), "state_dict": net.state_dict()}, pt)
     meta = json.loads((run / "train.json").read_text())
+    if meta.get("val") not in (None, "None"):  # re-evaluated: the figures of this code
+        geo = Geometry()
+        prior = mean_parameters(load_samples(meta["data"]))
+        meta["final"]["val"] = evaluate(net, load_samples(meta["val"]), geo, prior)
     latency = onnx_latency_ms(onnx_path, threads=2)
     reg_path = ROOT / "models" / "registry.json"
     registry = json.loads(reg_path.read_text()) if reg_path.exists() else {}
