@@ -20,12 +20,14 @@ of the head, the ears' backs, the eye and mouth cavities, the eyeballs).
 **Displacement**: metres along the outward unit normal of the subdivided coarse surface
 (negative inwards), as :attr:`avatar.synth_head.HeadMesh.displacement`; the maps are in mm.
 
-**Network input** (:func:`network_input`): 7 channels of the map: the photo's RGB sampled at
+**Network input** (:func:`network_input`): 8 channels of the map: the photo's RGB sampled at
 each texel's point of the coarse head (posed and projected with the face's
 :class:`~avatar.faceparams.FaceParams`), standardised over the visible texels and 0 elsewhere;
 the visibility (cosine between the coarse normal and the direction to the camera, 0 where the
 texel faces away, is hidden behind another part of the head by a depth test, or falls off the
-photo); the island mask; and the texel's atlas position (u, v scaled to [-1, 1]).
+photo); the island mask; the texel's atlas position (u, v scaled to [-1, 1]); and the shading
+detail: luminance minus its local mean over the visible texels (Gaussian, 2 texels), times
+:data:`DETAIL_GAIN`, clipped to ±4.
 
 Entry points: :func:`load_detail_network`, :func:`unwrap`, :func:`detail_surface`.
 """
@@ -54,7 +56,9 @@ WINDOW_MARGIN = 0.01
 #: Depth-test tolerance of the visibility, metres.
 DEPTH_TOLERANCE_M = 0.004
 #: Channels of :func:`network_input`.
-INPUT_CHANNELS = 7
+INPUT_CHANNELS = 8
+#: Scale of the shading-detail channel (luminance minus its local mean, 0..1 units).
+DETAIL_GAIN = 10.0
 #: The registry kind of detail networks.
 REGISTRY_KIND = "face_detail"
 
@@ -542,7 +546,9 @@ def unwrap(rgb: np.ndarray, params, head_vertices: np.ndarray,
 
 
 def network_input(unwrapped: Unwrapped, domain: DetailDomain | None = None) -> np.ndarray:
-    """(7, H, W) float32 network input (see the module docstring for the channels)."""
+    """(8, H, W) float32 network input (see the module docstring for the channels)."""
+    import cv2
+
     domain = domain or detail_domain()
     rgb = unwrapped.rgb.astype(np.float32) / 255.0
     vis = unwrapped.visible
@@ -554,6 +560,12 @@ def network_input(unwrapped: Unwrapped, domain: DetailDomain | None = None) -> n
         x[3] = unwrapped.facing
     x[4] = unwrapped.valid
     x[5:7] = domain.uv_channels
+    if vis.any():
+        lum = rgb.mean(axis=2)
+        wv = vis.astype(np.float32)
+        local = cv2.GaussianBlur(lum * wv, (0, 0), 2.0) / np.maximum(
+            cv2.GaussianBlur(wv, (0, 0), 2.0), 1e-3)
+        x[7] = np.where(vis, np.clip(DETAIL_GAIN * (lum - local), -4, 4), 0)
     return x
 
 
@@ -580,7 +592,7 @@ class OnnxDetailNetwork:
         self.config = dict(config)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        """(7, H, W) float32 input -> (H, W) float32 displacement, mm."""
+        """(8, H, W) float32 input -> (H, W) float32 displacement, mm."""
         return self.session.run(None, {"image": x[None].astype(np.float32)})[0][0, 0]
 
 

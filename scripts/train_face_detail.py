@@ -140,7 +140,7 @@ def load_data(folders) -> dict:
 
 
 def inputs(data: dict, idx) -> np.ndarray:
-    """(B, 7, H, W) float32 network inputs of samples ``idx``."""
+    """(B, 8, H, W) float32 network inputs of samples ``idx``."""
     from avatar.facedetail import Unwrapped, detail_domain, network_input
 
     dom = detail_domain()
@@ -210,21 +210,19 @@ def train(args) -> int:
     t0 = time.perf_counter()
     step, log, history = 0, [], []
     lr_drop = False
+    best = None
     while time.perf_counter() - t0 < budget:
         net.train()
         idx = rng.integers(0, len(x_all), args.batch)
-        xb = np.empty((args.batch, x_all.shape[1], c, c), np.float32)
-        gb = np.empty((args.batch, c, c), np.float32)
-        mb = np.empty((args.batch, c, c), bool)
-        for k, i in enumerate(idx):
-            j = rng.integers(len(ys))
-            y0 = int(np.clip(ys[j] - c // 2, 0, dom.height - c))
-            x0 = int(np.clip(xs[j] - c // 2, 0, dom.width - c))
-            xb[k] = x_all[i, :, y0:y0 + c, x0:x0 + c]
-            gb[k] = gt_all[i, y0:y0 + c, x0:x0 + c]
-            mb[k] = valid[y0:y0 + c, x0:x0 + c]
-        x, g, m = torch.from_numpy(xb), torch.from_numpy(gb), torch.from_numpy(mb)
-        p = net(x)[:, 0]
+        # One crop window per batch (the prior is sliced to it), centred on an island texel.
+        j = rng.integers(len(ys))
+        y0 = int(np.clip(ys[j] - c // 2, 0, dom.height - c))
+        x0 = int(np.clip(xs[j] - c // 2, 0, dom.width - c))
+        x = torch.from_numpy(np.ascontiguousarray(x_all[idx, :, y0:y0 + c, x0:x0 + c]))
+        g = torch.from_numpy(np.ascontiguousarray(gt_all[idx, y0:y0 + c, x0:x0 + c]))
+        m = torch.from_numpy(np.ascontiguousarray(
+            np.broadcast_to(valid[y0:y0 + c, x0:x0 + c], (args.batch, c, c))))
+        p = net(x, y0, x0)[:, 0]
         diff = (p - g).abs()
         loss = diff[m].mean()
         if args.grad_weight > 0:  # L1 of the finite differences (sharp creases)
@@ -236,7 +234,7 @@ def train(args) -> int:
         loss.backward()
         opt.step()
         step += 1
-        log.append(float(loss))
+        log.append(float(loss.detach()))
         if not lr_drop and time.perf_counter() - t0 > 0.8 * budget:
             for gparam in opt.param_groups:
                 gparam["lr"] = args.lr * 0.2
@@ -248,12 +246,28 @@ def train(args) -> int:
             print(json.dumps(msg), flush=True)
             torch.save({"config": cfg.to_dict(), "state": net.state_dict(), "step": step},
                        out / "checkpoint.pt")
+        if val and step % args.val_every == 0:
+            score = evaluate(net, val, xv)
+            history.append({"step": step, "val": score})
+            print(json.dumps(history[-1]), flush=True)
+            if best is None or score["mae_mm"] < best[0]:
+                best = (score["mae_mm"], step)
+                torch.save({"config": cfg.to_dict(), "state": net.state_dict(), "step": step},
+                           out / "best.pt")
     seconds = time.perf_counter() - t0
     torch.save({"config": cfg.to_dict(), "state": net.state_dict(), "step": step},
                out / "checkpoint.pt")
+    if best is not None and val:
+        final = evaluate(net, val, xv)["mae_mm"]
+        if best[0] < final:  # keep the best validation checkpoint as the run's result
+            ck = torch.load(out / "best.pt", map_location="cpu")
+            net.load_state_dict(ck["state"])
+            torch.save(ck, out / "checkpoint.pt")
+            print(f"best validation at step {best[1]} ({best[0]:.5f} < {final:.5f} mm)")
     sub = rng.choice(len(x_all), min(60, len(x_all)), replace=False)
     sub_data = {"gt": data["gt"][sub], "meta": [data["meta"][i] for i in sub]}
     metrics = {"steps": step, "seconds": seconds, "parameters": params,
+               "checkpoint_step": int(torch.load(out / "checkpoint.pt")["step"]),
                "train_subset": evaluate(net, sub_data, x_all[sub])}
     if val:
         metrics["val"] = evaluate(net, val, xv)
@@ -263,7 +277,7 @@ def train(args) -> int:
         if mp.exists():
             meta_files.append(json.loads(mp.read_text()))
     run = {"config": cfg.to_dict(), "metrics": metrics, "history": history,
-           "training": {"seed": args.seed, "batch": args.batch, "crop": args.crop, "lr": args.lr,
+           "training": {"seed": args.seed, "val_every": args.val_every, "batch": args.batch, "crop": args.crop, "lr": args.lr,
                         "grad_weight": args.grad_weight, "minutes": args.minutes,
                         "threads": args.threads, "samples": len(data["meta"]),
                         "data_meta": meta_files, "steps": step},
@@ -333,7 +347,8 @@ def main() -> int:
     t.add_argument("--batch", type=int, default=8)
     t.add_argument("--crop", type=int, default=128)
     t.add_argument("--lr", type=float, default=2e-3)
-    t.add_argument("--grad-weight", type=float, default=0.5)
+    t.add_argument("--grad-weight", type=float, default=0.0)
+    t.add_argument("--val-every", type=int, default=500)
     t.add_argument("--widths", type=int, nargs="+", default=[16, 32, 48, 64])
     t.add_argument("--max-mm", type=float, default=2.0)
     t.add_argument("--seed", type=int, default=0)

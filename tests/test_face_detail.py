@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from avatar.errors import DependencyError
+from avatar.facedetail import INPUT_CHANNELS
 from avatar.faceparams import FaceParams
 
 
@@ -44,6 +45,7 @@ def _small_net(seed: int = 0):
     torch.manual_seed(seed)
     net = DetailUNet(DetailConfig(width=256, height=224, widths=(8, 8, 8, 8)))
     torch.nn.init.normal_(net.head.weight, std=0.5)  # non-zero output
+    torch.nn.init.normal_(net.prior, std=0.3)
     return net.eval()
 
 
@@ -139,7 +141,7 @@ def test_unwrap_visibility(domain, head):
     back = unwrap(rgb, _params(rotation=turned), head, domain)
     assert back.visible.sum() < 0.1 * front.visible.sum()
     x = network_input(front, domain)
-    assert x.shape == (7, 224, 256) and x.dtype == np.float32 and np.isfinite(x).all()
+    assert x.shape == (INPUT_CHANNELS, 224, 256) and x.dtype == np.float32 and np.isfinite(x).all()
     with pytest.raises(ValueError, match="rgb must be"):
         unwrap(rgb[..., 0], _params(), head, domain)
     with pytest.raises(ValueError, match="head_vertices"):
@@ -171,7 +173,7 @@ def test_onnx_matches_torch(tmp_path):
     net = _small_net(2)
     path = tmp_path / "detail.onnx"
     export_onnx(net, path)
-    x = np.random.default_rng(2).normal(0, 1, (7, 224, 256)).astype(np.float32)
+    x = np.random.default_rng(2).normal(0, 1, (INPUT_CHANNELS, 224, 256)).astype(np.float32)
     a = OnnxDetailNetwork(path, net.config.to_dict(), threads=1).predict(x)
     b = TorchDetailNetwork(net).predict(x)
     assert a.shape == b.shape == (224, 256)
@@ -212,6 +214,6 @@ def test_shipped_network_loads():
     if "face_detail" not in registry():
         pytest.skip("no face_detail network registered")
     net = load_detail_network()
-    x = np.zeros((7, net.config["height"], net.config["width"]), np.float32)
+    x = np.zeros((INPUT_CHANNELS, net.config["height"], net.config["width"]), np.float32)
     out = net.predict(x)
     assert out.shape == (net.config["height"], net.config["width"]) and np.isfinite(out).all()
