@@ -43,6 +43,8 @@ REGION_CORE = 0.008
 #: Avatar vertices this far (metres) from the placed head or nearer blend fully; the weight
 #: falls to 0 at twice the distance (a hand or hat in front of the face is not pulled onto it).
 SNAP_DISTANCE = 0.02
+#: Margin (metres) round the head box of the closed surface that :class:`FaceField` keeps.
+HEAD_MARGIN = 0.12
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
@@ -194,6 +196,13 @@ class FaceField:
         self.faces = np.ascontiguousarray(closed_faces, np.int64)
         self.lo = face.vertices.min(axis=0) - 2 * SNAP_DISTANCE
         self.hi = face.vertices.max(axis=0) + 2 * SNAP_DISTANCE
+        # Only the surface round the head: the rest of the body is far from every point asked
+        # (the winding-number sign of points by the face does not need it: the opening this
+        # leaves, at the shoulders, subtends a small solid angle from there).
+        near = np.all((self.vertices >= self.lo - HEAD_MARGIN)
+                      & (self.vertices <= self.hi + HEAD_MARGIN), axis=1)
+        keep = near[self.faces].all(axis=1)
+        self.faces, self.filled = self.faces[keep], self.filled[keep]
         self.points = 0  #: points whose signed distance was asked
         self.seconds = 0.0  #: time spent in calls
 
@@ -330,7 +339,9 @@ def _on_head(points: np.ndarray, face: PlacedFace):
 
 
 def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: PlacedFace,
-              head_vertex: np.ndarray | None = None, levels: int = 1) -> FusedSurface:
+              head_vertex: np.ndarray | None = None, levels: int = 1,
+              snap_distance: float = SNAP_DISTANCE, coarse: bool = True,
+              snap: bool = True) -> FusedSurface:
     """Fuse a placed face into an avatar surface (see the module docstring).
 
     Args:
@@ -342,6 +353,12 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
             is the fitted body's own mesh (:attr:`FaceModel.body_vertex`), else None (closest
             points).
         levels: red-green refinement levels of the face region (0: none).
+        snap_distance: vertices this far (metres) from the head or nearer blend fully, the
+            weight falls to 0 at twice that (for a surface already made to follow the face,
+            :class:`FaceField`, a grid cell: anything farther is not the face).
+        coarse: the coarse blend (step 2) of a surface matched by closest points (False for
+            one that already follows the face).
+        snap: step 4 (False: the surface keeps its shape; only the attributes are made).
 
     Returns:
         :class:`FusedSurface`.
@@ -370,7 +387,7 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         near = np.all((points >= lo) & (points <= hi), axis=1)
         if near.any():
             d, c, t, bc, pocket = _on_head(points[near], face)
-            fade = 1.0 - _smoothstep((d - SNAP_DISTANCE) / SNAP_DISTANCE)
+            fade = 1.0 - _smoothstep((d - snap_distance) / snap_distance)
             w[near] = (face.region[t] * bc).sum(axis=1) * fade
             snap_w[near] = np.where(pocket, 0.0, w[near])
             cp[near], tri[near], bary[near] = c, t, bc
@@ -383,6 +400,9 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         w0[hv] = face.region
         target = v.copy()
         target[hv] = face.vertices
+    elif not coarse:
+        w0, _, target, _, _ = region_of(v)
+        target = v.copy()
     else:
         w0, _, target, _, _ = region_of(v)
     coarse_move = np.linalg.norm(target - v, axis=1)
@@ -429,8 +449,10 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         if sel.any():
             _, _, dcp = closest_points(v[sel], face.detail_vertices, face.detail_faces)
             cp[sel] = dcp
-    snap = np.linalg.norm(cp - v, axis=1)
-    v = v + w[:, None] * (cp - v)
+    snap_d = np.linalg.norm(cp - v, axis=1)
+    if not snap:
+        w = np.zeros_like(w)
+    v, reverted = _snap_without_folds(v, f, cp, w)
     if not np.isfinite(v).all():
         raise MeshError("fusing the face produced non-finite vertices; rebuild with the face "
                         "stage switched off (--no-face) and report the photo")
@@ -443,12 +465,39 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
     stats = {"region_vertices": int(sel.sum()), "snapped_vertices": int((w > 1e-6).sum()), "faces_before": int(n_before),
              "faces_after": int(len(f)), "refine_levels": int(levels),
              "coarse_move_mm": _mm_stats(coarse_move[moved]),
-             "snap_mm": _mm_stats(snap[w > 1e-6]), "detail": face.detail_vertices is not None,
+             "snap_mm": _mm_stats(snap_d[w > 1e-6]), "snap_reverted": reverted, "detail": face.detail_vertices is not None,
              "seconds": round(time.perf_counter() - t0, 4)}
     return FusedSurface(vertices=v.astype(np.float32), faces=f, uv=uv.astype(np.float32),
                         face_uv=face_uv, face_part=face_part, joints=joints.astype(np.uint16),
                         weights=weights.astype(np.float32), morph_names=face.morph_names,
                         morph_deltas=deltas, stats=stats)
+
+
+def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+
+
+def _snap_without_folds(v: np.ndarray, f: np.ndarray, target: np.ndarray, w: np.ndarray,
+                        rounds: int = 4, min_cos: float = 0.3):
+    """Move each vertex ``w`` of the way to its target, except where that would fold the
+    surface: the vertices of every face the move turns by more than ~70 degrees stay where
+    they were (and so, repeatedly, until no face folds). Returns (vertices, reverted count)."""
+    w = w.copy()
+    before = _face_normals(v, f)
+    moving = w > 1e-6
+    reverted = 0
+    for _ in range(rounds):
+        out = v + w[:, None] * (target - v)
+        touched = moving[f].any(axis=1)
+        after = _face_normals(out, f[touched])
+        bad = f[touched][(after * before[touched]).sum(axis=1) < min_cos]
+        if not len(bad):
+            return out, reverted
+        ids = np.unique(bad)
+        reverted += int((w[ids] > 0).sum())
+        w[ids] = 0.0
+    return v + w[:, None] * (target - v), reverted
 
 
 def _mm_stats(d: np.ndarray) -> dict:

@@ -386,12 +386,18 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         face_part = body_face_part
     fusion, morph_names, morph_deltas = None, (), None
     if face_stage is not None:
-        from avatar.fuse import fuse_face
+        from avatar.fuse import SNAP_DISTANCE, fuse_face
 
         head_vertex = face_model.body_vertex if surface is None else None
+        # The fitted body's mesh takes the face by vertex index; a surface of the body network
+        # already follows it (FaceField). Either is refined and snapped (within a grid cell of
+        # the network's surface) only to carry the detail, if any.
+        detail = face_stage.detail is not None
         fusion = fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights,
                            face_stage.placed, head_vertex=head_vertex,
-                           levels=2 if face_stage.detail is not None else 1)
+                           levels=2 * detail,
+                           snap_distance=SNAP_DISTANCE if surface is None else surface.voxel_m,
+                           coarse=surface is None, snap=detail)
         vertices, faces, uv, face_uv = fusion.vertices, fusion.faces, fusion.uv, fusion.face_uv
         face_part, joints, weights = fusion.face_part, fusion.joints, fusion.weights
         morph_names, morph_deltas = fusion.morph_names, fusion.morph_deltas

@@ -134,7 +134,7 @@ def test_the_face_is_fused_into_the_body(built):
     stages = {s["name"]: s for s in result.report["plan"]["stages"]}
     assert stages["face"]["run"], stages["face"]["reason"]
     assert face["fit"]["landmark_error_iod"] < 0.05
-    assert face["fusion"]["faces_after"] > face["fusion"]["faces_before"]
+    assert face["fusion"]["network_field_points"] > 0  # the network's grid took the face
     checks = mesh_checks(result.mesh.vertices, result.mesh.faces)
     assert checks["watertight"] and checks["edge_manifold"] and checks["components"] == 1
     glb = read_skinned_glb(out / "ryota.glb")
