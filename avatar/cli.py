@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--name", default=None, help="output base name (default: the photo's name)")
     b.add_argument("--force", action="store_true", help="overwrite existing outputs")
     b.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    b.add_argument("--no-face", action="store_true",
+                   help="skip the face stages (the fitted body's head is kept)")
     b.add_argument("--quiet", action="store_true", help="print nothing but errors")
     b.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     b.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
@@ -60,6 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--preset", choices=sorted(PRESETS), default="balanced")
     m.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]")
     m.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    m.add_argument("--no-face", action="store_true",
+                   help="skip the face stages (the fitted body's head is kept)")
     m.add_argument("--resume", action="store_true",
                    help="skip photos already done with the same content and config")
     m.add_argument("--force", action="store_true", help="start again in a folder with a batch")
@@ -103,7 +107,8 @@ def _config(args, **fields):
 
     base = preset(args.preset)
     return preset(args.preset, export=dataclasses.replace(base.export, formats=args.format),
-                  render=dataclasses.replace(base.render, enabled=not args.no_renders), **fields)
+                  render=dataclasses.replace(base.render, enabled=not args.no_renders),
+                  face=dataclasses.replace(base.face, enabled=not args.no_face), **fields)
 
 
 def _build(args) -> int:
