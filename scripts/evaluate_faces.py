@@ -21,7 +21,10 @@ then distances from the scan's points to the prediction (mm): median, mean, std.
 points are ``--scan-points`` of its vertices (seeded; the synthetic scans have ~1 mm edges, so
 this is ~2 mm spacing) to keep ICP fast on a CPU.
 
-Methods: ``avatar`` (the build) and, for synthetic heads only (they need the ground truth's
+Methods: ``avatar`` (the build: the face fused into the body), the face stage alone on the
+photo (``face-regressor``: the regressor's head; ``face-fit``: refined to MediaPipe's 478
+landmarks; ``face-detail``: with the predicted detail displacement; their predicted
+landmarks are the same 7 points of the face model's head) and, for synthetic heads only (they need the ground truth's
 parameters, not a photo), references:
 
 * ``gt-coarse``: the ground-truth head without its fine displacement (pores, wrinkles): what a
@@ -444,8 +447,12 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
             lines.append(f"| {name} | " + " | ".join(fmt(by.get(s)) for s in strengths) + " |")
     failures = [(r["id"], name, m["error"]) for r in results for name, m in r["methods"].items()
                 if "error" in m]
-    lines += ["", "Methods: `avatar`: `avatar.build` on the photo; `fitted-body`: the same "
-              "without the silhouette offsets; `gt-coarse`: the true head without its fine "
+    lines += ["", "Methods: `avatar`: `avatar.build` on the photo (the face fused into the body); "
+              "`fitted-body`: the same without the silhouette offsets; `face-regressor`: the "
+              "face regressor's head alone (MediaPipe's landmarks only choose the crop); "
+              "`face-fit`: the regressor's head refined to the 478 landmarks (the face stage "
+              "without the body); `face-detail`: that head with the predicted detail "
+              "displacement; `gt-coarse`: the true head without its fine "
               "displacement (what detail adds); `gt-neutral`: the true identity and pose, neutral "
               "expression; `mean-neutral`: the mean Anny face, neutral, in the true pose (the "
               "prior alone). The references need no photo.",
