@@ -47,7 +47,8 @@ def problems() -> list[str]:
             found.append(f"mediapipe {mp_version} is installed; 0.10.21 is the last release that "
                          "ships its models: pip install --no-deps mediapipe==0.10.21")
         else:
-            from mediapipe.python.solutions import face_mesh, pose, selfie_segmentation  # noqa: F401
+            from mediapipe.python.solutions import (  # noqa: F401
+                face_mesh, pose, selfie_segmentation)
     except metadata.PackageNotFoundError:
         found.append("mediapipe is not installed: pip install --no-deps mediapipe==0.10.21")
     except ImportError as exc:

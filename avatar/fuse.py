@@ -283,8 +283,10 @@ def refine(faces: np.ndarray, n_vertices: int, marked: np.ndarray):
     a, b, c = faces[full, 0], faces[full, 1], faces[full, 2]
     ab, bc, ca = mid[full, 0], mid[full, 1], mid[full, 2]
     pf = np.flatnonzero(full)
-    for tri, cor in (((a, ab, ca), [[0, 0], [0, 1], [2, 0]]), ((b, bc, ab), [[1, 1], [1, 2], [0, 1]]),
-                     ((c, ca, bc), [[2, 2], [2, 0], [1, 2]]), ((ab, bc, ca), [[0, 1], [1, 2], [2, 0]])):
+    for tri, cor in (((a, ab, ca), [[0, 0], [0, 1], [2, 0]]),
+                     ((b, bc, ab), [[1, 1], [1, 2], [0, 1]]),
+                     ((c, ca, bc), [[2, 2], [2, 0], [1, 2]]),
+                     ((ab, bc, ca), [[0, 1], [1, 2], [2, 0]])):
         out.append(np.stack(tri, axis=1))
         parent.append(pf)
         corner.append(np.broadcast_to(np.array(cor), (len(pf), 3, 2)))
@@ -462,10 +464,11 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
     if sel.any() and len(face.morph_names):
         basis = (face.morph_basis[:, tri[sel]] * bary[sel][None, :, :, None]).sum(axis=2)
         deltas[:, sel] = (basis * w_morph[sel][None, :, None]).astype(np.float32)
-    stats = {"region_vertices": int(sel.sum()), "snapped_vertices": int((w > 1e-6).sum()), "faces_before": int(n_before),
-             "faces_after": int(len(f)), "refine_levels": int(levels),
-             "coarse_move_mm": _mm_stats(coarse_move[moved]),
-             "snap_mm": _mm_stats(snap_d[w > 1e-6]), "snap_reverted": reverted, "detail": face.detail_vertices is not None,
+    stats = {"region_vertices": int(sel.sum()), "snapped_vertices": int((w > 1e-6).sum()),
+             "faces_before": int(n_before), "faces_after": int(len(f)),
+             "refine_levels": int(levels), "coarse_move_mm": _mm_stats(coarse_move[moved]),
+             "snap_mm": _mm_stats(snap_d[w > 1e-6]), "snap_reverted": reverted,
+             "detail": face.detail_vertices is not None,
              "seconds": round(time.perf_counter() - t0, 4)}
     return FusedSurface(vertices=v.astype(np.float32), faces=f, uv=uv.astype(np.float32),
                         face_uv=face_uv, face_part=face_part, joints=joints.astype(np.uint16),

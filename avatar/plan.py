@@ -117,7 +117,8 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
         stages.append(Stage("body_network", True, f"{framing.replace('_', ' ')} in view"))
     face_why = None
     if not face_visible:
-        face_why = "back view: the face is not visible" if view == "back" else "no face was detected"
+        face_why = ("back view: the face is not visible" if view == "back"
+                    else "no face was detected")
     elif "face" in disabled:
         face_why = "switched off in the configuration"
     elif "face" not in available:

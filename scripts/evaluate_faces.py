@@ -24,7 +24,8 @@ this is ~2 mm spacing) to keep ICP fast on a CPU.
 Methods: ``avatar`` (the build: the face fused into the body), the face stage alone on the
 photo (``face-regressor``: the regressor's head; ``face-fit``: refined to MediaPipe's 478
 landmarks; ``face-detail``: with the predicted detail displacement; their predicted
-landmarks are the same 7 points of the face model's head) and, for synthetic heads only (they need the ground truth's
+landmarks are the same 7 points of the face model's head) and, for synthetic heads only (they
+need the ground truth's
 parameters, not a photo), references:
 
 * ``gt-coarse``: the ground-truth head without its fine displacement (pores, wrinkles): what a
@@ -202,7 +203,6 @@ def _face_predictions(rgb, config, methods, lm_body):
     model = load_face_model()
     index = {int(b): i for i, b in enumerate(model.body_vertex)}
     lm_idx = np.array([index[int(b)] for b in lm_body])
-    vh = model.num_head_vertices
     faces = model.faces[:len(model.body_face)]
     t = time.perf_counter()
     found = [f for f in get_detector(config.detect).detect(rgb).faces if f.landmarks is not None]

@@ -77,7 +77,8 @@ def test_a_face_only_person_is_a_close_up():
 
 
 @pytest.mark.parametrize("available, disabled, landmarks, reason", [
-    (ALL - {"face", "face_detail"}, frozenset(), True, "no face model is installed in this release"),
+    (ALL - {"face", "face_detail"}, frozenset(), True,
+     "no face model is installed in this release"),
     (ALL, frozenset({"face", "face_detail"}), True, "switched off in the configuration"),
     (ALL, frozenset(), False, "the face mesh found no landmarks on the detected face"),
 ])
