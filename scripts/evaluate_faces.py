@@ -25,8 +25,7 @@ Methods: ``avatar`` (the build: the face fused into the body), the face stage al
 photo (``face-regressor``: the regressor's head; ``face-fit``: refined to MediaPipe's 478
 landmarks; ``face-detail``: with the predicted detail displacement; their predicted
 landmarks are the same 7 points of the face model's head) and, for synthetic heads only (they
-need the ground truth's
-parameters, not a photo), references:
+need the ground truth's parameters, not a photo), references:
 
 * ``gt-coarse``: the ground-truth head without its fine displacement (pores, wrinkles): what a
   method perfect at Anny's resolution still misses, i.e. what the detail adds.
