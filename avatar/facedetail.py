@@ -30,6 +30,11 @@ detail: luminance minus its local mean over the visible texels (Gaussian, 2 texe
 :data:`DETAIL_GAIN`, clipped to ±4.
 
 Entry points: :func:`load_detail_network`, :func:`unwrap`, :func:`detail_surface`.
+
+Known limit of the shipped ``face_detail`` network (``benchmarks/faces/detail.md``): its map
+hardly depends on the photo (it learned where wrinkles usually are, in UV); on synthetic heads
+it lowers the NoW-style error of heads with fine detail by ~6 % (0.023 -> 0.022 mm) and raises
+that of heads without by ~0.002 mm.
 """
 
 from __future__ import annotations
