@@ -215,7 +215,9 @@ def _face_predictions(rgb, config, methods, lm_body):
     crop = face_crop(rgb, *crop_window(lm[:, :2]))
 
     def head_of(p):
-        v = model.vertices(p.identity[None], p.expression[None], p.jaw[None], p.eyes[None])[0]
+        ident = np.zeros(model.num_identity, np.float32)
+        ident[:len(p.identity)] = p.identity  # the regressor gives the first components
+        v = model.vertices(ident[None], p.expression[None], p.jaw[None], p.eyes[None])[0]
         return v.astype(np.float64) @ np.asarray(p.rotation, np.float64).T
 
     start = None
