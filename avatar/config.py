@@ -90,7 +90,11 @@ class FaceConfig:
     enabled: bool = True  #: run the face stages where the plan allows
     regressor: str = "face_regressor"  #: registry name of the regressor (``models/registry.json``)
     detail_network: str = "face_detail"  #: registry name of the detail network
-    detail: bool = True  #: predict the detail displacement where the face is large enough
+    #: predict the detail displacement where the face is large enough. Off: the shipped detail
+    #: network learned a photo-independent map (0.0234 -> 0.0221 mm on synthetic heads with
+    #: detail, 0.0039 -> 0.0062 mm without; benchmarks/faces/detail.md) while the refinement it
+    #: needs multiplies the faces by ~4.7 and costs ~1 s.
+    detail: bool = False
     identity_components: int = 40  #: identity coefficients the landmark fit may move
     iterations_rigid: int = 30  #: fit stage 1: head rotation and position only
     iterations: int = 90  #: fit stage 2: everything

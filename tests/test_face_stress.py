@@ -65,7 +65,7 @@ def test_face_stage_on_500_degraded_heads():
 
     heads, fm = load_head_model(), load_face_model()
     detector = get_detector(DetectConfig())
-    config = FaceConfig()
+    config = FaceConfig(detail=True)  # the detail path too (off by default)
     outcomes = Counter()
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.12)
     for k in range(HEADS):
