@@ -17,17 +17,15 @@ fitted camera and body), so the network sees one distribution of inputs.
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from avatar.errors import BodyNetworkError, DependencyError, MeshError
+from avatar.errors import BodyNetworkError, MeshError
+from avatar.registry import available, checked_file, entry
 
 #: Signed distances are clipped to this many metres and divided by it (so in [-1, 1]).
 SDF_RANGE_M = 0.15
@@ -227,28 +225,6 @@ def make_normaliser(mask: np.ndarray, camera, body_vertices: np.ndarray,
 # Runtime: the shipped network through onnxruntime
 
 
-def _models_dir() -> Path:
-    import avatar.models
-
-    return Path(avatar.models.__file__).resolve().parent
-
-
-def registry() -> dict:
-    """The weights registry (``models/registry.json``): name -> entry."""
-    path = _models_dir() / "registry.json"
-    if not path.exists():
-        return {}
-    return json.loads(path.read_text())
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 class OnnxBodyNetwork:
     """The body network's two ONNX graphs (encoder, query head) in onnxruntime.
 
@@ -329,32 +305,14 @@ def load_body_network(name: str = "body_pifu", threads: int = 2) -> OnnxBodyNetw
     Raises:
         DependencyError: not in the registry, a file missing, or a checksum mismatch.
     """
-    entry = registry().get(name)
-    if entry is None:
-        raise DependencyError(f"no body network {name!r} in {_models_dir() / 'registry.json'}: "
-                              "reinstall avatar, or train one with scripts/train_body.py")
-    paths = {}
-    for role in ("encoder", "query"):
-        item = entry["files"][role]
-        path = _models_dir() / item["file"]
-        if not path.exists():
-            raise DependencyError(f"the body network file {path} is missing: reinstall avatar")
-        digest = sha256_file(path)
-        if digest != item["sha256"]:
-            raise DependencyError(f"{path} has sha256 {digest[:12]}…, the registry expects "
-                                  f"{item['sha256'][:12]}…: the file is damaged; reinstall avatar")
-        paths[role] = path
-    return OnnxBodyNetwork(paths["encoder"], paths["query"], entry["config"], threads)
+    paths = {role: checked_file(name, "body", role)[0] for role in ("encoder", "query")}
+    return OnnxBodyNetwork(paths["encoder"], paths["query"], entry(name, "body")["config"],
+                           threads)
 
 
 def available_networks() -> frozenset[str]:
     """Names of the body networks installed (those whose files exist)."""
-    out = set()
-    for name, entry in registry().items():
-        if entry.get("kind") == "body" and all(
-                (_models_dir() / item["file"]).exists() for item in entry["files"].values()):
-            out.add(name)
-    return frozenset(out)
+    return available("body")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -49,24 +49,18 @@ class FaceStage:
         return out
 
 
-def _installed(name: str) -> bool:
-    """Whether the registry (``models/registry.json``) lists ``name`` and its files exist (the
-    loader checks their sha256)."""
-    from avatar.bodynet import _models_dir, registry
-
-    entry = registry().get(name)
-    return entry is not None and all((_models_dir() / item["file"]).exists()
-                                     for item in entry.get("files", {}).values())
-
-
 def regressor_available(config: FaceConfig) -> bool:
-    """Whether the configured face regressor is installed."""
-    return _installed(config.regressor)
+    """Whether the configured face regressor is installed (``models/registry.json``)."""
+    from avatar.registry import installed
+
+    return installed(config.regressor, "face")
 
 
 def detail_available(config: FaceConfig) -> bool:
     """Whether the configured face detail network is installed."""
-    return _installed(config.detail_network)
+    from avatar.registry import installed
+
+    return installed(config.detail_network, "face_detail")
 
 
 def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.ndarray,

@@ -47,7 +47,6 @@ from pathlib import Path
 
 import numpy as np
 
-from avatar.errors import DependencyError
 
 log = logging.getLogger(__name__)
 
@@ -616,12 +615,6 @@ class TorchDetailNetwork:
                 .numpy()
 
 
-def _models_dir() -> Path:
-    import avatar.models
-
-    return Path(avatar.models.__file__).resolve().parent
-
-
 def checked_weight(name: str, role: str) -> tuple[Path, dict]:
     """A registry entry's file, checked against its sha256: (path, entry).
 
@@ -629,22 +622,9 @@ def checked_weight(name: str, role: str) -> tuple[Path, dict]:
         DependencyError: ``name`` not in the registry, the file missing, or a checksum
             mismatch.
     """
-    from avatar.bodynet import registry, sha256_file
+    from avatar.registry import checked_file
 
-    entry = registry().get(name)
-    if entry is None or entry.get("kind") != REGISTRY_KIND:
-        raise DependencyError(f"no face detail network {name!r} in "
-                              f"{_models_dir() / 'registry.json'}: reinstall avatar, or train one "
-                              "with scripts/train_face_detail.py")
-    item = entry["files"][role]
-    path = _models_dir() / item["file"]
-    if not path.exists():
-        raise DependencyError(f"the face detail network file {path} is missing: reinstall avatar")
-    digest = sha256_file(path)
-    if digest != item["sha256"]:
-        raise DependencyError(f"{path} has sha256 {digest[:12]}…, the registry expects "
-                              f"{item['sha256'][:12]}…: the file is damaged; reinstall avatar")
-    return path, entry
+    return checked_file(name, REGISTRY_KIND, role)
 
 
 @functools.lru_cache(maxsize=4)

@@ -24,9 +24,9 @@ import logging
 
 import numpy as np
 
-from avatar import bodynet
 from avatar.errors import DependencyError
 from avatar.faceparams import CROP_SIZE, FaceCrop, FaceParams
+from avatar.registry import checked_file, installed
 
 log = logging.getLogger(__name__)
 
@@ -111,15 +111,6 @@ class TorchFaceRegressor:
         return params_from_outputs(self.run(crop_tensor(crop)))
 
 
-def _entry(name: str) -> dict:
-    entry = bodynet.registry().get(name)
-    if entry is None or entry.get("kind") != "face":
-        raise DependencyError(f"no face regressor {name!r} in "
-                              f"{bodynet._models_dir() / 'registry.json'}: reinstall avatar, or "
-                              "train one with scripts/train_face.py")
-    return entry
-
-
 @functools.lru_cache(maxsize=4)
 def load_face_regressor(name: str = DEFAULT_NAME, threads: int = 2) -> OnnxFaceRegressor:
     """The shipped face regressor ``name`` from the registry, checked against its sha256.
@@ -127,15 +118,7 @@ def load_face_regressor(name: str = DEFAULT_NAME, threads: int = 2) -> OnnxFaceR
     Raises:
         DependencyError: not in the registry, its file missing, or a checksum mismatch.
     """
-    entry = _entry(name)
-    item = entry["files"]["onnx"]
-    path = bodynet._models_dir() / item["file"]
-    if not path.exists():
-        raise DependencyError(f"the face regressor file {path} is missing: reinstall avatar")
-    digest = bodynet.sha256_file(path)
-    if digest != item["sha256"]:
-        raise DependencyError(f"{path} has sha256 {digest[:12]}…, the registry expects "
-                              f"{item['sha256'][:12]}…: the file is damaged; reinstall avatar")
+    path, entry = checked_file(name, "face", "onnx")
     return OnnxFaceRegressor(path, entry["config"], threads)
 
 
@@ -145,12 +128,7 @@ def load_torch_face_regressor(name: str = DEFAULT_NAME) -> TorchFaceRegressor:
 
     from avatar.models.face import FaceRegressor, FaceRegressorConfig
 
-    entry = _entry(name)
-    item = entry["files"]["torch"]
-    path = bodynet._models_dir() / item["file"]
-    if not path.exists() or bodynet.sha256_file(path) != item["sha256"]:
-        raise DependencyError(f"the face regressor's torch weights {path} are missing or "
-                              "damaged: reinstall avatar")
+    path, _ = checked_file(name, "face", "torch")
     ckpt = torch.load(path, map_location="cpu")
     net = FaceRegressor(FaceRegressorConfig.from_dict(ckpt["config"]))
     net.load_state_dict(ckpt["state_dict"])
@@ -160,6 +138,4 @@ def load_torch_face_regressor(name: str = DEFAULT_NAME) -> TorchFaceRegressor:
 def available(name: str = DEFAULT_NAME) -> bool:
     """Whether the face regressor ``name`` is registered and its ONNX file is installed
     (the checksum is checked when it is loaded)."""
-    entry = bodynet.registry().get(name)
-    return bool(entry and entry.get("kind") == "face"
-                and (bodynet._models_dir() / entry["files"]["onnx"]["file"]).exists())
+    return installed(name, "face")

@@ -160,7 +160,7 @@ def _disabled_stages(config: BuildConfig) -> frozenset[str]:
 
 
 def _network_sha(name: str) -> dict:
-    from avatar.bodynet import registry
+    from avatar.registry import registry
 
     files = registry().get(name, {}).get("files", {})
     return {role: item["sha256"] for role, item in files.items() if role != "torch"}

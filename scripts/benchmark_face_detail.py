@@ -120,7 +120,7 @@ def main() -> int:
         net = TorchDetailNetwork(unet)
         weights = {"checkpoint": args.checkpoint, "step": ck.get("step")}
     else:
-        from avatar.bodynet import registry
+        from avatar.registry import registry
 
         net = load_detail_network(args.network, threads=args.threads)
         weights = {"network": args.network,

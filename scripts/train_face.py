@@ -556,7 +556,7 @@ def onnx_latency_ms(path: Path, threads: int = 2, runs: int = 50) -> dict:
 def export(args) -> int:
     import torch
 
-    from avatar.bodynet import sha256_file
+    from avatar.registry import sha256_file
 
     sys.path.insert(0, str(ROOT))
     from models.face import FaceRegressor, FaceRegressorConfig, export_onnx

@@ -191,7 +191,8 @@ def test_onnx_export_matches_torch(tmp_path):
 
 
 def test_shipped_network_matches_its_torch_weights():
-    from avatar.bodynet import _models_dir, load_body_network, registry
+    from avatar.bodynet import load_body_network
+    from avatar.registry import models_dir as _models_dir, registry
     from models.pifu import PifuConfig, PixelAlignedOccupancy
 
     for name in ("body_pifu", "body_pifu_nobody"):
@@ -218,6 +219,7 @@ def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
     import json
 
     import avatar.bodynet as bodynet
+    import avatar.registry
     from avatar.errors import DependencyError
 
     (tmp_path / "weights").mkdir()
@@ -226,7 +228,7 @@ def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
         "encoder": {"file": "weights/e.onnx", "sha256": "0" * 64},
         "query": {"file": "weights/q.onnx", "sha256": "0" * 64}}}
     (tmp_path / "registry.json").write_text(json.dumps({"broken": entry}))
-    monkeypatch.setattr(bodynet, "_models_dir", lambda: tmp_path)
+    monkeypatch.setattr(avatar.registry, "models_dir", lambda: tmp_path)
     bodynet.load_body_network.cache_clear()
     with pytest.raises(DependencyError, match="damaged"):
         bodynet.load_body_network("broken")

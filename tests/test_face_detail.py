@@ -181,8 +181,8 @@ def test_onnx_matches_torch(tmp_path):
 
 
 def test_damaged_or_missing_weights_refused(tmp_path, monkeypatch):
-    import avatar.bodynet
     import avatar.facedetail as fd
+    import avatar.registry
 
     (tmp_path / "weights").mkdir()
     f = tmp_path / "weights" / "x.onnx"
@@ -190,8 +190,8 @@ def test_damaged_or_missing_weights_refused(tmp_path, monkeypatch):
     good = hashlib.sha256(f.read_bytes()).hexdigest()
     entry = {"kind": "face_detail", "config": {},
              "files": {"onnx": {"file": "weights/x.onnx", "sha256": "0" * 64}}}
-    monkeypatch.setattr(fd, "_models_dir", lambda: tmp_path)
-    monkeypatch.setattr(avatar.bodynet, "registry", lambda: {"x": entry, "missing": {
+    monkeypatch.setattr(avatar.registry, "models_dir", lambda: tmp_path)
+    monkeypatch.setattr(avatar.registry, "registry", lambda: {"x": entry, "missing": {
         "kind": "face_detail", "files": {"onnx": {"file": "weights/y.onnx", "sha256": good}}}})
     fd.load_detail_network.cache_clear()
     try:
@@ -208,7 +208,7 @@ def test_damaged_or_missing_weights_refused(tmp_path, monkeypatch):
 
 
 def test_shipped_network_loads():
-    from avatar.bodynet import registry
+    from avatar.registry import registry
     from avatar.facedetail import load_detail_network
 
     if "face_detail" not in registry():

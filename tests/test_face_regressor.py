@@ -95,7 +95,7 @@ def test_shipped_regressor_matches_its_torch_weights_and_is_deterministic():
     again = faceregress.load_face_regressor(threads=1).run(image)  # cached session
     for x, y in zip(a, again):
         np.testing.assert_array_equal(x, y)
-    from avatar.bodynet import _models_dir, registry
+    from avatar.registry import models_dir as _models_dir, registry
 
     path = _models_dir() / registry()["face_regressor"]["files"]["onnx"]["file"]
     fresh = faceregress.OnnxFaceRegressor(path, onnx_net.config, threads=2)  # another session
@@ -131,7 +131,7 @@ def test_crop_input_is_validated():
 
 
 def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
-    import avatar.bodynet as bodynet
+    import avatar.registry
 
     (tmp_path / "weights").mkdir()
     (tmp_path / "weights" / "f.onnx").write_bytes(b"not a network")
@@ -141,7 +141,7 @@ def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
     missing = {"kind": "face", "config": {}, "files": {
         "onnx": {"file": "weights/gone.onnx", "sha256": "0" * 64}}}
     (tmp_path / "registry.json").write_text(json.dumps({"broken": entry, "missing": missing}))
-    monkeypatch.setattr(bodynet, "_models_dir", lambda: tmp_path)
+    monkeypatch.setattr(avatar.registry, "models_dir", lambda: tmp_path)
     faceregress.load_face_regressor.cache_clear()
     try:
         with pytest.raises(DependencyError, match="damaged"):
@@ -150,8 +150,11 @@ def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
             faceregress.load_face_regressor("missing")
         with pytest.raises(DependencyError, match="no face regressor 'nope'"):
             faceregress.load_face_regressor("nope")
-        with pytest.raises(DependencyError, match="missing or damaged"):
+        with pytest.raises(DependencyError, match="is missing"):
             faceregress.load_torch_face_regressor("broken")
-        assert faceregress.available("broken") and not faceregress.available("missing")
+        # Installed: every registered file exists (the checksums are checked on loading).
+        assert not faceregress.available("broken") and not faceregress.available("missing")
+        (tmp_path / "weights" / "f.pt").write_bytes(b"")
+        assert faceregress.available("broken")
     finally:
         faceregress.load_face_regressor.cache_clear()
