@@ -105,6 +105,8 @@ class FaceConfig:
     #: on synthetic heads (benchmarks/faces/fit_tuning.md)
     w_depth: float = 0.0
     w_identity: float = 20.0  #: Gaussian prior on the identity coefficients (~N(0, 1))
+    #: the same prior, centred on the regressor's identity, when the fit starts from it
+    w_identity_start: float = 80.0
     w_expression: float = 10.0  #: Gaussian prior on the facial-action weights
     w_eyes: float = 10.0  #: prior on the gaze rotations (radians)
     max_gaze: float = 0.6  #: radians, bound of each gaze rotation component

@@ -245,6 +245,11 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     ident0 = np.zeros(k, np.float32)
     ident0[:min(k, len(start.identity))] = np.asarray(start.identity, np.float32)[:k]
     identity = torch.as_tensor(ident0).clone().requires_grad_(True)
+    # The identity prior is centred on the regressor's estimate when there is one (weighted
+    # by w_identity_start), on the mean head otherwise.
+    from_regressor = kind == "regressor"
+    prior_centre = torch.as_tensor(ident0 if from_regressor else np.zeros(k, np.float32))
+    w_id = config.w_identity_start if from_regressor else config.w_identity
     expression = torch.as_tensor(np.clip(np.asarray(start.expression, np.float32), 0, 1)
                                  ).clone().requires_grad_(True)
     eyes = torch.as_tensor(np.asarray(start.eyes, np.float32)).clone().requires_grad_(True)
@@ -262,7 +267,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
         z = q[:, 2] - (w * q[:, 2]).sum() / w.sum()
         depth = (w * _gmof((z - target_z) ** 2, rho)).sum() / n_used / sigma2
         return {"landmarks": data, "depth": config.w_depth * depth,
-                "identity": config.w_identity * identity.pow(2).sum() / n_used,
+                "identity": w_id * (identity - prior_centre).pow(2).sum() / n_used,
                 "expression": config.w_expression * expression.pow(2).sum() / n_used,
                 "eyes": config.w_eyes * eyes.pow(2).sum() / n_used}, uv
 
