@@ -142,21 +142,33 @@ def inter_ocular_px(landmarks_2d: np.ndarray) -> float:
                                 - a[MEDIAPIPE_LANDMARKS["left_eye_outer"], :2]))
 
 
-def similarity_start(model: FaceModel, landmarks: np.ndarray, scale: float | None = None
-                     ) -> FaceParams:
-    """The mean head aligned to MediaPipe's landmarks in closed form (Umeyama, inner face).
+def similarity_start(model: FaceModel, landmarks: np.ndarray, scale: float | None = None,
+                     shape: FaceParams | None = None) -> FaceParams:
+    """A head aligned to MediaPipe's landmarks in closed form (Umeyama, inner face).
 
     Args:
         model: the face model.
         landmarks: (478, 3) MediaPipe landmarks: u, v pixels and z (pixels, relative, smaller
             is nearer).
         scale: fix the camera scale (pixels per metre), or None: estimate it.
+        shape: the identity, facial actions and gaze to align (e.g. the regressor's), or
+            None: the mean head, neutral, with unit grey light.
 
     Returns:
-        :class:`FaceParams` (photo pixels) of the mean head, neutral, with unit grey light.
+        :class:`FaceParams` (photo pixels): ``shape``'s (or the mean head's) with the pose and
+        camera of the alignment.
     """
-    b = _basis(model, 1)
-    src = b.mean.numpy().astype(np.float64)[b.inner]
+    if shape is None:
+        b = _basis(model, 1)
+        src = b.mean.numpy().astype(np.float64)[b.inner]
+    else:
+        k = min(len(shape.identity), model.num_identity)
+        b = _basis(model, k)
+        with torch.no_grad():
+            src = _landmark_points(b, torch.as_tensor(np.asarray(shape.identity[:k], np.float32)),
+                                   torch.as_tensor(np.asarray(shape.expression, np.float32)),
+                                   torch.as_tensor(np.asarray(shape.eyes, np.float32))
+                                   ).numpy().astype(np.float64)[b.inner]
     lm = np.asarray(landmarks, np.float64)
     dst = np.stack((lm[:, 0], -lm[:, 1], -lm[:, 2]), axis=1)[b.inner]  # view frame, pixels
     ms, md = src.mean(axis=0), dst.mean(axis=0)
@@ -167,6 +179,9 @@ def similarity_start(model: FaceModel, landmarks: np.ndarray, scale: float | Non
     rot = u @ fix @ vt
     s = float(scale) if scale is not None else float((sv * np.diag(fix)).sum() / (a ** 2).sum())
     t = md - s * rot @ ms
+    if shape is not None:
+        return replace(shape, rotation=rot.astype(np.float32), scale=s,
+                       translation=np.array([t[0], -t[1]], np.float32))
     ki = model.num_identity
     return FaceParams(identity=np.zeros(ki, np.float32),
                       expression=np.zeros(model.num_expression, np.float32),
@@ -225,7 +240,15 @@ def fit_face(model: FaceModel, landmarks: np.ndarray, start: FaceParams | None =
 def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     t0 = time.perf_counter()
     kind = "regressor" if start is not None else "landmarks"
-    start = start if start is not None else similarity_start(model, lm, scale)
+    if start is None:
+        start = similarity_start(model, lm, scale)
+    else:
+        # The regressor's pose can be far off (a profile, an occluded face): when the
+        # closed-form alignment of its head fits the landmarks better, start from that pose.
+        aligned = similarity_start(model, lm, scale, shape=start)
+        if landmark_error_iod(model, aligned, lm)["mean"] < \
+                landmark_error_iod(model, start, lm)["mean"]:
+            start, kind = aligned, "regressor, pose realigned"
     k = min(config.identity_components, model.num_identity)
     b = _basis(model, k)
     w = torch.as_tensor(b.weights)
@@ -247,7 +270,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     identity = torch.as_tensor(ident0).clone().requires_grad_(True)
     # The identity prior is centred on the regressor's estimate when there is one (weighted
     # by w_identity_start), on the mean head otherwise.
-    from_regressor = kind == "regressor"
+    from_regressor = kind.startswith("regressor")
     prior_centre = torch.as_tensor(ident0 if from_regressor else np.zeros(k, np.float32))
     w_id = config.w_identity_start if from_regressor else config.w_identity
     expression = torch.as_tensor(np.clip(np.asarray(start.expression, np.float32), 0, 1)

@@ -68,6 +68,9 @@ def main(argv=None) -> int:
                        landmark_error_iod_inner=round(err["inner"], 4),
                        landmark_error_iod_median=round(err["median"], 4),
                        regressor=rep["face"]["regressor"], detail=rep["face"]["detail"],
+                       regressor_landmark_error_iod=None if built.face.start_params is None
+                       else round(landmark_error_iod(fm, built.face.start_params,
+                                                     _landmarks(built))["mean"], 4),
                        face_seconds=rep["face"]["seconds"],
                        fusion_seconds=rep["face"]["fusion"]["seconds"],
                        network_field_seconds=rep["face"]["fusion"].get("network_field_seconds"),

@@ -92,7 +92,7 @@ def test_the_regressor_start_is_used(fm):
     truth = _params(fm, seed=5)
     lm = _landmarks(fm, truth)
     fit = fit_face(fm, lm, truth, FaceConfig(iterations_rigid=0, iterations=0))
-    assert fit.start == "regressor" and fit.error_iod < 1e-4
+    assert fit.start.startswith("regressor") and fit.error_iod < 1e-4
 
 
 @pytest.mark.parametrize("landmarks, message", [
