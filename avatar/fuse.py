@@ -39,7 +39,7 @@ from avatar.facemodel import EYE_CAVITY, MOUTH_CAVITY, SKIN, FaceModel
 from avatar.faceparams import FaceParams
 
 #: Region weight is 1 within this distance (metres, on the mean head) of a face landmark.
-REGION_CORE = 0.008
+REGION_CORE = 0.025
 #: Avatar vertices this far (metres) from the placed head or nearer blend fully; the weight
 #: falls to 0 at twice the distance (a hand or hat in front of the face is not pulled onto it).
 SNAP_DISTANCE = 0.02

@@ -59,7 +59,9 @@ def test_blended_skin_weights_sum_to_one():
 def test_region_weights(fm):
     w = region_weights(fm)
     assert w.shape == (fm.num_head_vertices,) and w.min() >= 0 and w.max() <= 1
-    assert 0.1 < (w > 0.5).mean() < 0.7  # the face, not the whole head
+    assert 0.1 < (w > 0.5).mean() < 0.9  # the face (densely meshed), not the whole head
+    z = fm.mean[:fm.num_head_vertices, 2]
+    assert w[z < np.percentile(z, 20)].max() == 0  # the back of the head is the body's
 
 
 def _face_params(fm, scale):
