@@ -60,8 +60,12 @@ def test_region_weights(fm):
     w = region_weights(fm)
     assert w.shape == (fm.num_head_vertices,) and w.min() >= 0 and w.max() <= 1
     assert 0.1 < (w > 0.5).mean() < 0.9  # the face (densely meshed), not the whole head
-    z = fm.mean[:fm.num_head_vertices, 2]
-    assert w[z < np.percentile(z, 20)].max() == 0  # the back of the head is the body's
+    from scipy.spatial import cKDTree
+
+    lm = fm.landmarks(fm.mean[None, :fm.num_vertices])[0][fm.landmark_valid]
+    d = cKDTree(lm).query(fm.mean[:fm.num_head_vertices])[0]
+    assert w[d > 0.051].max() == 0  # beyond core + blend width (2.5 + 2.5 cm): the body's
+    assert (d > 0.051).mean() > 0.05  # and there is such a part (the back of the head)
 
 
 def _face_params(fm, scale):
