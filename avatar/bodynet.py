@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from avatar.errors import BodyNetworkError, MeshError
-from avatar.registry import available, checked_file, entry
+from avatar.registry import available, checked_file, entry, onnx_session
 
 #: Signed distances are clipped to this many metres and divided by it (so in [-1, 1]).
 SDF_RANGE_M = 0.15
@@ -235,14 +235,8 @@ class OnnxBodyNetwork:
     """
 
     def __init__(self, encoder_path, query_path, config: dict, threads: int = 2):
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
-        self.encoder = ort.InferenceSession(str(encoder_path), opts, providers=["CPUExecutionProvider"])
-        self.head = ort.InferenceSession(str(query_path), opts, providers=["CPUExecutionProvider"])
+        self.encoder = onnx_session(encoder_path, threads)
+        self.head = onnx_session(query_path, threads)
         self.head_inputs = {i.name for i in self.head.get_inputs()}
         self.config = dict(config)
         self.body_features = bool(config.get("body_features", True))

@@ -586,13 +586,9 @@ class OnnxDetailNetwork:
     """
 
     def __init__(self, path, config: dict, threads: int = 2):
-        import onnxruntime as ort
+        from avatar.registry import onnx_session
 
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.session = onnx_session(path, threads)
         self.config = dict(config)
 
     def predict(self, x: np.ndarray) -> np.ndarray:

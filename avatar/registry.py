@@ -73,6 +73,18 @@ def entry(name: str, kind: str) -> dict:
     return found
 
 
+def onnx_session(path: Path, threads: int = 2):
+    """An onnxruntime CPU session of one graph: ``threads`` intra-op threads (outputs are the
+    same for any count), one inter-op thread, warnings and errors only."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
 def checked_file(name: str, kind: str, role: str) -> tuple[Path, dict]:
     """One file of a registered network, after its checksum matched: (path, entry).
 

@@ -535,12 +535,9 @@ def train(args) -> int:
 
 def onnx_latency_ms(path: Path, threads: int = 2, runs: int = 50) -> dict:
     """Median and mean milliseconds of one 224 crop through onnxruntime on ``threads``."""
-    import onnxruntime as ort
+    from avatar.registry import onnx_session
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    sess = onnx_session(path, threads)
     x = np.random.default_rng(0).random((1, 3, 224, 224), dtype=np.float32)
     for _ in range(5):
         sess.run(None, {"image": x})
