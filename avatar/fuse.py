@@ -123,6 +123,13 @@ def region_weights(model: FaceModel, blend_width: float = 0.025) -> np.ndarray:
     return 1.0 - _smoothstep((d - REGION_CORE) / max(blend_width, 1e-6))
 
 
+def _near_weight(face: "PlacedFace", d, tri, bary, distance: float) -> np.ndarray:
+    """Blend weight of points whose closest head points are at ``d`` (N,) metres on the
+    triangles ``tri`` (N, 3) with ``bary`` (N, 3): the region weight there, faded out from
+    ``distance`` to twice that."""
+    return (face.region[tri] * bary).sum(axis=1) * (1.0 - _smoothstep((d - distance) / distance))
+
+
 def place_face(model: FaceModel, params: FaceParams, camera, head_origin: np.ndarray,
                config: FaceConfig = FaceConfig(), detail=None) -> PlacedFace:
     """The fitted head in the world.
@@ -217,8 +224,7 @@ class FaceField:
         near = np.flatnonzero(np.all((p >= self.lo) & (p <= self.hi), axis=1))
         if len(near):
             d, _, tri, bary, _ = _on_head(p[near], self.face)
-            wn = (self.face.region[tri] * bary).sum(axis=1) \
-                * (1.0 - _smoothstep((d - SNAP_DISTANCE) / SNAP_DISTANCE))
+            wn = _near_weight(self.face, d, tri, bary, SNAP_DISTANCE)
             ask = near[wn > 1e-6]
             w[near] = wn
             if len(ask):
@@ -389,8 +395,7 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         near = np.all((points >= lo) & (points <= hi), axis=1)
         if near.any():
             d, c, t, bc, pocket = _on_head(points[near], face)
-            fade = 1.0 - _smoothstep((d - snap_distance) / snap_distance)
-            w[near] = (face.region[t] * bc).sum(axis=1) * fade
+            w[near] = _near_weight(face, d, t, bc, snap_distance)
             snap_w[near] = np.where(pocket, 0.0, w[near])
             cp[near], tri[near], bary[near] = c, t, bc
         return snap_w, w, cp, tri, bary
