@@ -13,7 +13,7 @@ from avatar.errors import AvatarError
 
 
 def _formats(text: str) -> tuple[str, ...]:
-    from avatar.export import FORMATS
+    from avatar.stages.export import FORMATS
 
     out = tuple(dict.fromkeys(f.strip().lower() for f in text.split(",") if f.strip()))
     bad = [f for f in out if f not in FORMATS]

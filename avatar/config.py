@@ -202,3 +202,17 @@ def preset(name: str, **overrides) -> BuildConfig:
     if unknown:
         raise ConfigError(f"unknown config field(s) {sorted(unknown)}: known are {sorted(names)}")
     return dataclasses.replace(PRESETS[name], **overrides)
+
+
+def config_from_dict(data: dict) -> BuildConfig:
+    """Rebuild a :class:`BuildConfig` from :meth:`BuildConfig.to_dict` output."""
+    kinds = {f.name: f.type for f in dataclasses.fields(BuildConfig)}
+    nested = {}
+    for name, value in data.items():
+        if isinstance(value, dict):
+            cls = globals()[kinds[name]]
+            nested[name] = cls(**{k: tuple(v) if isinstance(v, list) else v
+                                  for k, v in value.items()})
+        else:
+            nested[name] = value
+    return BuildConfig(**nested)

@@ -24,7 +24,7 @@ import numpy as np
 
 from avatar.config import BuildConfig, DetectConfig, PRESETS
 from avatar.errors import MeshError, OutputExistsError, OutputNotWritableError
-from avatar.types import AvatarMesh
+from avatar.records import AvatarMesh
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ class BuildResult:
         fit: the :class:`~avatar.fitting.body.BodyFit` (world frame, grounded) the avatar
             was built on.
         mask: (H, W) bool, the person mask used (at the processed image's size).
-        face: the :class:`~avatar.face.FaceStage` (fit, placed head) or None (no face stage).
+        face: the :class:`~avatar.stages.face.FaceStage` (fit, placed head) or None (no face stage).
     """
 
     mesh: AvatarMesh
@@ -83,7 +83,7 @@ def _import_renderer_in_background() -> None:
 @functools.lru_cache(maxsize=2)
 def get_detector(config: DetectConfig):
     """A detector per process and config (MediaPipe graphs are loaded once)."""
-    from avatar.detect import Detector
+    from avatar.stages.detect import Detector
 
     return Detector(config)
 
@@ -133,9 +133,9 @@ def _versions() -> dict:
 def _available_stages(config: BuildConfig) -> frozenset[str]:
     """The optional model stages installed for this config ("body_network", "face",
     "face_detail")."""
-    from avatar.bodynet import available_networks
-    from avatar.face import detail_available
-    from avatar.facemodel import MODEL_PATH
+    from avatar.stages.bodynet import available_networks
+    from avatar.stages.face import detail_available
+    from avatar.face.model import MODEL_PATH
 
     out = set()
     if config.body_network.network in available_networks():
@@ -271,13 +271,14 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         AvatarError subclasses: InputError (unusable photo), NoPersonError, FitError,
         MeshError, OutputExistsError / OutputNotWritableError, RenderError, DependencyError.
     """
-    from avatar.bodymodel import load_body_model
+    from avatar.body.model import load_body_model
     from avatar.fitting.body import fit_body
-    from avatar.io import load_image
-    from avatar.plan import plan_scene
-    from avatar.rig import Skeleton, top_k_weights
-    from avatar.texture import bake_texture
-    from avatar.verify import mesh_checks, silhouette_iou
+    from avatar.stages.io import load_image
+    from avatar.stages.plan import plan_scene
+    from avatar.body.rig import Skeleton, top_k_weights
+    from avatar.stages.texture import bake_texture
+    from avatar.geometry.mesh import mesh_checks
+    from avatar.stages.verify import silhouette_iou
 
     timings: dict[str, float] = {}
     started = time.perf_counter()
@@ -334,8 +335,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     body_face_part = model.vertex_bone[model.faces[:, 0]]
     face_stage = face_model = None
     if plan.runs("face"):
-        from avatar.face import run_face
-        from avatar.facemodel import load_face_model
+        from avatar.stages.face import run_face
+        from avatar.face.model import load_face_model
 
         face_model = load_face_model()
         face_stage = run_face(rgb, person.face.landmarks, fit.camera,
@@ -344,18 +345,18 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         done("face")
     surface = blend = None
     if plan.runs("body_network"):
-        from avatar.bodynet import (load_body_network, reconstruct_body,
+        from avatar.stages.bodynet import (load_body_network, reconstruct_body,
                                     transfer_skin_weights, transfer_surface_attributes)
 
         if face_stage is not None:
             # The network's grid takes the face's occupancy over the face region.
-            from avatar.fuse import FaceField, fuse_face
+            from avatar.stages.fuse import FaceField, fuse_face
 
             bj, bw = top_k_weights(model.skin_indices, model.skin_weights, 4)
             closed = fuse_face(fit.body_vertices, model.faces, model.uv, model.face_uv,
                                body_face_part, bj, bw, face_stage.placed,
                                head_vertex=face_model.body_vertex, levels=0)
-            from avatar.facemodel import EYE_CAVITY, MOUTH_CAVITY
+            from avatar.face.model import EYE_CAVITY, MOUTH_CAVITY
 
             pockets = np.zeros(len(model.faces), bool)
             head_part = face_model.face_part[:len(face_model.body_face)]
@@ -386,7 +387,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         face_part = body_face_part
     fusion, morph_names, morph_deltas = None, (), None
     if face_stage is not None:
-        from avatar.fuse import SNAP_DISTANCE, fuse_face
+        from avatar.stages.fuse import SNAP_DISTANCE, fuse_face
 
         head_vertex = face_model.body_vertex if surface is None else None
         # The fitted body's mesh takes the face by vertex index; a surface of the body network
@@ -465,7 +466,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     files[f"{name}.report.json"] = json.dumps(report, indent=2).encode()
     outputs = {}
     if out_dir is not None:
-        from avatar.export import write_files
+        from avatar.stages.export import write_files
 
         outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
     return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files,
@@ -478,7 +479,7 @@ def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,
 
     ``report["outputs"]`` is filled with the names, relative to the output folder.
     """
-    from avatar.export import avatar_files
+    from avatar.stages.export import avatar_files
 
     files = avatar_files(mesh, name, config.export.formats, config.export.jpeg_quality)
     for label, img in renders.items():

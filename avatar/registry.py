@@ -8,11 +8,11 @@ is only ever loaded after its sha256 matched; nothing is downloaded.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 from avatar.errors import DependencyError
+from avatar.system import sha256_file
 
 #: What each kind of network is called in messages, and the script that trains it.
 KINDS = {"body": ("body network", "scripts/train_body.py"),
@@ -33,15 +33,6 @@ def registry() -> dict:
     if not path.exists():
         return {}
     return json.loads(path.read_text())
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def installed(name: str, kind: str | None = None) -> bool:

@@ -1,7 +1,7 @@
 """Fit Anny's shape, pose and an orthographic camera to 2D keypoints and a silhouette.
 
 The fit works in the world frame (metres, +Y up, facing +Z) and the image frame (pixels) of
-:mod:`avatar.frames`. Parameters are bounded by construction (phenotypes through a sigmoid,
+:mod:`avatar.geometry.frames`. Parameters are bounded by construction (phenotypes through a sigmoid,
 joint rotations through a per-bone ``limit * tanh``), gradients are clipped, and any
 non-finite value stops the fit with a :class:`~avatar.errors.FitError`: a broken mesh is never
 returned.
@@ -12,7 +12,6 @@ constrains nothing; vertices projecting outside the photo are not pulled by the 
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import time
@@ -23,10 +22,12 @@ import roma
 import torch
 import torch.nn.functional as F
 
-from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
+from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
 from avatar.config import FitConfig
 from avatar.errors import FitError
-from avatar.export import vertex_normals
+from avatar.geometry.camera import Camera
+from avatar.system import torch_threads
+from avatar.geometry.mesh import vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -47,34 +48,6 @@ HINGES = ("lowerleg01.L", "lowerleg01.R")
 KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
                    "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
                    "right_big_toe": 0.4, "left_heel": 0.4, "right_heel": 0.4}
-
-
-@dataclass(frozen=True)
-class Camera:
-    """Orthographic camera looking down world -Z: ``u = scale * x + cx``, ``v = -scale * y + cy``.
-
-    Attributes:
-        scale: pixels per metre.
-        cx, cy: pixel position of the world origin.
-        width, height: the photo's size in pixels.
-    """
-
-    scale: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world metres -> (N, 2) pixels."""
-        points = np.asarray(points, dtype=np.float64)
-        return np.stack((self.scale * points[:, 0] + self.cx,
-                         -self.scale * points[:, 1] + self.cy), axis=1)
-
-    def translated(self, offset: np.ndarray) -> "Camera":
-        """The camera that sees points moved by ``offset`` (3,) where it saw the originals."""
-        return Camera(self.scale, self.cx - self.scale * float(offset[0]),
-                      self.cy + self.scale * float(offset[1]), self.width, self.height)
 
 
 @dataclass(frozen=True)
@@ -211,31 +184,12 @@ class _Silhouette:
         return outside, d2.mean()
 
 
-@contextlib.contextmanager
-def torch_threads(n: int | None):
-    """Run torch ops with ``n`` intra-op threads, restoring the previous count afterwards.
-
-    The fit's tensors are small (13k vertices): one thread is about as fast as two on an idle
-    machine, and an order of magnitude faster when other processes load the cores (OpenMP
-    threads spin waiting for each other).
-    """
-    if n is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
              config: FitConfig = FitConfig()) -> BodyFit:
     """Fit the body model to one detected person.
 
     Args:
-        model: the loaded :class:`~avatar.bodymodel.BodyModel`.
+        model: the loaded :class:`~avatar.body.model.BodyModel`.
         keypoints: (33, 2) MediaPipe pose landmarks, pixels.
         visibility: (33,) in [0, 1]; values below ``config``'s threshold are ignored.
         mask: (H, W) bool person silhouette.

@@ -13,7 +13,7 @@ settings serve a 60 px face and a 1,000 px one:
   clipped to Anny's [0, 1] and the gaze to ``max_gaze`` after every step; a non-finite loss
   stops the fit with :class:`~avatar.errors.FitError`.
 
-The camera is :class:`~avatar.faceparams.FaceParams`' weak perspective in photo pixels. With a
+The camera is :class:`~avatar.face.params.FaceParams`' weak perspective in photo pixels. With a
 body camera (``scale``) the face shares it (the face's size is then its identity's), else the
 scale is fitted too.
 """
@@ -29,10 +29,11 @@ import torch
 
 from avatar.config import FaceConfig
 from avatar.errors import FitError
-from avatar.facemodel import (EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel,
+from avatar.face.model import (EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel,
                               rotation_matrices)
-from avatar.faceparams import FaceParams
-from avatar.fitting.body import _gmof, torch_threads
+from avatar.face.params import FaceParams
+from avatar.fitting.body import _gmof
+from avatar.system import torch_threads
 
 #: Landmarks of the inner face (eyes, nose, mouth, brows: MediaPipe's own inner points) have a
 #: spread below this (mm); they anchor the closed-form start.
@@ -44,7 +45,7 @@ class FaceFit:
     """The fitted face.
 
     Attributes:
-        params: :class:`~avatar.faceparams.FaceParams` in photo pixels.
+        params: :class:`~avatar.face.params.FaceParams` in photo pixels.
         landmarks_2d: (478, 2) float32 pixels, the fitted head's landmarks projected.
         weights: (478,) float32 each landmark's weight in the fit (0: not used).
         iod_px: inter-ocular distance (outer eye corners) of the detected landmarks, pixels.
@@ -211,7 +212,7 @@ def fit_face(model: FaceModel, landmarks: np.ndarray, start: FaceParams | None =
     Args:
         model: the face model.
         landmarks: (478, 3) float MediaPipe face-mesh landmarks of the photo (u, v pixels; z
-            pixels relative to the face, smaller is nearer), :attr:`avatar.detect.Face.landmarks`.
+            pixels relative to the face, smaller is nearer), :attr:`avatar.stages.detect.Face.landmarks`.
         start: parameters to start from (photo pixels; e.g. the regressor's), or None: the
             mean head aligned in closed form (:func:`similarity_start`).
         config: :class:`~avatar.config.FaceConfig`.
@@ -227,7 +228,7 @@ def fit_face(model: FaceModel, landmarks: np.ndarray, start: FaceParams | None =
     lm = np.asarray(landmarks, np.float64)
     if lm.shape != (NUM_LANDMARKS, 3) or not np.isfinite(lm).all():
         raise FitError(f"the face landmarks must be a finite ({NUM_LANDMARKS}, 3) array, got "
-                       f"shape {lm.shape}: pass avatar.detect.Face.landmarks")
+                       f"shape {lm.shape}: pass avatar.stages.detect.Face.landmarks")
     iod = inter_ocular_px(lm)
     if not iod >= 2.0:
         raise FitError(f"the face's eyes are {iod:.2f} px apart: too small to fit a face")

@@ -2,9 +2,9 @@
 
 One image encoder (a stride-2 stem, four stages of basic residual blocks, global average pool)
 and one linear head whose output vector is split into the fields of
-:class:`avatar.faceparams.FaceParams`, each through a bounded or constructive map:
+:class:`avatar.face.params.FaceParams`, each through a bounded or constructive map:
 
-* identity: (B, Ki) the first Ki of :class:`avatar.facemodel.FaceModel`'s coefficients
+* identity: (B, Ki) the first Ki of :class:`avatar.face.model.FaceModel`'s coefficients
   (~N(0, 1)), linear;
 * expression: (B, 52) facial-action weights in [0, 1] (sigmoid);
 * eyes: (B, 2, 3) rotation vectors, radians, head-frame axes, ``max_eye`` * tanh;
@@ -13,14 +13,14 @@ and one linear head whose output vector is split into the fields of
 * scale: (B,) crop pixels per metre, ``input_size / 0.25 m * exp(raw)``;
 * translation: (B, 2) crop pixels (u, v) of the head frame's origin,
   ``input_size / 2 * (1 + tanh(raw))``;
-* light: (B, 9, 3) SH lighting (:func:`avatar.faceparams.sh_basis` order), linear;
+* light: (B, 9, 3) SH lighting (:func:`avatar.face.params.sh_basis` order), linear;
 * albedo: (B, 3) linear RGB in [0, 1] (sigmoid).
 
 The jaw is not predicted (the default rig has no jaw bone; ``jawOpen`` is an expression action).
 
 Input: (B, 3, S, S) float32 RGB in [0, 1] (S = ``input_size``), the crop of
-:func:`avatar.faceparams.face_crop`. All parameters refer to the crop's pixels; see
-:mod:`avatar.faceregress` for the runtime.
+:func:`avatar.face.params.face_crop`. All parameters refer to the crop's pixels; see
+:mod:`avatar.face.regressor` for the runtime.
 """
 
 from __future__ import annotations

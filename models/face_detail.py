@@ -2,7 +2,7 @@
 
 ``forward(image (B, 8, H, W) float32) -> displacement (B, 1, H, W) float32 mm`` along the coarse
 surface's outward normal, bounded to ``±max_mm`` by a tanh. The input channels and the map's
-UV domain are :mod:`avatar.facedetail`'s (:func:`avatar.facedetail.network_input`).
+UV domain are :mod:`avatar.face.detail`'s (:func:`avatar.face.detail.network_input`).
 
 ``displacement = max_mm * tanh(unet(image) + prior)``: a U-Net (the photo-conditioned part) plus
 a learned per-texel ``prior`` (1, 1, H, W) (where wrinkles tend to be, in the map: under an L1
@@ -25,7 +25,7 @@ class DetailConfig:
 
     Attributes:
         width, height: the UV map's size (texels) it runs on (the registry's preprocessing).
-        in_channels: input channels (8, :data:`avatar.facedetail.INPUT_CHANNELS`).
+        in_channels: input channels (8, :data:`avatar.face.detail.INPUT_CHANNELS`).
         widths: channels at full, 1/2, 1/4 and 1/8 resolution.
         max_mm: the output bound, mm.
     """

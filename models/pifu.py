@@ -14,7 +14,7 @@ onnxruntime (``avatar build``):
 * ``encode(image (B, C, S, S) float32) -> (f_half (B, C1, S/2, S/2), f_quarter (B, C2, S/4, S/4))``
 * ``query(f_half, f_quarter, points (B, N, 3), body (B, N, 4)) -> logits (B, N)``
 
-See :mod:`avatar.bodynet` for how crops, points and body features are made.
+See :mod:`avatar.stages.bodynet` for how crops, points and body features are made.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ def synthetic_photo(rng: np.random.Generator, size: int = 512) -> Image.Image:
     """An Anny body of random shape and a mild random pose, rendered over a photo-like backdrop."""
     import torch
 
-    from avatar.bodymodel import load_body_model
+    from avatar.body.model import load_body_model
     from avatar.render import get_renderer, look_from
 
     model = load_body_model()

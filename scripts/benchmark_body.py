@@ -39,8 +39,8 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "body")
     args = parser.parse_args()
     import avatar
-    from avatar.bodymodel import load_body_model
-    from avatar.bodynet import load_body_network, reconstruct_body
+    from avatar.body.model import load_body_model
+    from avatar.stages.bodynet import load_body_network, reconstruct_body
     from avatar.config import preset
     from evaluate_thuman import git_revision, load_scan, render_view, rotation_y, score, to_scan_frame
 

@@ -5,13 +5,13 @@ fine displacement and ``--without-detail`` heads that carry none), rendered as 2
 orthographic face crops, the detail network's map is applied to the **ground-truth coarse head**
 (the displacement-free surface's original vertices: this isolates the detail branch from the
 coarse fit's errors). For the orthographic camera (``u = scale * x + cx``, ``v = -scale * y +
-cy``) the render's camera is exactly a :class:`~avatar.faceparams.FaceParams` with rotation I,
-so the world frame serves as the head frame and :func:`avatar.facedetail.detail_surface` runs as
+cy``) the render's camera is exactly a :class:`~avatar.face.params.FaceParams` with rotation I,
+so the world frame serves as the head frame and :func:`avatar.face.detail.detail_surface` runs as
 in the pipeline.
 
 Methods, each the head surface subdivided twice (~1 mm edges, the ground truth's topology):
 
-* ``coarse``: the coarse head, no displacement (:func:`avatar.facedetail.apply_map` with None);
+* ``coarse``: the coarse head, no displacement (:func:`avatar.face.detail.apply_map` with None);
 * ``detail``: coarse + the network's map (``detail_surface``);
 * ``oracle``: coarse + the true displacement rasterised into the map and sampled back (what
   the UV map's resolution and window allow at best).
@@ -50,7 +50,7 @@ def _evaluate_faces():
 
 def ortho_params(cam):
     """The FaceParams of an orthographic SynthCamera (world frame as head frame)."""
-    from avatar.faceparams import FaceParams
+    from avatar.face.params import FaceParams
 
     z = np.zeros
     return FaceParams(identity=z(1, np.float32), expression=z(52, np.float32),
@@ -95,14 +95,14 @@ def main() -> int:
     args = parser.parse_args()
     sys.path.insert(0, str(ROOT))
 
-    from avatar.facedetail import (
+    from avatar.face.detail import (
         apply_map,
         detail_domain,
         detail_surface,
         load_detail_network,
         rasterize_vertex_values,
     )
-    from avatar.synth_head import head_mesh, load_head_model, render_head, sample_head
+    from avatar.synth.heads import head_mesh, load_head_model, render_head, sample_head
 
     ev = _evaluate_faces()
     model = load_head_model()
@@ -110,8 +110,8 @@ def main() -> int:
     if args.checkpoint:
         import torch
 
-        from avatar.facedetail import TorchDetailNetwork
-        from models.face_detail import DetailConfig, DetailUNet
+        from avatar.face.detail import TorchDetailNetwork
+        from avatar.models.face_detail import DetailConfig, DetailUNet
 
         torch.set_num_threads(args.threads)
         ck = torch.load(args.checkpoint, map_location="cpu")

@@ -9,7 +9,7 @@ A refactor must not change what a user gets: record before, record after, compar
 photo, the sha256 of the GLB bytes, the mesh's vertex and face counts, its faces' sha256 and the
 vertices themselves (base64 float32), so that ``compare`` can say "identical bytes", or "same
 topology, vertices within X m", or "different topology". ``--synthetic SEED`` adds a render of
-the synthetic person of that seed (``avatar.synth.people``) to the photos.
+the synthetic person of that seed (``avatar.synth.people.people``) to the photos.
 """
 
 from __future__ import annotations
@@ -25,10 +25,7 @@ import numpy as np
 
 
 def _synthetic_photo(seed: int) -> np.ndarray:
-    try:
-        from avatar.synth.people import clothed_mesh, render_sample, sample_person
-    except ImportError:  # the layout before avatar.synth became a package
-        from avatar.synth import clothed_mesh, render_sample, sample_person
+    from avatar.synth.people import clothed_mesh, render_sample, sample_person
 
     person = clothed_mesh(sample_person(seed))
     return render_sample(person, seed, size=512).rgb

@@ -29,8 +29,8 @@ def main(argv=None) -> int:
     import numpy as np
     from PIL import Image, ImageDraw
 
-    from avatar.bodymodel import load_body_model
-    from avatar.synth import clothed_mesh, render_sample, sample_person
+    from avatar.body.model import load_body_model
+    from avatar.synth.people import clothed_mesh, render_sample, sample_person
 
     model = load_body_model()
     t = args.tile

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     import avatar
     from avatar.config import preset
     from avatar.errors import AvatarError
-    from avatar.facemodel import load_face_model
+    from avatar.face.model import load_face_model
     from avatar.fitting.face import landmark_error_iod
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
             box = built.face.fit.landmarks_2d
             lo, hi = box.min(axis=0), box.max(axis=0)
             c, half = (lo + hi) / 2, 0.8 * float(np.max(hi - lo))
-            rgb = avatar.io.load_image(path).rgb
+            rgb = avatar.stages.io.load_image(path).rgb
             s = rgb.shape[0] / built.mask.shape[0]
             u0, v0 = np.maximum(((c - half) * s).astype(int), 0)
             u1, v1 = ((c + half) * s).astype(int)

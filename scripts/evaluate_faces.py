@@ -2,20 +2,20 @@
 
 ``DATA_OR_COUNT`` is either a number N, for N synthetic held-out heads (seeds ``--seed``,
 ``--seed`` + 1, ...; default 900000+, which no training set should use) made, rendered and
-scored on the fly with :mod:`avatar.synth_head`, or a folder in the NoW-like layout this
+scored on the fly with :mod:`avatar.synth.heads`, or a folder in the NoW-like layout this
 script writes with ``--save-data`` (and a real set can be put into)::
 
     DATA/all.txt                 ids, one a line
     DATA/<id>/image.png          the photo (a face crop)
     DATA/<id>/scan.ply           the ground-truth scan, metres (any frame)
     DATA/<id>/landmarks.txt      7 lines "x y z", metres: the NoW landmarks in
-                                 avatar.synth_head.LANDMARKS order (eye corners, nose tip,
+                                 avatar.synth.heads.LANDMARKS order (eye corners, nose tip,
                                  mouth corners), on the scan
 
 Each photo is built with ``avatar.build`` (``--preset``, renders off). The predicted
 landmarks are the same 7 points on the built mesh, which always has the body model's
-topology (:attr:`avatar.synth_head.HeadMesh.body_landmark_vertices`). The score is
-:func:`avatar.metrics.now_face_error`: the scan cropped to a sphere of ``--crop-radius``
+topology (:attr:`avatar.synth.heads.HeadMesh.body_landmark_vertices`). The score is
+:func:`avatar.eval.metrics.now_face_error`: the scan cropped to a sphere of ``--crop-radius``
 round its landmarks, the prediction aligned by landmark Procrustes with scale, then rigid ICP,
 then distances from the scan's points to the prediction (mm): median, mean, std. The scan's
 points are ``--scan-points`` of its vertices (seeded; the synthetic scans have ~1 mm edges, so
@@ -65,7 +65,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from evaluate_thuman import git_revision  # noqa: E402  (a script beside this one)
 
-from avatar.synth_head import STRENGTHS  # noqa: E402
+from avatar.synth.heads import STRENGTHS  # noqa: E402
 
 METHODS = ("avatar", "fitted-body", "face-regressor", "face-fit", "face-detail", "gt-coarse",
            "gt-neutral", "mean-neutral")
@@ -110,7 +110,7 @@ def _scan_points(vertices: np.ndarray, n: int, seed: int) -> np.ndarray:
 
 def score(pred_v, pred_f, pred_landmarks, scan_points, gt_landmarks, radius: float) -> dict:
     """NoW face error of one prediction, with a histogram of its distances for pooling."""
-    from avatar.metrics import now_face_error
+    from avatar.eval.metrics import now_face_error
 
     # now_face_error uses the scan as points; one valid face satisfies its mesh check.
     res = now_face_error(pred_v, pred_f, scan_points, np.array([[0, 1, 2]]), pred_landmarks,
@@ -142,8 +142,8 @@ def _predicted_landmarks(built, lm_body: np.ndarray):
     A mesh with the body model's topology (the fitted Anny body) carries them at fixed
     vertices; another surface (the body network's) gets the closest points of the fitted
     body's landmarks, which needs the build's fit (``BuildResult.fit``)."""
-    from avatar.bodymodel import load_body_model
-    from avatar.metrics import closest_points
+    from avatar.body.model import load_body_model
+    from avatar.eval.metrics import closest_points
 
     body = load_body_model()
     mesh = built.mesh
@@ -151,7 +151,7 @@ def _predicted_landmarks(built, lm_body: np.ndarray):
         return mesh.vertices[lm_body].astype(np.float64), "the fitted body's topology"
     face = getattr(built, "face", None)
     if face is not None:  # the fused face: its landmarks, on the surface
-        from avatar.facemodel import load_face_model
+        from avatar.face.model import load_face_model
 
         index = {int(b): i for i, b in enumerate(load_face_model().body_vertex)}
         points = face.placed.vertices[[index[int(b)] for b in lm_body]]
@@ -190,9 +190,9 @@ def _face_predictions(rgb, config, methods, lm_body):
     regressor's head, the landmark-fitted head and the detailed one, in the photo's view frame
     (metres; NoW's alignment removes the frame)."""
     from avatar.errors import AvatarError
-    from avatar.face import detail_available, regressor_available
-    from avatar.facemodel import load_face_model
-    from avatar.faceparams import crop_window, face_crop
+    from avatar.stages.face import detail_available, regressor_available
+    from avatar.face.model import load_face_model
+    from avatar.face.params import crop_window, face_crop
     from avatar.fitting.face import fit_face
     from avatar.pipeline import get_detector
 
@@ -223,7 +223,7 @@ def _face_predictions(rgb, config, methods, lm_body):
     start = None
     t = time.perf_counter()
     if regressor_available(config.face):
-        from avatar.faceregress import load_face_regressor
+        from avatar.face.regressor import load_face_regressor
 
         start = crop.to_photo(load_face_regressor(config.face.regressor).predict(crop))
     reg_s = time.perf_counter() - t
@@ -253,7 +253,7 @@ def _face_predictions(rgb, config, methods, lm_body):
         if not detail_available(config.face):
             yield "face-detail", None, None, None, {"error": "no face detail network installed"}
             return
-        from avatar.facedetail import detail_surface, load_detail_network
+        from avatar.face.detail import detail_surface, load_detail_network
 
         t = time.perf_counter()
         head = model.vertices(fit.params.identity[None], fit.params.expression[None],
@@ -277,7 +277,7 @@ def _mean_neutral(head, model):
 
 def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, dict]:
     """One synthetic head: (result, files to save with --save-data)."""
-    from avatar.synth_head import head_mesh, render_head, sample_head
+    from avatar.synth.heads import head_mesh, render_head, sample_head
 
     t0 = time.perf_counter()
     spec = sample_head(seed)
@@ -340,8 +340,8 @@ def evaluate_folder(data: Path, hid: str, config, methods, args) -> dict:
     """One head of a NoW-like folder (photo-based methods only)."""
     import trimesh
 
-    from avatar.io import load_image
-    from avatar.synth_head import body_landmark_vertices
+    from avatar.stages.io import load_image
+    from avatar.synth.heads import body_landmark_vertices
 
     t0 = time.perf_counter()
     rgb = load_image(data / hid / "image.png").rgb
@@ -576,7 +576,7 @@ def main(argv=None) -> int:
             fh.write(json.dumps(_run_record(args, argv, config, todo)) + "\n")
     model = None
     if todo and synthetic:
-        from avatar.synth_head import load_head_model
+        from avatar.synth.heads import load_head_model
 
         model = load_head_model()
     start = time.perf_counter()
@@ -600,7 +600,7 @@ def main(argv=None) -> int:
     if args.save_data is not None and synthetic:
         (args.save_data / "all.txt").write_text("\n".join(ids) + "\n")
     provenance = {
-        "data": f"{len(ids)} synthetic heads (avatar.synth_head), seeds {ids[0]}..{ids[-1]}"
+        "data": f"{len(ids)} synthetic heads (avatar.synth.heads), seeds {ids[0]}..{ids[-1]}"
         if synthetic else f"`{args.data}`",
         "preset": args.preset, "git": git_revision(), "date": time.strftime("%Y-%m-%d"),
         "config_sha256": config_sha256(config), "python": platform.python_version(),

@@ -135,7 +135,7 @@ def marching_cubes_reference(v, f, resolution: int):
 
 
 def score(pred_v, pred_f, gt_v, gt_f, seed: int) -> dict:
-    from avatar.metrics import evaluate_shapes, normal_consistency
+    from avatar.eval.metrics import evaluate_shapes, normal_consistency
 
     shapes = evaluate_shapes(pred_v, pred_f, gt_v, gt_f, n=1000, seed=seed, height_m=HEIGHT_M)
     total, per_view = normal_consistency(pred_v, pred_f, gt_v, gt_f, size=512)
@@ -166,7 +166,7 @@ def evaluate_subject(data: Path, sid: str, views, config, mc_resolution: int) ->
     mv, mf = marching_cubes_reference(v, f, mc_resolution)
     result["references"]["gt-mc"] = dict(score(mv, mf, v, f, seed=0),
                                          seconds=time.perf_counter() - t)
-    from avatar.bodymodel import load_body_model
+    from avatar.body.model import load_body_model
 
     faces = load_body_model().faces
     baseline = _baseline_network(config)
@@ -188,7 +188,7 @@ def evaluate_subject(data: Path, sid: str, views, config, mc_resolution: int) ->
                       "fit+offsets": (fit.vertices, faces, None),
                       "fitted-body": (fit.body_vertices, faces, None)}
         if baseline is not None:
-            from avatar.bodynet import reconstruct_body
+            from avatar.stages.bodynet import reconstruct_body
 
             t = time.perf_counter()
             try:
@@ -210,7 +210,7 @@ def evaluate_subject(data: Path, sid: str, views, config, mc_resolution: int) ->
 
 def _baseline_network(config):
     """The body network trained without body features (``<name>_nobody``), when installed."""
-    from avatar.bodynet import available_networks, load_body_network
+    from avatar.stages.bodynet import available_networks, load_body_network
 
     name = f"{config.body_network.network}_nobody"
     if name not in available_networks():
@@ -222,7 +222,7 @@ def _worker(args):
     data, sid, views, config_dict, mc_resolution, out_dir, threads = args
     import torch
 
-    from avatar.batch import config_from_dict
+    from avatar.config import config_from_dict
 
     torch.set_num_threads(threads)
     res = evaluate_subject(Path(data), sid, views, config_from_dict(config_dict), mc_resolution)

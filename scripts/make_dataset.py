@@ -84,7 +84,7 @@ def palette_texture(face_rgb: np.ndarray):
 
 def obj_text(vertices, faces, uv=None, face_uv=None, mtl: str | None = None) -> str:
     """Wavefront OBJ text; faces 0-based in, 1-based out; ``face_uv`` (F,) one uv per face."""
-    lines = [f"# avatar.synth: metres, +Y up; {len(vertices)} vertices, {len(faces)} faces"]
+    lines = [f"# avatar.synth.people: metres, +Y up; {len(vertices)} vertices, {len(faces)} faces"]
     if mtl:
         lines += [f"mtllib {mtl}", "usemtl material0"]
     lines += [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in np.asarray(vertices, np.float64)]
@@ -125,7 +125,7 @@ def write_subject(out: Path, sid: str, person) -> dict:
         "phenotypes": spec.phenotype_dict,
         "pose": spec.pose_dict,
         "pose_parameterisation": "Anny 'local-ref' rotation vectors (radians) about anny axes "
-                                 "(x: body's left, y: back, z: up), see avatar.synth.pose_tensor",
+                                 "(x: body's left, y: back, z: up), see avatar.synth.people.pose_tensor",
         "body_mesh": "body.obj",
         "scan_mesh": f"../../scans/{sid}/{sid}.obj",
         "keypoint_labels": list(person.keypoint_labels),
@@ -148,8 +148,8 @@ def main(argv=None) -> int:
     parser.add_argument("--target-faces", type=int, default=50_000)
     args = parser.parse_args(argv)
 
-    from avatar.bodymodel import load_body_model
-    from avatar.synth import clothed_mesh, sample_person
+    from avatar.body.model import load_body_model
+    from avatar.synth.people import clothed_mesh, sample_person
 
     model = load_body_model()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -1,12 +1,12 @@
-"""Build ``models/face_model.npz``: the linear head model of :mod:`avatar.facemodel`.
+"""Build ``models/face_model.npz``: the linear head model of :mod:`avatar.face.model`.
 
 Steps (all deterministic for ``--seed``; the file records the seeds, counts and timings):
 
 1. **Anny**: the full-body model with the 163-bone MakeHuman rig (it has the jaw bone the
    default rig lacks), all local changes, all 11 phenotypes and the 52 facial actions, float64.
-   Its vertices are those of :class:`avatar.bodymodel.BodyModel` (checked).
+   Its vertices are those of :class:`avatar.body.model.BodyModel` (checked).
 2. **Topology**: the head of the body surface (faces Anny labels ``head``, ``eye_cavity``,
-   ``mouth_cavity``, as :mod:`avatar.synth_head` cuts it) plus the two eyeballs.
+   ``mouth_cavity``, as :mod:`avatar.synth.heads` cuts it) plus the two eyeballs.
 3. **Identity**: ``--heads`` random identities (phenotypes; the local changes that move the
    head, chosen by measuring each on the head) in the rest pose, in the head frame (world axes,
    origin at the head joint), vertices and the jaw/eye joints; PCA, ``--components`` kept.
@@ -14,10 +14,10 @@ Steps (all deterministic for ``--seed``; the file records the seeds, counts and 
    any identity unchanged; that is measured too).
 5. **Jaw and eyes**: the jaw bone's (and its children's) skin weights, the eye bones' weights.
 6. **Linearisation error** against Anny on ``--test-heads`` held-out heads with random
-   expressions, jaw and gaze, and on :func:`avatar.synth_head.sample_head` identities.
-7. **Landmarks**: near-frontal photo-like renders (:func:`avatar.synth_head.render_head`) of
+   expressions, jaw and gaze, and on :func:`avatar.synth.heads.sample_head` identities.
+7. **Landmarks**: near-frontal photo-like renders (:func:`avatar.synth.heads.render_head`) of
    ``--render-identities`` heads x ``--views``, MediaPipe's 478-point face mesh
-   (:class:`avatar.detect.Detector`), each landmark's pixel ray cast onto the posed head
+   (:class:`avatar.stages.detect.Detector`), each landmark's pixel ray cast onto the posed head
    (eyeballs and the rest of the body too, as occluders; a face-mesh point whose ray meets an
    eyeball moves to the nearest point of the lids; the 10 iris points are cast onto the
    eyeballs alone, lids or not), each hit mapped to the same (face, barycentric) point of the
@@ -47,10 +47,10 @@ import numpy as np
 import torch
 
 from avatar.errors import DependencyError
-from avatar.facemodel import (EYE_CAVITY, EYE_LEFT, EYE_RIGHT, FORMAT_VERSION, JOINTS,
+from avatar.face.model import (EYE_CAVITY, EYE_LEFT, EYE_RIGHT, FORMAT_VERSION, JOINTS,
                               MEDIAPIPE_LANDMARKS, MODEL_PATH, MOUTH_CAVITY, NUM_LANDMARKS, SKIN,
                               FaceModel, head_to_world)
-from avatar.frames import ANNY_TO_WORLD, anny_to_world_points
+from avatar.geometry.frames import ANNY_TO_WORLD, anny_to_world_points
 
 REPO = Path(__file__).resolve().parent.parent
 log = logging.getLogger("make_face_model")
@@ -71,7 +71,7 @@ def load_anny():
         import anny
     except ImportError as exc:
         raise DependencyError(f"anny cannot be imported ({exc}): run `make setup`") from exc
-    from avatar.bodymodel import load_body_model
+    from avatar.body.model import load_body_model
 
     body = load_body_model()
     model = anny.Anny(rig="makehuman", skinning_method="lbs", local_changes="all",
@@ -92,7 +92,7 @@ def head_topology(model, body) -> dict:
     """Head-surface vertices and faces (the body mesh's, as synth_head cuts them), eyeballs."""
     from anny.face_segmentation import get_face_segmentation_mask
 
-    from avatar.verify import face_components, largest_component
+    from avatar.geometry.mesh import face_components, largest_component
 
     faces_all = model.faces.numpy().astype(np.int64)
     body_faces_idx = largest_component(faces_all)
@@ -216,7 +216,7 @@ def head_local_changes(heads: AnnyHeads, num_head: int, threshold_m: float = 0.0
 def sample_identities(rng, n: int, heads: AnnyHeads, local_labels: list, active: float = 0.6,
                       sigma: float = 0.4, wide: float = 0.8):
     """Random identities: (n, 11) phenotypes, (n, L) local changes (L = all of Anny's; only
-    ``local_labels`` nonzero). Broader than :mod:`avatar.synth_head`'s, so its heads lie inside:
+    ``local_labels`` nonzero). Broader than :mod:`avatar.synth.heads`'s, so its heads lie inside:
     ages mostly adult (a quarter children and teens), mixed ancestries, 60% of the head's local
     changes active at N(0, 0.4) (a tenth of the heads at N(0, 0.8)), left and right mirrored
     with jitter in 60% of the heads, independent otherwise."""
@@ -318,7 +318,7 @@ def error_stats(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = N
 
 def pixel_rays(cam, uv: np.ndarray):
     """World rays (origins (N, 3), unit directions (N, 3)) through pixels ``uv`` (N, 2) of a
-    :class:`avatar.synth.SynthCamera` (pixel centres at +0.5, as its ``project``)."""
+    :class:`avatar.synth.people.SynthCamera` (pixel centres at +0.5, as its ``project``)."""
     uv = np.asarray(uv, np.float64)
     r, t = cam.view[:3, :3], cam.view[:3, 3]
     if cam.kind == "ortho":
@@ -433,11 +433,11 @@ def barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 
 def render_specs(first_seed: int, identities: int, views: int, rng):
-    """Neutral, near-frontal head specs from :func:`avatar.synth_head.sample_head`: the
+    """Neutral, near-frontal head specs from :func:`avatar.synth.heads.sample_head`: the
     identity, appearance and light of each seed; no expression; the head turned (yaw within
     25 degrees, pitch 12, roll 8, over the neck and head bones as synth_head splits it); gaze
     ahead; hair no thicker than 6 mm (so the hairline, not a cap, frames the forehead)."""
-    from avatar.synth_head import sample_head
+    from avatar.synth.heads import sample_head
 
     specs = []
     for i in range(identities):
@@ -460,8 +460,8 @@ def correspondence(fm_mean: np.ndarray, topo: dict, first_seed: int, identities:
                    views: int, seed: int, size: int, min_fraction: float) -> dict:
     """Run MediaPipe on renders, cast the landmarks onto the heads, take the consensus."""
     from avatar.config import DetectConfig
-    from avatar.detect import Detector
-    from avatar.synth_head import head_mesh, load_head_model, render_head
+    from avatar.stages.detect import Detector
+    from avatar.synth.heads import head_mesh, load_head_model, render_head
 
     hm = load_head_model()
     region, faces, part = topo["region"], topo["faces"], topo["face_part"]
@@ -690,9 +690,9 @@ def build(args) -> dict:
                               eyes_anny @ ANNY_TO_WORLD.T)[:, :nv], truth[:, :nv])
     # synth_head's identities (the regressor's training distribution).
     try:
-        from avatar.synth_head import sample_head
+        from avatar.synth.heads import sample_head
     except ImportError as exc:  # synth_head is optional for the model itself
-        log.warning("avatar.synth_head not importable (%s): its identities are not measured", exc)
+        log.warning("avatar.synth.heads not importable (%s): its identities are not measured", exc)
     else:
         sp, sl = [], []
         for s in range(args.synth_heads):

@@ -30,7 +30,7 @@ def main() -> int:
     args = parser.parse_args()
     import avatar
     from avatar.config import preset
-    from avatar.io import load_image
+    from avatar.stages.io import load_image
 
     rows, summary = [], {}
     for photo in args.photos:

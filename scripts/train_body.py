@@ -2,7 +2,7 @@
 
 Three steps, each resumable and reproducible from its seed:
 
-    # 1. training samples: renders of avatar.synth people, crops, labelled 3D points
+    # 1. training samples: renders of avatar.synth.people people, crops, labelled 3D points
     python scripts/train_body.py prepare --out data/body_train --subjects 170 --seed 0
     python scripts/train_body.py prepare --out data/body_train_perturbed --subjects 200 --seed 0 \
         --body perturbed
@@ -66,7 +66,7 @@ def rotate_person(person, degrees: float):
 def mediapipe_keypoints(sample, rng, noise_px: float = 2.0):
     """(33, 2) pixels and (33,) visibility in MediaPipe's layout from a sample's true keypoints
     (with detector-like noise; keypoints outside the frame are invisible)."""
-    from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT
+    from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT
 
     kp = np.zeros((33, 2), np.float32)
     vis = np.zeros(33, np.float32)
@@ -118,10 +118,10 @@ def make_sample(person, model, seed: int, angle: float, proxy=None) -> dict:
     """
     import igl
 
-    from avatar.bodynet import BodyField, body_point_features, make_normaliser, network_image
+    from avatar.stages.bodynet import BodyField, body_point_features, make_normaliser, network_image
     from avatar.config import FitConfig
     from avatar.fitting.body import fit_body
-    from avatar.synth import occupancy_samples, render_sample
+    from avatar.synth.people import occupancy_samples, render_sample
 
     rng = np.random.default_rng([seed, int(angle * 10) % 36000, 0xB0D1])
     turned, turn = rotate_person(person, angle)
@@ -171,8 +171,8 @@ def _prepare_subject(args):
     import torch
 
     torch.set_num_threads(1)
-    from avatar.bodymodel import load_body_model
-    from avatar.synth import clothed_mesh, sample_person
+    from avatar.body.model import load_body_model
+    from avatar.synth.people import clothed_mesh, sample_person
 
     t0 = time.perf_counter()
     model = load_body_model()
@@ -287,7 +287,7 @@ def train(args) -> int:
     import torch
 
     sys.path.insert(0, str(ROOT))
-    from models.pifu import PifuConfig, PixelAlignedOccupancy
+    from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -361,7 +361,7 @@ def export(args) -> int:
     import torch
 
     sys.path.insert(0, str(ROOT))
-    from models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
+    from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
 
     run = Path(args.run)
     ckpt = torch.load(run / "checkpoint.pt", map_location="cpu")

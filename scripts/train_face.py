@@ -2,7 +2,7 @@
 
 Three steps, each reproducible from its seeds:
 
-    # 1. training crops and targets: avatar.synth_head heads, rendered, cropped as at run time
+    # 1. training crops and targets: avatar.synth.heads heads, rendered, cropped as at run time
     python scripts/train_face.py prepare --out data/face_train --heads 1600 --seed 200000
     python scripts/train_face.py prepare --out data/face_val --heads 50 --seed 300000 --crops 1
     # 2. training (time-boxed; one torch thread)
@@ -11,7 +11,7 @@ Three steps, each reproducible from its seeds:
     # 3. ONNX export + registry entry (models/weights/, models/registry.json)
     python scripts/train_face.py export --run runs/face --name face_regressor
 
-Targets (per head, :class:`avatar.faceparams.FaceParams` in the crop's pixels):
+Targets (per head, :class:`avatar.face.params.FaceParams` in the crop's pixels):
 
 * identity: :meth:`FaceModel.fit_identity` of the true head surface brought into the head
   frame (the skin vertices that only the head bone moves, the true expression removed);
@@ -23,7 +23,7 @@ Targets (per head, :class:`avatar.faceparams.FaceParams` in the crop's pixels):
 * light: least-squares SH fit of the linearised image over the head's skin pixels given the
   true normals (view frame) and albedo; albedo: the mean true skin albedo (linear RGB).
 
-The crop is :func:`avatar.faceparams.crop_window` of the target's 478 projected landmarks with
+The crop is :func:`avatar.face.params.crop_window` of the target's 478 projected landmarks with
 random jitter of the centre (+-6 % of the side) and the side (+-12 %), so it covers what
 MediaPipe's landmarks give at run time.
 
@@ -45,7 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 RENDER_SIZE = 320  # render side, pixels: the 224 crop is ~0.7 of it
-RENDER_CROP = 2.7  # render side in face sizes (avatar.synth_head's): room for the jitter
+RENDER_CROP = 2.7  # render side in face sizes (avatar.synth.heads's): room for the jitter
 CENTRE_JITTER = 0.06  # of the crop side
 SIDE_JITTER = 0.12
 IDENTITY_COMPONENTS = 32
@@ -61,8 +61,8 @@ class Labeller:
     def __init__(self) -> None:
         import torch
 
-        from avatar.facemodel import load_face_model
-        from avatar.synth_head import load_head_model
+        from avatar.face.model import load_face_model
+        from avatar.synth.heads import load_head_model
 
         self.torch = torch
         self.fm = load_face_model()
@@ -75,8 +75,8 @@ class Labeller:
         """(head -> world (4, 4), eye rotation vectors (2, 3) head-frame axes) of a spec."""
         from scipy.spatial.transform import Rotation
 
-        from avatar.facemodel import head_to_world
-        from avatar.frames import ANNY_TO_WORLD
+        from avatar.face.model import head_to_world
+        from avatar.geometry.frames import ANNY_TO_WORLD, anny_to_world_transforms
 
         torch = self.torch
         m = self.model
@@ -94,10 +94,8 @@ class Labeller:
         with torch.no_grad():
             out = m._anny(pose_parameters=pose, phenotype_kwargs=phen,
                           local_changes_kwargs=local, facial_actions=actions)
-        c = np.eye(4)
-        c[:3, :3] = ANNY_TO_WORLD
-        posed = c @ out["bone_poses"][:1].double().numpy()
-        rest = c @ out["rest_bone_poses"][:1].double().numpy()
+        posed = anny_to_world_transforms(out["bone_poses"][:1].double().numpy())
+        rest = anny_to_world_transforms(out["rest_bone_poses"][:1].double().numpy())
         hw = head_to_world(posed, rest, self.bones[0])[0]
         verts = out["vertices"].double().numpy() @ ANNY_TO_WORLD.T
         eyes = []
@@ -112,7 +110,7 @@ class Labeller:
 
     def targets(self, spec, head, sample) -> dict:
         """Photo-pixel :class:`FaceParams` fields of a rendered head, and checks."""
-        from avatar.faceparams import FaceParams, sh_basis
+        from avatar.face.params import FaceParams, sh_basis
 
         fm = self.fm
         nh = fm.num_head_vertices
@@ -180,7 +178,7 @@ class Labeller:
 
 def _crop_samples(rgb: np.ndarray, target: dict, rng, crops: int, jitter: bool):
     """``crops`` jittered face crops of a render and the targets in each crop's pixels."""
-    from avatar.faceparams import crop_window, face_crop
+    from avatar.face.params import crop_window, face_crop
 
     centre, side = crop_window(target["landmarks_photo"])
     out = []
@@ -197,7 +195,7 @@ def _crop_samples(rgb: np.ndarray, target: dict, rng, crops: int, jitter: bool):
 def prepare(args) -> int:
     import torch
 
-    from avatar.synth_head import head_mesh, render_head, sample_head
+    from avatar.synth.heads import head_mesh, render_head, sample_head
 
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -312,7 +310,7 @@ class Geometry:
         import torch
 
         lab_mask = _fit_mask()
-        from avatar.facemodel import load_face_model
+        from avatar.face.model import load_face_model
 
         self.fm = load_face_model()
         rng = np.random.default_rng(seed)
@@ -347,8 +345,8 @@ class Geometry:
 
 def _fit_mask() -> np.ndarray:
     """(V,) bool: the face model's skin vertices that only the head bone moves (as Labeller)."""
-    from avatar.bodymodel import load_body_model
-    from avatar.facemodel import SKIN, load_face_model
+    from avatar.body.model import load_body_model
+    from avatar.face.model import SKIN, load_face_model
 
     fm = load_face_model()
     body = load_body_model()
@@ -450,7 +448,7 @@ def train(args) -> int:
     import torch
 
     sys.path.insert(0, str(ROOT))
-    from models.face import FaceRegressor, FaceRegressorConfig
+    from avatar.models.face import FaceRegressor, FaceRegressorConfig
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -553,10 +551,10 @@ def onnx_latency_ms(path: Path, threads: int = 2, runs: int = 50) -> dict:
 def export(args) -> int:
     import torch
 
-    from avatar.registry import sha256_file
+    from avatar.system import sha256_file
 
     sys.path.insert(0, str(ROOT))
-    from models.face import FaceRegressor, FaceRegressorConfig, export_onnx
+    from avatar.models.face import FaceRegressor, FaceRegressorConfig, export_onnx
 
     run = Path(args.run)
     ckpt = torch.load(run / "checkpoint.pt", map_location="cpu")
@@ -584,7 +582,7 @@ def export(args) -> int:
         "files": {role: {"file": f"weights/{p.name}", "sha256": sha256_file(p), "bytes": p.stat().st_size}
                   for role, p in (("onnx", onnx_path), ("torch", pt))},
         "config": config.to_dict(),
-        "preprocessing": {"input": "avatar.faceparams.face_crop of crop_window(478 MediaPipe "
+        "preprocessing": {"input": "avatar.face.params.face_crop of crop_window(478 MediaPipe "
                                    "landmarks), RGB float32 in [0, 1], (1, 3, 224, 224)",
                           "outputs": list(FIELDS)},
         "training": {k: meta[k] for k in ("parameters", "seed", "batch", "lr", "minutes",

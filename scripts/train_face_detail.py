@@ -2,7 +2,7 @@
 
 Three steps:
 
-    # 1. training maps: avatar.synth_head heads rendered, unwrapped with their true coarse head,
+    # 1. training maps: avatar.synth.heads heads rendered, unwrapped with their true coarse head,
     #    and their true displacement rasterised into the same UV map (shards of 50)
     python scripts/train_face_detail.py prepare --out data/face_detail_train --seed 400000 \
         --minutes 12
@@ -18,7 +18,7 @@ Seeds: training 400000..408999, validation 409000..409999, the detail benchmark
 
 Each sample: the head of ``sample_head(seed)`` at ``levels=2``, rendered with ``render_head``
 (camera and crop drawn from the seed; a quarter at 448 px, the rest at 224 px); the photo
-unwrapped with :func:`avatar.facedetail.unwrap_projected` from the true coarse head (the
+unwrapped with :func:`avatar.face.detail.unwrap_projected` from the true coarse head (the
 displacement-free surface's original vertices) through the render's true camera (orthographic or
 perspective), with a small random misregistration (sub-pixel shift, 1 % scale) standing in for
 a fit's error; and the ground truth :attr:`HeadMesh.displacement` rasterised into the map (mm).
@@ -43,8 +43,8 @@ SHARD = 50
 def _projection(cam, v: np.ndarray, rng):
     """Pixels, facing cosines and depths of the coarse head's vertices through a SynthCamera,
     with a small random misregistration of the pixels."""
-    from avatar.export import vertex_normals
-    from avatar.facedetail import detail_domain
+    from avatar.geometry.mesh import vertex_normals
+    from avatar.face.detail import detail_domain
 
     n = vertex_normals(v, detail_domain().table(0).faces).astype(np.float64)
     if cam.kind == "ortho":
@@ -63,12 +63,12 @@ def _projection(cam, v: np.ndarray, rng):
 
 def make_sample(seed: int, model, size: int) -> dict:
     """One training sample (see the module docstring) as uint8 / float16 arrays."""
-    from avatar.facedetail import (
+    from avatar.face.detail import (
         detail_domain,
         rasterize_vertex_values,
         unwrap_projected,
     )
-    from avatar.synth_head import head_mesh, render_head, sample_head
+    from avatar.synth.heads import head_mesh, render_head, sample_head
 
     rng = np.random.default_rng([seed, 0xDE7])
     spec = sample_head(seed)
@@ -92,7 +92,7 @@ def _write_shard(out: Path, index: int, samples: list) -> None:
 
 
 def prepare(args) -> int:
-    from avatar.synth_head import load_head_model
+    from avatar.synth.heads import load_head_model
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -141,7 +141,7 @@ def load_data(folders) -> dict:
 
 def inputs(data: dict, idx) -> np.ndarray:
     """(B, 8, H, W) float32 network inputs of samples ``idx``."""
-    from avatar.facedetail import Unwrapped, detail_domain, network_input
+    from avatar.face.detail import Unwrapped, detail_domain, network_input
 
     dom = detail_domain()
     valid = dom.table(0).valid
@@ -156,7 +156,7 @@ def evaluate(net, data: dict, x_all: np.ndarray, batch: int = 8) -> dict:
     detail."""
     import torch
 
-    from avatar.facedetail import detail_domain
+    from avatar.face.detail import detail_domain
 
     valid = torch.from_numpy(detail_domain().table(2).valid)
     errs, zeros, has = [], [], []
@@ -181,8 +181,8 @@ def evaluate(net, data: dict, x_all: np.ndarray, batch: int = 8) -> dict:
 def train(args) -> int:
     import torch
 
-    from avatar.facedetail import detail_domain
-    from models.face_detail import DetailConfig, DetailUNet
+    from avatar.face.detail import detail_domain
+    from avatar.models.face_detail import DetailConfig, DetailUNet
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -292,7 +292,7 @@ def export(args) -> int:
 
     import torch
 
-    from models.face_detail import DetailConfig, DetailUNet, export_onnx
+    from avatar.models.face_detail import DetailConfig, DetailUNet, export_onnx
 
     run_dir = Path(args.run)
     ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu")
@@ -318,7 +318,7 @@ def export(args) -> int:
         "description": "UV displacement map of the face's fine detail (DECA-style detail branch)",
         "files": {"onnx": entry(onnx_path), "torch": entry(pt_path)},
         "config": ck["config"],
-        "preprocessing": "avatar.facedetail.network_input of avatar.facedetail.unwrap "
+        "preprocessing": "avatar.face.detail.network_input of avatar.face.detail.unwrap "
                          "(7 channels, map width x height, output mm along the coarse normal)",
         "training": run["training"],
         "metrics": run["metrics"],

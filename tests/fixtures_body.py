@@ -6,6 +6,6 @@ import pytest
 @pytest.fixture(scope="session")
 def body_model():
     """The process-wide Anny body model (its one-time cache is built on the first run)."""
-    from avatar.bodymodel import load_body_model
+    from avatar.body.model import load_body_model
 
     return load_body_model()

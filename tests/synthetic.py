@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from avatar.bodymodel import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
-from avatar.fitting.body import Camera
-from avatar.raster import face_id_buffer
+from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
+from avatar.geometry.camera import Camera
+from avatar.geometry.raster import face_id_buffer
 
 
 def known_body(model: BodyModel, phenotypes: dict, pose: dict, camera: Camera):

@@ -17,9 +17,9 @@ import pytest
 from PIL import Image
 
 import avatar
-from avatar.batch import (BatchError, _Manifest, collect_inputs, config_from_dict, read_manifest,
-                          run, ItemResult)
-from avatar.config import PRESETS, preset
+from avatar.batch import BatchError, ItemResult, collect_inputs, read_manifest, run
+from avatar.batch.manifest import Manifest
+from avatar.config import PRESETS, config_from_dict, preset
 from avatar.errors import OutputExistsError
 
 SAMPLE = Path(avatar.__file__).parent / "data" / "samples" / "ryota.png"
@@ -71,7 +71,7 @@ def test_manifest_survives_a_torn_last_line(tmp_path):
     path = tmp_path / "manifest.jsonl"
     path.write_text(json.dumps({"key": "a", "status": "ok"}) + "\n" + '{"key": "b", "sta')
     assert set(read_manifest(path)) == {"a"}
-    m = _Manifest(path, "cfg")
+    m = Manifest(path, "cfg")
     m.append(ItemResult(key="c", source="c.jpg", sha256="0", status="failed", error_type="X"))
     m.close()
     records = read_manifest(path)

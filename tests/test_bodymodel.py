@@ -3,9 +3,9 @@
 import numpy as np
 import torch
 
-from avatar.bodymodel import PHENOTYPES
-from avatar.rig import skin, top_k_weights
-from avatar.verify import mesh_checks
+from avatar.body.model import PHENOTYPES
+from avatar.body.rig import skin, top_k_weights
+from avatar.geometry.mesh import mesh_checks
 
 
 def test_body_surface_is_one_watertight_component(body_model):

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from avatar.bodynet import (SDF_RANGE_M, BodyField, CropFrame, Normaliser, OnnxBodyNetwork,
+from avatar.stages.bodynet import (SDF_RANGE_M, BodyField, CropFrame, Normaliser, OnnxBodyNetwork,
                             TorchBodyNetwork, crop_frame, crop_image, reconstruct_body,
                             transfer_skin_weights, transfer_surface_attributes)
 from avatar.config import BodyNetConfig
-from avatar.surface import dense_grid, grid_surface, is_clean, octree_grid
-from avatar.verify import mesh_checks
+from avatar.geometry.grid import dense_grid, grid_surface, is_clean, octree_grid
+from avatar.geometry.mesh import mesh_checks
 
 
 def _icosphere(radius=0.3, subdivisions=4, centre=(0, 0, 0)):
@@ -121,7 +121,7 @@ class _Cam:
 
 
 def test_reconstruct_body_of_an_analytic_network_gives_the_offset_surface():
-    from avatar.metrics import chamfer
+    from avatar.eval.metrics import chamfer
 
     v, f = _icosphere(0.4, subdivisions=4)
     mask = np.zeros((400, 400), bool)
@@ -150,7 +150,7 @@ def test_skin_weight_transfer_on_the_body_itself(body_model):
     v = m(phen, m.identity_pose()).vertices[0].numpy().astype(np.float64)
     j, w = transfer_skin_weights(v, m.faces, v, m.faces, m.skin_indices, m.skin_weights,
                                  m.num_bones, smooth_iterations=0)
-    from avatar.rig import top_k_weights
+    from avatar.body.rig import top_k_weights
 
     j0, w0 = top_k_weights(m.skin_indices, m.skin_weights, 4)
     np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-5)
@@ -170,7 +170,7 @@ def test_skin_weight_transfer_on_the_body_itself(body_model):
 
 def test_onnx_export_matches_torch(tmp_path):
     pytest.importorskip("onnx", reason="ONNX export needs the onnx package (the test extra)")
-    from models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
+    from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
 
     torch.manual_seed(0)
     for body in (True, False):
@@ -191,9 +191,9 @@ def test_onnx_export_matches_torch(tmp_path):
 
 
 def test_shipped_network_matches_its_torch_weights():
-    from avatar.bodynet import load_body_network
+    from avatar.stages.bodynet import load_body_network
     from avatar.registry import models_dir as _models_dir, registry
-    from models.pifu import PifuConfig, PixelAlignedOccupancy
+    from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
     for name in ("body_pifu", "body_pifu_nobody"):
         entry = registry()[name]
@@ -218,7 +218,7 @@ def test_shipped_network_matches_its_torch_weights():
 def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
     import json
 
-    import avatar.bodynet as bodynet
+    import avatar.stages.bodynet as bodynet
     import avatar.registry
     from avatar.errors import DependencyError
 

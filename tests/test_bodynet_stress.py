@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 import pytest
 
-from avatar.bodynet import BodyNetworkError, available_networks, load_body_network, reconstruct_body
+from avatar.stages.bodynet import BodyNetworkError, available_networks, load_body_network, reconstruct_body
 from avatar.config import BodyNetConfig
-from avatar.fitting.body import Camera
-from avatar.surface import is_clean
+from avatar.geometry.camera import Camera
+from avatar.geometry.grid import is_clean
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +42,7 @@ def _variants(sample, rng):
 
 @pytest.mark.skipif("body_pifu" not in available_networks(), reason="no body network installed")
 def test_body_network_on_200_random_inputs(body_model):
-    from avatar.synth import clothed_mesh, render_sample, sample_person
+    from avatar.synth.people import clothed_mesh, render_sample, sample_person
 
     net = load_body_network("body_pifu", 2)
     config = BodyNetConfig(resolution=128, coarse=32, max_faces=10_000)

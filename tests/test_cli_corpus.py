@@ -355,7 +355,7 @@ def test_existing_output_needs_force(tmp_path, capsys):
 
 
 def _check_gltf(glb: Path) -> None:
-    from avatar.validate import validate_gltf, validator_available
+    from avatar.eval.gltf import validate_gltf, validator_available
 
     if validator_available():
         result = validate_gltf(glb)

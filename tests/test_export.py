@@ -1,4 +1,4 @@
-"""Tests of avatar.export: GLB contents, re-posing as a viewer does, OBJ/PLY, atomic writes."""
+"""Tests of avatar.stages.export: GLB contents, re-posing as a viewer does, OBJ/PLY, atomic writes."""
 
 from __future__ import annotations
 
@@ -13,11 +13,11 @@ import trimesh
 from PIL import Image
 
 from avatar.errors import OutputError, OutputExistsError, OutputNotWritableError
-from avatar.export import (atomic_path, glb_bytes, vertex_normals, write_avatar,
-                           write_bytes_atomic)
-from avatar.rig import Skeleton, skin, top_k_weights
-from avatar.types import AvatarMesh
-from avatar.validate import validate_gltf, validator_available
+from avatar.stages.export import atomic_path, glb_bytes, write_avatar, write_bytes_atomic
+from avatar.geometry.mesh import vertex_normals
+from avatar.body.rig import Skeleton, skin, top_k_weights
+from avatar.records import AvatarMesh
+from avatar.eval.gltf import validate_gltf, validator_available
 
 needs_validator = pytest.mark.skipif(not validator_available(),
                                      reason="glTF validator (node + gltf-validator) missing")

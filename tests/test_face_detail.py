@@ -1,4 +1,4 @@
-"""The face detail stage (avatar.facedetail) and its network (avatar.models.face_detail)."""
+"""The face detail stage (avatar.face.detail) and its network (avatar.models.face_detail)."""
 
 from __future__ import annotations
 
@@ -9,20 +9,20 @@ import pytest
 import torch
 
 from avatar.errors import DependencyError
-from avatar.facedetail import INPUT_CHANNELS
-from avatar.faceparams import FaceParams
+from avatar.face.detail import INPUT_CHANNELS
+from avatar.face.params import FaceParams
 
 
 @pytest.fixture(scope="module")
 def domain():
-    from avatar.facedetail import detail_domain
+    from avatar.face.detail import detail_domain
 
     return detail_domain()
 
 
 @pytest.fixture(scope="module")
 def head():
-    from avatar.facemodel import load_face_model
+    from avatar.face.model import load_face_model
 
     fm = load_face_model()
     rng = np.random.default_rng(0)
@@ -40,7 +40,7 @@ def _params(size: int = 224, rotation=None) -> FaceParams:
 
 
 def _small_net(seed: int = 0):
-    from models.face_detail import DetailConfig, DetailUNet
+    from avatar.models.face_detail import DetailConfig, DetailUNet
 
     torch.manual_seed(seed)
     net = DetailUNet(DetailConfig(width=256, height=224, widths=(8, 8, 8, 8)))
@@ -50,7 +50,7 @@ def _small_net(seed: int = 0):
 
 
 def test_domain_shapes_and_tables(domain):
-    from avatar.facemodel import load_face_model
+    from avatar.face.model import load_face_model
 
     fm = load_face_model()
     assert (domain.width, domain.height) == (256, 224)
@@ -67,9 +67,9 @@ def test_domain_shapes_and_tables(domain):
 
 
 def test_subdivision_barycentrics_match_subdivide(head):
-    from avatar.facedetail import subdivision_barycentrics
-    from avatar.facemodel import load_face_model
-    from avatar.synth_head import subdivide
+    from avatar.geometry.subdivide import subdivision_barycentrics
+    from avatar.face.model import load_face_model
+    from avatar.geometry.subdivide import subdivide
 
     fm = load_face_model()
     f0 = fm.faces[:len(fm.body_face)]
@@ -89,7 +89,7 @@ def test_parent_weights_interpolate(domain, head):
 
 def test_rasterize_sample_round_trip(domain):
     """A field linear in the texel coordinates survives rasterising and sampling back."""
-    from avatar.facedetail import rasterize_vertex_values, sample_map
+    from avatar.face.detail import rasterize_vertex_values, sample_map
 
     t = domain.table(1)
     xy = np.nan_to_num(t.vertex_uv.astype(np.float64))
@@ -112,7 +112,7 @@ def test_rasterize_sample_round_trip(domain):
 
 
 def test_zero_map_leaves_surface_unchanged(domain, head):
-    from avatar.facedetail import apply_map, detail_surface
+    from avatar.face.detail import apply_map, detail_surface
 
     t = domain.table(2)
     sub = t.operator @ head[:domain.num_head_vertices].astype(np.float64)
@@ -129,7 +129,7 @@ def test_zero_map_leaves_surface_unchanged(domain, head):
 
 
 def test_unwrap_visibility(domain, head):
-    from avatar.facedetail import network_input, unwrap
+    from avatar.face.detail import network_input, unwrap
 
     rgb = np.full((224, 224, 3), (200, 100, 50), np.uint8)
     front = unwrap(rgb, _params(), head, domain)
@@ -149,7 +149,7 @@ def test_unwrap_visibility(domain, head):
 
 
 def test_detail_surface_with_network(domain, head):
-    from avatar.facedetail import TorchDetailNetwork, detail_surface
+    from avatar.face.detail import TorchDetailNetwork, detail_surface
 
     rng = np.random.default_rng(1)
     rgb = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
@@ -167,8 +167,8 @@ def test_detail_surface_with_network(domain, head):
 
 
 def test_onnx_matches_torch(tmp_path):
-    from avatar.facedetail import OnnxDetailNetwork, TorchDetailNetwork
-    from models.face_detail import export_onnx
+    from avatar.face.detail import OnnxDetailNetwork, TorchDetailNetwork
+    from avatar.models.face_detail import export_onnx
 
     net = _small_net(2)
     path = tmp_path / "detail.onnx"
@@ -181,7 +181,7 @@ def test_onnx_matches_torch(tmp_path):
 
 
 def test_damaged_or_missing_weights_refused(tmp_path, monkeypatch):
-    import avatar.facedetail as fd
+    import avatar.face.detail as fd
     import avatar.registry
 
     (tmp_path / "weights").mkdir()
@@ -209,7 +209,7 @@ def test_damaged_or_missing_weights_refused(tmp_path, monkeypatch):
 
 def test_shipped_network_loads():
     from avatar.registry import registry
-    from avatar.facedetail import load_detail_network
+    from avatar.face.detail import load_detail_network
 
     if "face_detail" not in registry():
         pytest.skip("no face_detail network registered")

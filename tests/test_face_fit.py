@@ -9,8 +9,8 @@ import pytest
 
 from avatar.config import FaceConfig
 from avatar.errors import FitError
-from avatar.facemodel import load_face_model
-from avatar.faceparams import FaceParams, crop_window, face_crop
+from avatar.face.model import load_face_model
+from avatar.face.params import FaceParams, crop_window, face_crop
 from avatar.fitting.face import (fit_face, inter_ocular_px, landmark_error_iod,
                                  similarity_start)
 

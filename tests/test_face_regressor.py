@@ -1,4 +1,4 @@
-"""Tests of the face regressor (models/face.py) and its runtime (avatar.faceregress). Fast."""
+"""Tests of the face regressor (models/face.py) and its runtime (avatar.face.regressor). Fast."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from avatar import faceregress
+from avatar.face import regressor as faceregress
 from avatar.errors import DependencyError
-from avatar.faceparams import CROP_SIZE, FaceCrop, crop_window, face_crop
-from models.face import OUTPUTS, FaceRegressor, FaceRegressorConfig, export_onnx, rotation_6d
+from avatar.face.params import CROP_SIZE, FaceCrop, crop_window, face_crop
+from avatar.models.face import OUTPUTS, FaceRegressor, FaceRegressorConfig, export_onnx, rotation_6d
 
 
 @pytest.fixture(scope="module")

@@ -54,14 +54,14 @@ def test_face_stage_on_500_degraded_heads():
 
     from avatar.config import DetectConfig, FaceConfig
     from avatar.errors import FitError
-    from avatar.face import run_face
-    from avatar.facemodel import load_face_model
-    from avatar.fitting.body import Camera
+    from avatar.stages.face import run_face
+    from avatar.face.model import load_face_model
+    from avatar.geometry.camera import Camera
     from avatar.fitting.face import similarity_start
-    from avatar.fuse import fuse_face
+    from avatar.stages.fuse import fuse_face
     from avatar.pipeline import get_detector
-    from avatar.surface import is_clean
-    from avatar.synth_head import head_mesh, load_head_model, render_head, sample_head
+    from avatar.geometry.grid import is_clean
+    from avatar.synth.heads import head_mesh, load_head_model, render_head, sample_head
 
     heads, fm = load_head_model(), load_face_model()
     detector = get_detector(DetectConfig())

@@ -1,4 +1,4 @@
-"""The linear head model (avatar.facemodel) and its MediaPipe landmark correspondence."""
+"""The linear head model (avatar.face.model) and its MediaPipe landmark correspondence."""
 
 import importlib.util
 from pathlib import Path
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from avatar.errors import DependencyError
-from avatar.facemodel import (
+from avatar.face.model import (
     EYE_LEFT,
     EYE_RIGHT,
     JOINTS,
@@ -304,7 +304,7 @@ def test_cast_rays_matches_a_naive_loop(script):
 
 
 def test_screened_cast_matches_the_full_cast(script):
-    from avatar.synth import SynthCamera
+    from avatar.synth.people import SynthCamera
 
     rng = np.random.default_rng(8)
     tris = rng.normal(size=(300, 3, 3)) * 0.05
@@ -324,7 +324,7 @@ def test_screened_cast_matches_the_full_cast(script):
 
 @pytest.mark.parametrize("kind", ["ortho", "persp"])
 def test_pixel_rays_invert_the_camera(script, kind):
-    from avatar.synth import SynthCamera
+    from avatar.synth.people import SynthCamera
 
     view = np.eye(4)
     view[:3, 3] = (0.02, 1.6, 5.0 if kind == "ortho" else 0.6)

@@ -9,7 +9,8 @@ import pytest
 
 from avatar.config import FitConfig
 from avatar.errors import FitError
-from avatar.fitting.body import Camera, fit_body
+from avatar.geometry.camera import Camera
+from avatar.fitting.body import fit_body
 from synthetic import known_body  # tests/synthetic.py
 
 CAMERA = Camera(260.0, 256.0, 300.0, 512, 512)

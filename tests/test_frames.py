@@ -1,4 +1,4 @@
-"""Tests of avatar.frames: anny (Z up, facing -Y) -> world (Y up, facing +Z), projection."""
+"""Tests of avatar.geometry.frames: anny (Z up, facing -Y) -> world (Y up, facing +Z), projection."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from avatar.frames import (ANNY_TO_WORLD, anny_to_world_points, anny_to_world_transforms,
+from avatar.geometry.frames import (ANNY_TO_WORLD, anny_to_world_points, anny_to_world_transforms,
                            project_orthographic)
 
 

@@ -1,4 +1,4 @@
-"""avatar.fuse: red-green refinement and face fusion keep one closed, rigged surface."""
+"""avatar.stages.fuse: red-green refinement and face fusion keep one closed, rigged surface."""
 
 from __future__ import annotations
 
@@ -7,12 +7,14 @@ import pytest
 import trimesh
 
 from avatar.config import FaceConfig
-from avatar.facemodel import load_face_model
-from avatar.faceparams import FaceParams
-from avatar.fitting.body import Camera
-from avatar.fuse import _blend_skin, fuse_face, place_face, refine, region_weights
-from avatar.rig import top_k_weights
-from avatar.surface import is_clean, signed_volume
+from avatar.face.model import load_face_model
+from avatar.face.params import FaceParams
+from avatar.geometry.camera import Camera
+from avatar.stages.fuse import _blend_skin, fuse_face, place_face, region_weights
+from avatar.geometry.subdivide import refine
+from avatar.body.rig import top_k_weights
+from avatar.geometry.grid import is_clean
+from avatar.geometry.mesh import signed_volume
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +109,7 @@ def test_fusion_into_the_body_mesh(fm, body_model, body):
     assert len(fused.faces) > len(body_model.faces)
     # The face's centre vertices lie on the placed head (region weight 1, then the snap).
     core = fm.body_vertex[placed.region > 0.999]
-    from avatar.metrics import point_to_surface
+    from avatar.eval.metrics import point_to_surface
 
     d = point_to_surface(fused.vertices[core], placed.vertices, placed.faces)
     assert np.percentile(d, 95) < 1e-4

@@ -1,4 +1,4 @@
-"""Tests of avatar.io.load_image. Every test file is built in tmp_path."""
+"""Tests of avatar.stages.io.load_image. Every test file is built in tmp_path."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from avatar.errors import (
     ImageTooSmallError,
     NotAnImageError,
 )
-from avatar.io import _ORIENT, LoadedImage, load_image
+from avatar.stages.io import _ORIENT, LoadedImage, load_image
 
 H, W = 80, 96
 

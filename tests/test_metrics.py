@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from avatar import metrics as M
-from avatar.metrics import (chamfer, evaluate_shapes, icon_units, normal_consistency, normal_map,
+from avatar.eval import metrics as M
+from avatar.eval.metrics import (chamfer, evaluate_shapes, icon_units, normal_consistency, normal_map,
                             now_face_error, p2s, point_to_surface, rigid_icp, sample_surface,
                             umeyama)
+from avatar.geometry.mesh import vertex_normals
+from avatar.geometry.raster import pixel_raster
 from avatar.render import look_from
 
 
@@ -289,7 +291,7 @@ def test_now_error_of_a_2mm_offset_scan_is_2mm():
     whole closed blob, so no rigid motion can shorten the offset (each offset vertex's nearest
     prediction point is the original convex vertex, 2 mm away)."""
     pv, pf = _head()
-    gv = pv + 0.002 * M._vertex_normals(pv, pf)
+    gv = pv + 0.002 * vertex_normals(pv, pf).astype(np.float64)
     out = now_face_error(pv, pf, gv, pf, pv[LANDMARKS], pv[LANDMARKS], crop_centre=(0, 0, 0))
     assert out["n_points"] == len(gv)
     assert out["median_mm"] == pytest.approx(2.0, abs=0.05)
@@ -321,7 +323,7 @@ def test_zbuffer_keeps_the_nearest_triangle():
     xy = rng.uniform(-2, 30, size=(90, 2))
     depth = rng.uniform(0, 1, size=90)
     faces = np.arange(90).reshape(30, 3)
-    face, bary = M._zbuffer(xy, depth, faces, 28, 24, max_candidates=50)  # many chunks
+    face, bary = pixel_raster(xy, faces, 28, 24, depth=depth, max_candidates=50)  # many chunks
     for y in range(24):
         for x in range(28):
             p = np.array([x + 0.5, y + 0.5])

@@ -10,10 +10,10 @@ import pytest
 
 import avatar
 from avatar.config import preset
-from avatar.export import read_skinned_glb, world_transforms
-from avatar.rig import skin
-from avatar.validate import validate_gltf, validator_available
-from avatar.verify import mesh_checks
+from avatar.stages.export import read_skinned_glb, world_transforms
+from avatar.body.rig import skin
+from avatar.eval.gltf import validate_gltf, validator_available
+from avatar.geometry.mesh import mesh_checks
 
 SAMPLE = Path(avatar.__file__).parent / "data" / "samples" / "ryota.png"
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from avatar.config import PlanConfig
-from avatar.detect import FACE_MESH_FOR_POSE, POSE_LANDMARKS, Face, Person, _face_person
-from avatar.plan import plan_scene
+from avatar.stages.detect import FACE_MESH_FOR_POSE, POSE_LANDMARKS, Face, Person, _face_person
+from avatar.stages.plan import plan_scene
 
 ALL = frozenset({"body_network", "face", "face_detail"})
 IDX = {n: i for i, n in enumerate(POSE_LANDMARKS)}

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from avatar.raster import barycentric, depth_buffer, face_id_buffer, rasterize
+from avatar.geometry.barycentric import barycentric
+from avatar.geometry.raster import depth_buffer, face_id_buffer, rasterize
 
 
 def _inside(p, t, margin):

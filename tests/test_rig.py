@@ -1,4 +1,4 @@
-"""Tests of avatar.rig: top-k skin weights, linear blend skinning, skeleton local transforms."""
+"""Tests of avatar.body.rig: top-k skin weights, linear blend skinning, skeleton local transforms."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from avatar.rig import Skeleton, skin, top_k_weights
+from avatar.body.rig import Skeleton, skin, top_k_weights
 
 
 def _rot(axis: str, degrees: float) -> np.ndarray:

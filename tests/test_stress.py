@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from avatar.metrics import evaluate_shapes, normal_consistency
-from avatar.synth import pose_tensor, sample_person
+from avatar.eval.metrics import evaluate_shapes, normal_consistency
+from avatar.synth.people import pose_tensor, sample_person
 
 
 @pytest.mark.slow

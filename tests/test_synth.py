@@ -1,4 +1,4 @@
-"""Tests of the synthetic clothed people (avatar.synth) and the dataset writer.
+"""Tests of the synthetic clothed people (avatar.synth.people) and the dataset writer.
 
 Fast (well under a minute on 2 cores) except the ``slow`` stress test, which runs only when
 selected: ``python -m pytest tests/test_synth.py -m slow``.
@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from avatar import synth
+from avatar.synth import people as synth
 from avatar.fitting.body import FITTED_BONES
-from avatar.raster import face_id_buffer
-from avatar.verify import mesh_checks, silhouette_iou
+from avatar.geometry.raster import face_id_buffer
+from avatar.geometry.mesh import mesh_checks
+from avatar.stages.verify import silhouette_iou
 from script_loader import load_script
 
 RES = 112  # a coarser grid than the default keeps the tests fast
@@ -24,7 +25,7 @@ RES = 112  # a coarser grid than the default keeps the tests fast
 
 @pytest.fixture(scope="module")
 def model():
-    from avatar.bodymodel import load_body_model
+    from avatar.body.model import load_body_model
 
     return load_body_model()
 

@@ -1,4 +1,4 @@
-"""Tests of the synthetic heads (avatar.synth_head) and the NoW-style evaluation's scoring.
+"""Tests of the synthetic heads (avatar.synth.heads) and the NoW-style evaluation's scoring.
 
 Fast (well under a minute on 2 cores) except the ``slow`` stress test, which runs only when
 selected: ``python -m pytest tests/test_synth_head.py -m slow``.
@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from avatar import synth_head as sh
-from avatar.verify import mesh_checks
+from avatar.synth import heads as sh
+from avatar.geometry.mesh import mesh_checks
+from avatar.geometry.subdivide import subdivide
 from script_loader import load_script
 
 
@@ -57,7 +58,7 @@ def test_subdivide_preserves_the_surface():
     vertices first, every new vertex the mean of two."""
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    faces, op = sh.subdivide(f, 4, 2)
+    faces, op = subdivide(f, 4, 2)
     sv = op @ v
     assert faces.shape == (64, 3) and sv.shape == (4 + 6 + 24, 3)
     np.testing.assert_array_equal(sv[:4], v)

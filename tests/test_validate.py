@@ -1,4 +1,4 @@
-"""Tests of avatar.validate against GLBs built with pygltflib."""
+"""Tests of avatar.eval.gltf against GLBs built with pygltflib."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pygltflib as g
 import pytest
 
 from avatar.errors import AvatarError, DependencyError, MeshError
-from avatar.validate import GltfReport, validate_gltf, validator_available
+from avatar.eval.gltf import GltfReport, validate_gltf, validator_available
 
 needs_validator = pytest.mark.skipif(
     not validator_available(),

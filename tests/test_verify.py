@@ -1,4 +1,4 @@
-"""Tests of avatar.verify: mesh invariants and silhouette IoU."""
+"""Tests of avatar.stages.verify: mesh invariants and silhouette IoU."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from avatar.verify import mesh_checks, silhouette_iou
+from avatar.geometry.mesh import mesh_checks
+from avatar.stages.verify import silhouette_iou
 
 
 def _box(extents=(1.0, 1.0, 1.0)):

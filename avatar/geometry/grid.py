@@ -1,0 +1,237 @@
+"""Implicit surfaces to clean meshes: coarse-to-fine (octree) grid evaluation, marching cubes,
+and the cleanup that keeps the result one watertight, edge-manifold component.
+
+Grid convention: a grid of ``shape`` = (nx + 1, ny + 1, nz + 1) points, point ``(i, j, k)`` at
+``lo + h * (i, j, k)``; values > 0 are inside.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from avatar.errors import MeshError
+from avatar.geometry.mesh import signed_volume
+
+#: ``evaluate(indices (N, 3) int64 grid points) -> (N,) float values (> 0 inside)``.
+GridFunction = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class GridEvaluation:
+    """Values on a grid and what they cost.
+
+    Attributes:
+        values: (nx + 1, ny + 1, nz + 1) float32, > 0 inside.
+        queries: grid points the function was asked for.
+        points: grid points in total (a dense evaluation asks for all of them).
+        levels: evaluations per level, coarse first.
+        seconds: wall time.
+    """
+
+    values: np.ndarray
+    queries: int
+    points: int
+    levels: tuple
+    seconds: float
+
+
+def dense_grid(evaluate: GridFunction, cells: tuple[int, int, int],
+               chunk: int = 1 << 20) -> GridEvaluation:
+    """Every point of a grid of ``cells`` = (nx, ny, nz) cells (the reference procedure)."""
+    t0 = time.perf_counter()
+    shape = tuple(int(c) + 1 for c in cells)
+    total = int(np.prod(shape))
+    values = np.empty(total, np.float32)
+    for s in range(0, total, chunk):
+        flat = np.arange(s, min(total, s + chunk))
+        values[s:s + len(flat)] = evaluate(np.stack(np.unravel_index(flat, shape), axis=1))
+    return GridEvaluation(values.reshape(shape), total, total, (total,), time.perf_counter() - t0)
+
+
+def _upsample(values: np.ndarray) -> np.ndarray:
+    """(a+1, b+1, c+1) -> (2a+1, 2b+1, 2c+1): the old points at even indices, the new ones
+    linearly interpolated along each axis."""
+    out = values
+    for axis in range(3):
+        n = out.shape[axis]
+        shape = list(out.shape)
+        shape[axis] = 2 * n - 1
+        up = np.empty(shape, np.float32)
+        even = [slice(None)] * 3
+        odd = [slice(None)] * 3
+        even[axis] = slice(0, None, 2)
+        odd[axis] = slice(1, None, 2)
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[axis] = slice(0, -1)
+        b[axis] = slice(1, None)
+        up[tuple(even)] = out
+        up[tuple(odd)] = 0.5 * (out[tuple(a)] + out[tuple(b)])
+        out = up
+    return out
+
+
+def octree_grid(evaluate: GridFunction, coarse_cells: tuple[int, int, int], levels: int,
+                band: int = 1) -> GridEvaluation:
+    """Coarse-to-fine evaluation of a grid of ``coarse_cells * 2**levels`` cells.
+
+    The coarse grid is evaluated everywhere. At each finer level only the cells whose corners
+    disagree about inside/outside (dilated by ``band`` cells, to catch features thinner than
+    a coarse cell next to the surface) are split and their new points evaluated; everywhere
+    else the new points take the interpolated value of their corners, whose sign they share.
+    The zero crossings, hence the marching-cubes surface, are those of the dense grid wherever
+    a coarse cell's corners see the surface (a feature fully inside one coarse cell, away
+    from any crossing, is missed: choose the coarse cell smaller than the thinnest part).
+
+    Args:
+        evaluate: the function (see :data:`GridFunction`), called with FINAL-grid indices.
+        coarse_cells: (nx, ny, nz) cells of the coarse grid.
+        levels: number of halvings.
+        band: dilation of the refined region, coarse-level cells.
+
+    Returns:
+        :class:`GridEvaluation` of the final grid.
+    """
+    from scipy import ndimage
+
+    t0 = time.perf_counter()
+    stride = 2 ** int(levels)
+    shape = tuple(int(c) + 1 for c in coarse_cells)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    values = np.asarray(evaluate(idx * stride), np.float32).reshape(shape)
+    counts = [int(values.size)]
+    cube = np.ones((3, 3, 3), bool)
+    while stride > 1:
+        inside = values > 0
+        corners = [inside[i:i + inside.shape[0] - 1, j:j + inside.shape[1] - 1,
+                          k:k + inside.shape[2] - 1]
+                   for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+        any_in = np.logical_or.reduce(corners)
+        all_in = np.logical_and.reduce(corners)
+        mixed = any_in & ~all_in
+        if band > 0 and mixed.any():
+            mixed = ndimage.binary_dilation(mixed, structure=cube, iterations=band)
+        fine = _upsample(values)
+        half = stride // 2
+        if mixed.any():
+            centres = np.zeros(fine.shape, bool)
+            centres[1::2, 1::2, 1::2] = mixed
+            refine = ndimage.binary_dilation(centres, structure=cube)
+            refine[::2, ::2, ::2] = False  # known points
+            new = np.argwhere(refine)
+            fine[refine] = np.asarray(evaluate(new * half), np.float32)
+            counts.append(int(len(new)))
+        else:
+            counts.append(0)
+        values = fine
+        stride = half
+    return GridEvaluation(values, int(sum(counts)), int(values.size), tuple(counts),
+                          time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Mesh cleanup
+
+
+def compact(vertices: np.ndarray, faces: np.ndarray):
+    """Drop unreferenced vertices: -> (vertices, re-indexed faces)."""
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[faces]
+
+
+def largest(faces: np.ndarray) -> np.ndarray:
+    """The faces of the largest connected component."""
+    from avatar.geometry.mesh import largest_component
+
+    return faces[largest_component(faces)]
+
+
+def drop_duplicate_faces(faces: np.ndarray) -> np.ndarray:
+    """Remove every face whose three vertices another face also uses (quadric decimation
+    occasionally folds a pocket flat into two coincident faces; removing both closes it)."""
+    key = np.sort(faces, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return faces[counts[inverse.ravel()] == 1]
+
+
+def collapse_short_edges(vertices, faces, min_length=1e-5, passes=5):
+    """Collapse edges shorter than ``min_length`` metres (quadric decimation leaves a few
+    micrometre edges, which loaders that weld vertices by rounded position would fuse)."""
+    v, f = np.array(vertices, np.float64), np.asarray(faces, np.int64)
+    for _ in range(passes):
+        e = np.unique(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1),
+                      axis=0)
+        short = e[np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) < min_length]
+        if not len(short):
+            break
+        target = np.arange(len(v))
+        used = np.zeros(len(v), bool)
+        for a, b in short:  # an independent set of edges per pass
+            if not (used[a] or used[b]):
+                used[a] = used[b] = True
+                target[b] = a
+                v[a] = 0.5 * (v[a] + v[b])
+        f = target[f]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+        f = drop_duplicate_faces(f)
+        v, f = compact(v, f)
+    return v, f
+
+
+def is_clean(vertices, faces) -> bool:
+    """One watertight, edge-manifold component with finite vertices."""
+    from avatar.geometry.mesh import mesh_checks
+
+    c = mesh_checks(vertices, faces)
+    return bool(c["finite"] and c["watertight"] and c["edge_manifold"] and c["components"] == 1)
+
+
+def simplify(verts, faces, target_faces: int):
+    """Quadric decimation to about ``target_faces``, or None if every try broke the surface.
+
+    Quadric decimation occasionally pinches two nearby sheets into a non-manifold edge;
+    another aggressiveness or target usually avoids it."""
+    import fast_simplification
+
+    for agg, factor in ((7.0, 1.0), (3.0, 1.0), (7.0, 0.85)):
+        sv, sf = fast_simplification.simplify(verts, faces,
+                                              target_count=int(factor * target_faces), agg=agg)
+        sf = drop_duplicate_faces(np.asarray(sf, np.int64))
+        if not len(sf):
+            continue
+        sv, sf = compact(np.asarray(sv, np.float64), largest(sf))
+        sv, sf = collapse_short_edges(sv, sf)
+        if is_clean(sv, sf):
+            return sv, sf
+    return None
+
+
+def grid_surface(values: np.ndarray, lo: np.ndarray, h, eps: float = 1e-4
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of ``values`` (> 0 inside) at level 0 -> the largest component,
+    outward-oriented: (vertices (V, 3) float64 in the grid's frame, faces (F, 3) int64).
+
+    ``h``: grid spacing (a number, or (3,) per axis). ``eps``: every value is kept at least
+    this far from the level, so marching-cubes vertices stay apart (a value at 0 would put the
+    vertices of all its edges on its node). Raises MeshError when there is no surface.
+    """
+    from skimage import measure
+
+    values = np.asarray(values, np.float32)
+    if not (values.max() > 0 > values.min()):
+        raise MeshError("the implicit surface is empty or fills its whole grid: nothing to mesh")
+    spacing = np.broadcast_to(np.asarray(h, np.float64), (3,))
+    values = np.where(np.abs(values) < eps, np.where(values < 0, -eps, eps), values)
+    verts, faces, _, _ = measure.marching_cubes(values, 0.0, spacing=tuple(spacing),
+                                                allow_degenerate=False)
+    verts = verts.astype(np.float64) + np.asarray(lo, np.float64)
+    verts, faces = compact(verts, largest(faces.astype(np.int64)))
+    if signed_volume(verts, faces) < 0:
+        faces = faces[:, ::-1].copy()
+    return verts, faces

@@ -1,0 +1,140 @@
+"""Measures and checks of triangle meshes: validation, areas, normals, volume, components.
+
+Shapes: vertices (V, 3) float, faces (F, 3) int (counter-clockwise seen from outside), in the
+mesh's unit (metres in the toolkit's world frame, :mod:`avatar.geometry.frames`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_mesh(vertices, faces, name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+    """Validated (V, 3) float64 C-contiguous vertices and (F, 3) int64 faces."""
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{name} vertices must have shape (V, 3), got {v.shape}")
+    if len(v) == 0:
+        raise ValueError(f"{name} is empty: it has no vertices")
+    if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
+        raise ValueError(f"{name} vertices must be real numbers, got dtype {v.dtype}")
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    if not np.isfinite(v).all():
+        bad = int((~np.isfinite(v).all(axis=1)).sum())
+        raise ValueError(f"{name} has {bad} non-finite vertices (NaN or Inf)")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"{name} faces must have shape (F, 3), got {f.shape}")
+    if len(f) == 0:
+        raise ValueError(f"{name} is empty: it has no faces")
+    if f.dtype == bool or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"{name} faces must be integer vertex indices, got dtype {f.dtype}")
+    lo, hi = int(f.min()), int(f.max())
+    if lo < 0 or hi >= len(v):
+        raise ValueError(f"{name} faces index vertices out of range: indices span [{lo}, {hi}] "
+                         f"but the mesh has {len(v)} vertices")
+    return v, np.ascontiguousarray(f, dtype=np.int64)
+
+
+def as_points(points, name: str = "points", min_count: int = 1) -> np.ndarray:
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {p.shape}")
+    if len(p) < min_count:
+        raise ValueError(f"{name} must hold at least {min_count} point(s), got {len(p)}")
+    if not np.issubdtype(p.dtype, np.number) or np.iscomplexobj(p):
+        raise ValueError(f"{name} must be real numbers, got dtype {p.dtype}")
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    if not np.isfinite(p).all():
+        raise ValueError(f"{name} holds non-finite values (NaN or Inf)")
+    return p
+
+
+def face_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F,) float64 triangle areas of (V, 3) vertices and (F, 3) faces."""
+    t = v[f]
+    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+
+def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F, 3) float64 unit face normals (right-hand winding; zero-area faces: ~0)."""
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 area-weighted unit vertex normals."""
+    tri = vertices[faces].astype(np.float64)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros((len(vertices), 3))
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return (vn / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def signed_volume(vertices, faces) -> float:
+    """Enclosed volume of a closed mesh (positive when its faces wind outwards)."""
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+
+
+def face_components(faces: np.ndarray) -> np.ndarray:
+    """Connected-component label of every face (faces sharing a vertex are connected).
+
+    Args:
+        faces: (F, 3) int.
+
+    Returns:
+        (F,) int64 labels, 0..C-1.
+    """
+    import scipy.sparse
+    from scipy.sparse.csgraph import connected_components
+
+    faces = np.asarray(faces, dtype=np.int64)
+    n = int(faces.max()) + 1 if len(faces) else 0
+    edges = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]]))
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    face_labels = labels[faces[:, 0]]
+    return np.unique(face_labels, return_inverse=True)[1].astype(np.int64)
+
+
+def largest_component(faces: np.ndarray) -> np.ndarray:
+    """(K,) int64 indices of the faces of the largest connected component of (F, 3) faces."""
+    labels = face_components(faces)
+    return np.flatnonzero(labels == np.bincount(labels).argmax())
+
+
+def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """Topology and sanity checks of a triangle mesh.
+
+    Args:
+        vertices: (V, 3) float. faces: (F, 3) int.
+
+    Returns:
+        dict with ``vertices``, ``faces``, ``finite``, ``watertight`` (every edge shared by
+        exactly two faces, consistently oriented), ``edge_manifold``, ``winding_consistent``,
+        ``components``, ``volume`` (m^3, positive when normals point outwards), ``degenerate_faces``.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    v = np.asarray(vertices, dtype=np.float64)
+    edges = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+    undirected = np.sort(edges, axis=1)
+    _, counts = np.unique(undirected, axis=0, return_counts=True)
+    edge_manifold = bool((counts == 2).all())
+    # Consistent winding: each directed edge appears once (its twin runs the other way).
+    _, dcounts = np.unique(edges, axis=0, return_counts=True)
+    winding = bool((dcounts == 1).all()) and edge_manifold
+    components = int(face_components(faces).max()) + 1 if len(faces) else 0
+    tri = v[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    volume = signed_volume(v, faces) if len(faces) else 0.0
+    return {
+        "vertices": int(len(v)), "faces": int(len(faces)),
+        "finite": bool(np.isfinite(v).all()),
+        "watertight": edge_manifold and winding and len(faces) > 0,
+        "edge_manifold": edge_manifold, "winding_consistent": winding,
+        "components": int(components), "volume_m3": volume,
+        "degenerate_faces": int((np.linalg.norm(cross, axis=1) < 1e-14).sum()),
+    }

@@ -1,0 +1,175 @@
+"""Triangle rasterisation, in two kinds with different contracts.
+
+* :func:`face_id_buffer` / :func:`rasterize` / :func:`depth_buffer`: a scan converter (OpenCV
+  polygon filling, 1/16 pixel precision, painter's order): every pixel a triangle touches is
+  claimed, edges by either neighbour. For texture baking and visibility, where coverage
+  without gaps matters more than exactness.
+* :func:`pixel_raster` / :func:`covered_pixels`: exact pixel-centre sampling with a depth
+  test, independent of drawing order. For metrics (normal maps) and maps whose texels must
+  sit exactly on the surface (face detail).
+
+Pixel (x, y) covers [x, x+1) x [y, y+1); its centre is (x + 0.5, y + 0.5).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from avatar.geometry.barycentric import barycentric
+
+_SHIFT = 4  # fractional bits of cv2's fixed-point vertex positions
+
+
+def face_id_buffer(triangles: np.ndarray, width: int, height: int,
+                   order: np.ndarray | None = None) -> np.ndarray:
+    """Which triangle covers each pixel.
+
+    Args:
+        triangles: (F, 3, 2) float vertex positions in pixels (x right, y down).
+        width, height: raster size.
+        order: (F,) drawing order; later triangles overwrite earlier ones (painter's
+            algorithm: pass far-to-near for visibility). Default: index order.
+
+    Returns:
+        (height, width) int32 triangle index, -1 where none.
+    """
+    buf = np.full((height, width), -1, np.int32)
+    pts = np.round(np.asarray(triangles, np.float64) * (1 << _SHIFT)).astype(np.int32)
+    lo = pts.min(axis=1) >> _SHIFT
+    hi = pts.max(axis=1) >> _SHIFT
+    onscreen = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width) & (lo[:, 1] < height)
+    # Keep fixed-point coordinates inside cv2's range for far off-screen triangles.
+    limit = (8 * max(width, height)) << _SHIFT
+    pts = np.clip(pts, -limit, limit)
+    idx = np.arange(len(pts)) if order is None else np.asarray(order)
+    for i in idx[onscreen[idx]]:
+        cv2.fillConvexPoly(buf, pts[i], int(i), lineType=cv2.LINE_8, shift=_SHIFT)
+    return buf
+
+
+def rasterize(triangles: np.ndarray, width: int, height: int, order: np.ndarray | None = None):
+    """Covered pixels, their triangle and barycentric coordinates.
+
+    Returns:
+        pixel: (N,) int64 flat index ``y * width + x``; face: (N,) int64; bary: (N, 3).
+    """
+    buf = face_id_buffer(triangles, width, height, order).ravel()
+    pixel = np.flatnonzero(buf >= 0)
+    face = buf[pixel].astype(np.int64)
+    centres = np.stack((pixel % width + 0.5, pixel // width + 0.5), axis=1)
+    return pixel, face, barycentric(centres, np.asarray(triangles)[face], clip=(0.0, None))
+
+
+def depth_buffer(vertices_px: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int,
+                 height: int) -> np.ndarray:
+    """Depth of the nearest surface per pixel (larger depth = nearer the camera).
+
+    Args:
+        vertices_px: (V, 2) pixel positions. depth: (V,). faces: (F, 3).
+
+    Returns:
+        (height, width) float64, -inf where nothing is drawn.
+    """
+    order = np.argsort(depth[faces].mean(axis=1))  # far first: nearer faces overwrite
+    pixel, face, bary = rasterize(vertices_px[faces], width, height, order)
+    buf = np.full(width * height, -np.inf)
+    buf[pixel] = (depth[faces[face]] * bary).sum(axis=1)
+    return buf.reshape(height, width)
+
+
+def pixel_raster(xy: np.ndarray, faces: np.ndarray, width: int, height: int,
+                 depth: np.ndarray | None = None, max_candidates: int = 1 << 18):
+    """The triangle at every pixel centre, exactly, and its barycentric coordinates.
+
+    Unlike the scan converter :func:`face_id_buffer`, a pixel belongs to a triangle only when
+    its centre ``(x + 0.5, y + 0.5)`` lies inside it (within 1e-9 in barycentric terms), and
+    the coordinates are exact there: for metrics and maps that must not depend on drawing order.
+
+    Args:
+        xy: (V, 2) float pixel positions (x right, y down).
+        faces: (F, 3) int.
+        width, height: raster size.
+        depth: (V,) distance along the view direction (smaller = nearer), or None: every
+            triangle at the same depth.
+        max_candidates: pixel-triangle pairs tested at once (memory bound).
+
+    Returns:
+        face (H*W,) int64 (-1: background) and bary (H*W, 3) float64 (>= 0, summing to 1;
+        zeros for background). A pixel centre covered twice goes to the nearer face, on a
+        depth tie to the lower face index.
+    """
+    xy = np.asarray(xy, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if depth is None:
+        depth = np.zeros(len(xy))
+    tri = xy[faces]
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), 0).astype(np.int64)
+    y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(hi[:, 0] - 0.5), width - 1).astype(np.int64)
+    y1 = np.minimum(np.floor(hi[:, 1] - 0.5), height - 1).astype(np.int64)
+    nx, ny = np.maximum(x1 - x0 + 1, 0), np.maximum(y1 - y0 + 1, 0)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    den = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
+    count = np.where(np.abs(den) > 1e-12, nx * ny, 0)
+    best = np.full(width * height, np.inf)
+    face_buf = np.full(width * height, -1, np.int64)
+    bary_buf = np.zeros((width * height, 3))
+    live = np.flatnonzero(count)
+    cum = np.cumsum(count[live])
+    start = 0
+    while start < len(live):
+        base = cum[start - 1] if start else 0
+        stop = max(int(np.searchsorted(cum, base + max_candidates, side="right")), start + 1)
+        fi = live[start:stop]
+        c = count[fi]
+        f_rep = np.repeat(fi, c)
+        offs = np.repeat(np.cumsum(c) - c, c)
+        local = np.arange(len(f_rep)) - offs
+        px = x0[f_rep] + local % nx[f_rep]
+        py = y0[f_rep] + local // nx[f_rep]
+        a = tri[f_rep, 0]
+        qx, qy = px + 0.5 - a[:, 0], py + 0.5 - a[:, 1]
+        d = den[f_rep]
+        b1 = (qx * e2[f_rep, 1] - e2[f_rep, 0] * qy) / d
+        b2 = (e1[f_rep, 0] * qy - qx * e1[f_rep, 1]) / d
+        b0 = 1.0 - b1 - b2
+        eps = -1e-9
+        inside = (b0 >= eps) & (b1 >= eps) & (b2 >= eps)
+        f_rep, b0, b1, b2 = f_rep[inside], b0[inside], b1[inside], b2[inside]
+        pid = (py * width + px)[inside]
+        fz = depth[faces[f_rep]]
+        z = b0 * fz[:, 0] + b1 * fz[:, 1] + b2 * fz[:, 2]
+        order = np.lexsort((z, pid))  # by pixel, then depth; stable: lower face first
+        pid, z = pid[order], z[order]
+        first = np.ones(len(pid), bool)
+        first[1:] = pid[1:] != pid[:-1]
+        sel = order[first]
+        pid, z = pid[first], z[first]
+        nearer = z < best[pid]
+        pid, sel = pid[nearer], sel[nearer]
+        best[pid] = z[nearer]
+        face_buf[pid] = f_rep[sel]
+        bary = np.clip(np.stack((b0[sel], b1[sel], b2[sel]), axis=1), 0.0, None)
+        bary_buf[pid] = bary / bary.sum(axis=1, keepdims=True)
+        start = stop
+    return face_buf, bary_buf
+
+
+def covered_pixels(triangles: np.ndarray, width: int, height: int):
+    """The pixels whose centres lie in triangles (:func:`pixel_raster`, sparse).
+
+    Args:
+        triangles: (F, 3, 2) float pixel coordinates (x right, y down).
+        width, height: raster size.
+
+    Returns:
+        pixel: (T,) int64 flat index ``y * width + x``; face: (T,) int64; bary: (T, 3) float64
+        (>= 0, sum 1). Ties: the lowest triangle index.
+    """
+    tri = np.asarray(triangles, np.float64)
+    face, bary = pixel_raster(tri.reshape(-1, 2), np.arange(3 * len(tri)).reshape(-1, 3),
+                              width, height)
+    pixel = np.flatnonzero(face >= 0)
+    return pixel, face[pixel], bary[pixel]

@@ -1,0 +1,588 @@
+"""The body-network stage: network inputs, body-relative features, and the clothed surface.
+
+Frames:
+* **world**: metres, +Y up, the orthographic photo camera looks down -Z
+  (:class:`avatar.fitting.body.Camera`: ``u = scale * x + cx``, ``v = -scale * y + cy``).
+* **crop** (the network's): a square window of the photo around the person, ``S`` x ``S``
+  pixels (:class:`CropFrame`). A world point maps to ``x_n = (u - cx) / half``,
+  ``y_n = (v - cy) / half`` (``grid_sample`` order and convention, [-1, 1] across the crop) and
+  ``z_n = scale * (z - z_ref) / half`` with ``z_ref`` the depth of the fitted body's centre;
+  so one unit is ``half / scale`` metres on every axis.
+
+The same functions make the training samples (``scripts/train_body.py``, with the true camera
+and a perturbed true body standing in for the fit) and the inputs of ``avatar build`` (with the
+fitted camera and body), so the network sees one distribution of inputs.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from avatar.errors import BodyNetworkError, MeshError
+from avatar.registry import available, checked_file, entry, onnx_session
+
+#: Signed distances are clipped to this many metres and divided by it (so in [-1, 1]).
+SDF_RANGE_M = 0.15
+#: Body-SDF grid spacing, metres.
+SDF_SPACING_M = 0.015
+#: Margin of the extraction volume (and of training's uniform points) around the body's depth,
+#: metres.
+DEPTH_MARGIN_M = 0.3
+
+
+@dataclass(frozen=True)
+class CropFrame:
+    """The network's square window on the photo.
+
+    Attributes:
+        cx, cy: window centre, photo pixels (continuous; pixel (x, y) covers [x, x+1)).
+        half: half the window side, photo pixels.
+        size: the crop's side in network pixels (S).
+    """
+
+    cx: float
+    cy: float
+    half: float
+    size: int
+
+    def affine(self) -> np.ndarray:
+        """(2, 3) map from crop pixel centres to photo pixel centres (cv2 convention)."""
+        k = 2.0 * self.half / self.size
+        return np.array([[k, 0.0, self.cx - self.half + 0.5 * k - 0.5],
+                         [0.0, k, self.cy - self.half + 0.5 * k - 0.5]])
+
+    def to_dict(self) -> dict:
+        return {"cx": self.cx, "cy": self.cy, "half": self.half, "size": self.size}
+
+
+def crop_frame(mask: np.ndarray, size: int = 256, margin: float = 1.12) -> CropFrame:
+    """The window around a person's mask: centred on its bounding box, ``margin`` times its
+    longer side. ``mask``: (H, W) bool. Raises BodyNetworkError for an empty mask."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        raise BodyNetworkError("the person mask is empty: the body network has nothing to read")
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1.0, ys.min(), ys.max() + 1.0
+    half = 0.5 * margin * max(x1 - x0, y1 - y0, 8.0)
+    return CropFrame(float(0.5 * (x0 + x1)), float(0.5 * (y0 + y1)), float(half), int(size))
+
+
+def crop_image(image: np.ndarray, frame: CropFrame, nearest: bool = False) -> np.ndarray:
+    """Resample (H, W[, C]) into the (S, S[, C]) window (zeros outside the photo)."""
+    flags = (cv2.INTER_NEAREST if nearest else cv2.INTER_AREA if frame.half * 2 > frame.size
+             else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP
+    if flags & ~cv2.WARP_INVERSE_MAP == cv2.INTER_AREA:  # warpAffine has no area filter
+        scale = frame.size / (2.0 * frame.half)
+        small = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        sub = CropFrame(frame.cx * scale, frame.cy * scale, frame.half * scale, frame.size)
+        return cv2.warpAffine(small, sub.affine(), (frame.size, frame.size),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.warpAffine(image, frame.affine(), (frame.size, frame.size), flags=flags,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """World <-> crop-normalised coordinates (see the module docstring)."""
+
+    scale: float
+    cam_cx: float
+    cam_cy: float
+    frame: CropFrame
+    z_ref: float
+
+    def to_crop(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world metres -> (N, 3) float32 crop units."""
+        p = np.asarray(points, np.float64)
+        f = self.frame
+        x = (self.scale * p[:, 0] + self.cam_cx - f.cx) / f.half
+        y = (-self.scale * p[:, 1] + self.cam_cy - f.cy) / f.half
+        z = self.scale * (p[:, 2] - self.z_ref) / f.half
+        return np.stack((x, y, z), axis=1).astype(np.float32)
+
+    def to_world(self, q: np.ndarray) -> np.ndarray:
+        """(N, 3) crop units -> (N, 3) float64 world metres."""
+        q = np.asarray(q, np.float64)
+        f = self.frame
+        x = (q[:, 0] * f.half + f.cx - self.cam_cx) / self.scale
+        y = -(q[:, 1] * f.half + f.cy - self.cam_cy) / self.scale
+        z = q[:, 2] * f.half / self.scale + self.z_ref
+        return np.stack((x, y, z), axis=1)
+
+    @property
+    def metres_per_unit(self) -> float:
+        return self.frame.half / self.scale
+
+
+class BodyField:
+    """Signed distance and outward normal of the fitted body, from a grid.
+
+    The distance (libigl, fast winding-number sign) is sampled once on a regular grid of
+    ``spacing`` metres around the body and read back trilinearly; the normal is the
+    normalised gradient of that grid. Outside the grid the distance grows with the distance
+    to the grid's box. One grid costs ~0.5 s for an adult; a query ~0.3 µs.
+
+    Args:
+        vertices: (V, 3) world metres; faces: (F, 3) int (a closed surface).
+        spacing: grid spacing, metres; margin: grid padding around the body, metres.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, spacing: float = SDF_SPACING_M,
+                 margin: float = 0.1):
+        import igl
+
+        v = np.ascontiguousarray(vertices, np.float64)
+        f = np.ascontiguousarray(faces, np.int64)
+        self.lo = v.min(axis=0) - margin
+        hi = v.max(axis=0) + margin
+        self.spacing = float(spacing)
+        self.shape = tuple(int(np.ceil((hi[i] - self.lo[i]) / spacing)) + 1 for i in range(3))
+        axes = [self.lo[i] + spacing * np.arange(self.shape[i]) for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        sd = igl.signed_distance(grid, v, f, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
+        self.sdf = np.asarray(sd, np.float32).reshape(self.shape)
+        self.grad = np.stack(np.gradient(self.sdf, spacing), axis=-1).astype(np.float32)
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) world metres -> signed distance (N,) metres (> 0 outside), normal (N, 3)."""
+        p = (np.asarray(points, np.float64) - self.lo) / self.spacing
+        upper = np.array(self.shape) - 1
+        c = np.clip(p, 0, upper)
+        outside = np.linalg.norm((p - c) * self.spacing, axis=1)
+        i0 = np.minimum(np.floor(c).astype(np.int64), upper - 1)
+        t = (c - i0).astype(np.float32)
+        sdf = np.zeros(len(p), np.float32)
+        grad = np.zeros((len(p), 3), np.float32)
+        for dx in (0, 1):
+            wx = t[:, 0] if dx else 1 - t[:, 0]
+            for dy in (0, 1):
+                wy = t[:, 1] if dy else 1 - t[:, 1]
+                for dz in (0, 1):
+                    wz = t[:, 2] if dz else 1 - t[:, 2]
+                    w = wx * wy * wz
+                    ix, iy, iz = i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz
+                    sdf += w * self.sdf[ix, iy, iz]
+                    grad += w[:, None] * self.grad[ix, iy, iz]
+        normal = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-6)
+        return sdf + outside.astype(np.float32), normal
+
+
+def body_point_features(field: BodyField, points_world: np.ndarray) -> np.ndarray:
+    """(N, 4) float32: clipped signed distance / :data:`SDF_RANGE_M`, then the body normal."""
+    sdf, normal = field.query(points_world)
+    return np.concatenate((np.clip(sdf / SDF_RANGE_M, -1, 1)[:, None], normal),
+                          axis=1).astype(np.float32)
+
+
+def body_normal_image(vertices: np.ndarray, faces: np.ndarray, norm: Normaliser) -> np.ndarray:
+    """(S, S, 3) float32 world normals of the fitted body as the crop sees it (0 elsewhere)."""
+    from avatar.geometry.mesh import vertex_normals
+    from avatar.geometry.raster import rasterize
+
+    s = norm.frame.size
+    q = norm.to_crop(vertices)
+    px = (q[:, :2] + 1.0) * (0.5 * s)
+    order = np.argsort(q[faces, 2].mean(axis=1))  # far first (z_n grows towards the camera)
+    pixel, face, bary = rasterize(px[faces], s, s, order)
+    vn = vertex_normals(vertices, faces)
+    n = np.einsum("ij,ijk->ik", bary, vn[faces[face]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+    out = np.zeros((s * s, 3), np.float32)
+    out[pixel] = n
+    return out.reshape(s, s, 3)
+
+
+def network_image(rgb: np.ndarray, mask: np.ndarray, norm: Normaliser,
+                  body_vertices: np.ndarray | None, body_faces: np.ndarray | None) -> np.ndarray:
+    """(C, S, S) float32 network input: RGB and mask in [0, 1] (+ body normals in [-1, 1]).
+
+    ``body_vertices`` None: the 4-channel input of the network without body features.
+    """
+    crop_rgb = crop_image(rgb, norm.frame).astype(np.float32) / 255.0
+    crop_mask = crop_image(mask.astype(np.uint8) * 255, norm.frame).astype(np.float32) / 255.0
+    channels = [crop_rgb.transpose(2, 0, 1), crop_mask[None]]
+    if body_vertices is not None:
+        channels.append(body_normal_image(body_vertices, body_faces, norm).transpose(2, 0, 1))
+    return np.ascontiguousarray(np.concatenate(channels, axis=0), np.float32)
+
+
+def make_normaliser(mask: np.ndarray, camera, body_vertices: np.ndarray,
+                    size: int = 256) -> Normaliser:
+    """The crop of ``mask`` and the world<->crop map for an orthographic ``camera`` (``scale``,
+    ``cx``, ``cy``), with the depth origin at the centre of the body's depth range."""
+    z = np.asarray(body_vertices)[:, 2]
+    return Normaliser(float(camera.scale), float(camera.cx), float(camera.cy),
+                      crop_frame(mask, size), float(0.5 * (z.min() + z.max())))
+
+
+# ----------------------------------------------------------------------------------------------
+# Runtime: the shipped network through onnxruntime
+
+
+class OnnxBodyNetwork:
+    """The body network's two ONNX graphs (encoder, query head) in onnxruntime.
+
+    Args:
+        encoder_path, query_path: the ONNX files.
+        config: the :class:`avatar.models.pifu.PifuConfig` they were exported with (as a dict).
+        threads: onnxruntime intra-op threads.
+    """
+
+    def __init__(self, encoder_path, query_path, config: dict, threads: int = 2):
+        self.encoder = onnx_session(encoder_path, threads)
+        self.head = onnx_session(query_path, threads)
+        self.head_inputs = {i.name for i in self.head.get_inputs()}
+        self.config = dict(config)
+        self.body_features = bool(config.get("body_features", True))
+        self.input_size = int(config.get("input_size", 256))
+
+    def encode(self, image: np.ndarray):
+        """(C, S, S) float32 -> the two feature maps (batch 1)."""
+        f_half, f_quarter = self.encoder.run(None, {"image": image[None].astype(np.float32)})
+        return f_half, f_quarter
+
+    def query(self, feats, points: np.ndarray, body: np.ndarray | None,
+              chunk: int = 65536) -> np.ndarray:
+        """(N, 3) crop-normalised points (+ (N, 4) body features) -> (N,) float32 logits."""
+        out = np.empty(len(points), np.float32)
+        for s in range(0, len(points), chunk):
+            feed = {"f_half": feats[0], "f_quarter": feats[1],
+                    "points": points[None, s:s + chunk].astype(np.float32)}
+            if "body" in self.head_inputs:
+                b = body[s:s + chunk] if body is not None else np.zeros((len(feed["points"][0]), 1))
+                feed["body"] = b[None].astype(np.float32)
+            out[s:s + chunk] = self.head.run(None, feed)[0][0]
+        return out
+
+
+class TorchBodyNetwork:
+    """The same interface as :class:`OnnxBodyNetwork` over a torch
+    :class:`avatar.models.pifu.PixelAlignedOccupancy` (training checks, parity tests)."""
+
+    def __init__(self, net):
+        self.net = net.eval()
+        self.config = net.config.to_dict()
+        self.body_features = bool(net.config.body_features)
+        self.input_size = int(net.config.input_size)
+
+    def encode(self, image: np.ndarray):
+        import torch
+
+        with torch.no_grad():
+            return tuple(t.numpy() for t in self.net.encode(torch.from_numpy(image[None])))
+
+    def query(self, feats, points: np.ndarray, body: np.ndarray | None,
+              chunk: int = 65536) -> np.ndarray:
+        import torch
+
+        out = np.empty(len(points), np.float32)
+        fh, fq = (torch.from_numpy(np.asarray(f)) for f in feats)
+        with torch.no_grad():
+            for s in range(0, len(points), chunk):
+                p = torch.from_numpy(np.ascontiguousarray(points[s:s + chunk], np.float32))[None]
+                b = (torch.from_numpy(np.ascontiguousarray(body[s:s + chunk], np.float32))[None]
+                     if body is not None else p[..., :0])
+                out[s:s + chunk] = self.net.query(fh, fq, p, b)[0].numpy()
+        return out
+
+
+@functools.lru_cache(maxsize=4)
+def load_body_network(name: str = "body_pifu", threads: int = 2) -> OnnxBodyNetwork:
+    """The shipped body network ``name`` from the registry, checked against its sha256.
+
+    Raises:
+        DependencyError: not in the registry, a file missing, or a checksum mismatch.
+    """
+    paths = {role: checked_file(name, "body", role)[0] for role in ("encoder", "query")}
+    return OnnxBodyNetwork(paths["encoder"], paths["query"], entry(name, "body")["config"],
+                           threads)
+
+
+def available_networks() -> frozenset[str]:
+    """Names of the body networks installed (those whose files exist)."""
+    return available("body")
+
+
+# ----------------------------------------------------------------------------------------------
+# The stage: photo + fitted body -> clothed surface
+
+
+@dataclass(frozen=True)
+class BodySurface:
+    """The body network's surface.
+
+    Attributes:
+        vertices: (V, 3) float64 world metres; faces: (F, 3) int64 (one watertight,
+            edge-manifold component, outward normals).
+        queries: network evaluations; grid_points: points of the equivalent dense grid;
+            levels: evaluations per octree level.
+        resolution: grid cells across the crop of the grid meshed (half the configured one
+            when decimation could not keep the full-resolution surface clean); voxel_m: its
+            spacing, metres.
+        simplified: whether the surface was decimated to the face budget.
+        seconds: wall time per step (encode, body_field, grid, surface, simplify).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    queries: int
+    grid_points: int
+    levels: tuple
+    resolution: int
+    voxel_m: float
+    simplified: bool
+    seconds: dict = field(default_factory=dict)
+
+    def report(self) -> dict:
+        return {"queries": self.queries, "grid_points": self.grid_points,
+                "query_fraction": self.queries / max(self.grid_points, 1),
+                "levels": list(self.levels), "resolution": self.resolution,
+                "voxel_mm": 1000 * self.voxel_m, "faces": int(len(self.faces)),
+                "simplified": self.simplified,
+                "seconds": {k: round(v, 4) for k, v in self.seconds.items()}}
+
+
+#: Logit given to points that are never queried (outside the silhouette): surely outside.
+OUTSIDE_LOGIT = -8.0
+
+
+def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
+                     body_vertices: np.ndarray, body_faces: np.ndarray, config,
+                     blend=None) -> BodySurface:
+    """The clothed surface of the person from the photo and the fitted body.
+
+    Args:
+        network: :class:`OnnxBodyNetwork` (or anything with its ``encode``/``query``,
+            ``body_features`` and ``input_size``).
+        rgb: (H, W, 3) uint8 photo; mask: (H, W) bool person mask.
+        camera: the fit's orthographic camera (``scale``, ``cx``, ``cy``), world frame.
+        body_vertices: (V, 3) world metres, the fitted (naked) body; body_faces: (F, 3).
+        config: :class:`avatar.config.BodyNetConfig`.
+        blend: None, or a field blended into the network's occupancy: called with (N, 3)
+            world points, returns (weight (N,) in [0, 1], logit (N,)); the grid takes
+            ``(1 - weight) * network + weight * logit`` (e.g. :class:`avatar.stages.fuse.FaceField`).
+
+    Returns:
+        :class:`BodySurface`.
+
+    Raises:
+        BodyNetworkError: no surface, or not one clean component.
+    """
+    from avatar.geometry.grid import dense_grid, is_clean, octree_grid
+    from avatar.geometry.mesh import signed_volume
+
+    seconds = {}
+    t = time.perf_counter()
+    norm = make_normaliser(mask, camera, body_vertices, network.input_size)
+    use_body = network.body_features
+    image = network_image(rgb, mask, norm, body_vertices if use_body else None, body_faces)
+    feats = network.encode(image)
+    seconds["encode"] = time.perf_counter() - t
+    t = time.perf_counter()
+    field_ = BodyField(body_vertices, body_faces)
+    seconds["body_field"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    res = int(config.resolution)
+    h = 2.0 / res  # crop units per cell
+    bq = norm.to_crop(body_vertices)
+    margin = DEPTH_MARGIN_M / norm.metres_per_unit
+    # The crop, grown to hold the whole fitted body where the photo cuts the person off.
+    lo = np.minimum([-1.0, -1.0, bq[:, 2].min() - margin], bq.min(axis=0) - 0.05)
+    hi = np.maximum([1.0, 1.0, bq[:, 2].max() + margin], bq.max(axis=0) + 0.05)
+    coarse = max(2, int(config.coarse))
+    levels = max(0, int(round(math.log2(max(res // coarse, 1)))))
+    coarse_h = h * 2 ** levels
+    cells = tuple(int(math.ceil((hi[i] - lo[i]) / coarse_h)) for i in range(3))
+    s = norm.frame.size
+    crop_mask = crop_image(mask.astype(np.uint8) * 255, norm.frame) > 64
+    crop_mask = cv2.dilate(crop_mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    photo_h, photo_w = mask.shape
+    f = norm.frame
+    # Beyond the photo's edges the image says nothing: the fitted body stands in there.
+    body_logit_per_m = 40.0
+
+    def evaluate(idx: np.ndarray) -> np.ndarray:
+        q = lo + idx * h
+        out = np.full(len(q), OUTSIDE_LOGIT, np.float32)
+        u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
+        in_photo = (u >= 0) & (u < photo_w) & (v >= 0) & (v < photo_h)
+        if (~in_photo).any():
+            sdf, _ = field_.query(norm.to_world(q[~in_photo]))
+            out[~in_photo] = np.clip(-body_logit_per_m * sdf, -8, 8)
+        ask = in_photo
+        if config.skip_outside_mask:
+            px = np.clip(((q[:, :2] + 1.0) * 0.5 * s).astype(np.int64), 0, s - 1)
+            in_crop = (np.abs(q[:, 0]) < 1) & (np.abs(q[:, 1]) < 1)
+            ask = ask & in_crop & crop_mask[px[:, 1], px[:, 0]]
+        if ask.any():
+            qa = q[ask].astype(np.float32)
+            body = body_point_features(field_, norm.to_world(qa)) if use_body else None
+            out[ask] = network.query(feats, qa, body)
+        counter[0] += int(ask.sum())
+        if blend is not None:
+            w, other = blend(norm.to_world(q))
+            out = (1.0 - w) * out + w * other
+        return out
+
+    counter = [0]
+    if config.octree:
+        grid = octree_grid(evaluate, cells, levels, band=int(config.band))
+    else:
+        grid = dense_grid(evaluate, tuple(c * 2 ** levels for c in cells))
+    seconds["grid"] = time.perf_counter() - t
+    if not np.isfinite(grid.values).all():
+        raise BodyNetworkError("the body network returned non-finite occupancy: the input "
+                               "photo or fit is degenerate")
+    v, faces, simplified, step = _surface(grid.values, lo, h, norm, int(config.max_faces), seconds)
+    if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
+        raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
+                               "component; nothing was written")
+    voxel = step * norm.metres_per_unit
+    # Queries of the final grid count once: the octree asks each point at most once.
+    return BodySurface(vertices=v, faces=faces, queries=counter[0], grid_points=grid.points,
+                       levels=grid.levels, resolution=int(round(2.0 / step)),
+                       voxel_m=float(voxel),
+                       simplified=simplified, seconds=seconds)
+
+
+def _surface(values: np.ndarray, lo: np.ndarray, h: float, norm: Normaliser, max_faces: int,
+             seconds: dict):
+    """Occupancy grid -> (world vertices, outward faces, simplified?, grid step used).
+
+    Marching cubes runs over the occupied box (+1 cell), padded with one layer of outside so
+    the surface is closed even where the person leaves the crop; the surface is simplified to
+    ``max_faces``. Should decimation break the surface at every try (it can pinch two close
+    sheets), the surface is extracted again from the grid at half the resolution, and so on.
+    """
+    from avatar.geometry.grid import grid_surface, simplify
+
+    inside = values > 0
+    if not inside.any():
+        raise BodyNetworkError("the body network found no surface: is the person visible in "
+                               "the photo?")
+    where = np.argwhere(inside)
+    box_lo = np.maximum(where.min(axis=0) - 1, 0)
+    box_hi = np.minimum(where.max(axis=0) + 2, inside.shape)
+    sub = values[tuple(slice(a, b) for a, b in zip(box_lo, box_hi))]
+    origin = lo + box_lo * h
+    step = h
+    for attempt in range(3):
+        t = time.perf_counter()
+        padded = np.pad(sub, 1, constant_values=OUTSIDE_LOGIT)
+        try:
+            vq, faces = grid_surface(padded, origin - step, step)
+        except MeshError as exc:
+            raise BodyNetworkError(f"the body network found no surface ({exc}): is the person "
+                                   "visible in the photo?") from exc
+        v = norm.to_world(vq)
+        faces = faces[:, ::-1].copy()  # the crop frame's y runs down: a reflection of the world
+        seconds["surface"] = seconds.get("surface", 0.0) + time.perf_counter() - t
+        if len(faces) <= 1.2 * max_faces:
+            return v, faces, False, step
+        t = time.perf_counter()
+        out = simplify(v, faces, max_faces)
+        seconds["simplify"] = seconds.get("simplify", 0.0) + time.perf_counter() - t
+        if out is not None:
+            return out[0], out[1], True, step
+        sub, step = sub[::2, ::2, ::2], 2 * step
+    raise BodyNetworkError(f"the body network's surface could not be simplified to about "
+                           f"{max_faces} faces without breaking it; raise max_faces")
+
+
+# ----------------------------------------------------------------------------------------------
+# Carrying the fitted body's skin weights, UVs and parts to the new surface
+
+
+def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """Closest point on the mesh: (face index (N,), barycentric (N, 3) clipped to the face)."""
+    from avatar.geometry.barycentric import barycentric
+    from avatar.geometry.closest import closest_points
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    _, face, closest = closest_points(points, v, f)
+    return face, barycentric(closest, v[f[face]])
+
+
+def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
+                          body_faces: np.ndarray, skin_indices: np.ndarray,
+                          skin_weights: np.ndarray, n_joints: int, smooth_iterations: int = 10,
+                          k: int = 4):
+    """Skin weights of a new surface from the fitted body's.
+
+    Each vertex takes the barycentric blend of the weights at its closest body point; the
+    weights are then smoothed over the new surface (uniform Laplacian, ``smooth_iterations``
+    Jacobi steps at 0.5) so garments far from the body (skirts, hair) bend smoothly, and cut to
+    the ``k`` largest, renormalised.
+
+    Args:
+        vertices: (V, 3) world metres, faces: (F, 3): the new surface.
+        body_vertices: (B, 3), body_faces: (G, 3): the fitted body (same pose and frame).
+        skin_indices, skin_weights: (B, m) the body's joint indices and weights.
+        n_joints: number of joints.
+
+    Returns:
+        joints (V, k) uint16 indices, weights (V, k) float32 summing to 1.
+    """
+    import scipy.sparse
+
+    from avatar.body.rig import top_k_weights
+
+    nb = len(body_vertices)
+    dense = np.zeros((nb, n_joints), np.float32)
+    rows = np.repeat(np.arange(nb), skin_indices.shape[1])
+    np.add.at(dense, (rows, skin_indices.ravel().astype(np.int64)),
+              skin_weights.ravel().astype(np.float32))
+    face, bary = _closest(vertices, body_vertices, body_faces)
+    corners = np.asarray(body_faces)[face]
+    w = np.einsum("nc,ncj->nj", bary.astype(np.float32), dense[corners])
+    if smooth_iterations > 0:
+        n = len(vertices)
+        e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+        e = np.concatenate((e, e[:, ::-1]))
+        adj = scipy.sparse.csr_matrix((np.ones(len(e), np.float32), (e[:, 0], e[:, 1])),
+                                      shape=(n, n))
+        adj.data[:] = 1.0
+        deg = np.asarray(adj.sum(axis=1)).ravel()
+        inv = scipy.sparse.diags(1.0 / np.maximum(deg, 1)).astype(np.float32)
+        avg = inv @ adj
+        for _ in range(smooth_iterations):
+            w = 0.5 * w + 0.5 * (avg @ w)
+    order = np.argsort(-w, axis=1)[:, :k]
+    top = np.take_along_axis(w, order, axis=1)
+    return top_k_weights(order, top, k)
+
+
+def transfer_surface_attributes(vertices: np.ndarray, faces: np.ndarray,
+                                body_vertices: np.ndarray, body_faces: np.ndarray,
+                                body_uv: np.ndarray, body_face_uv: np.ndarray,
+                                body_face_part: np.ndarray):
+    """UVs and body-part labels of a new surface, from the fitted body's layout.
+
+    Each new face is charted on the body face nearest its centre: its corners take that face's
+    UVs at their (plane-projected, mildly extrapolated) barycentric coordinates. Corners are
+    per face, so the body's UV seams stay seams.
+
+    Returns:
+        uv (3F, 2) float32 (the body's convention), face_uv (F, 3) int64, face_part (F,) int.
+    """
+    from avatar.geometry.barycentric import barycentric
+
+    tri = np.asarray(vertices, np.float64)[faces]
+    face, _ = _closest(tri.mean(axis=1), body_vertices, body_faces)
+    bt = np.asarray(body_vertices, np.float64)[np.asarray(body_faces)[face]]
+    uv_tri = np.asarray(body_uv, np.float64)[np.asarray(body_face_uv)[face]]  # (F, 3, 2)
+    uv = np.empty((len(faces), 3, 2))
+    for c in range(3):
+        b = barycentric(tri[:, c], bt, clip=(-0.5, 1.5))
+        uv[:, c] = np.einsum("nk,nkd->nd", b, uv_tri)
+    uv = np.clip(uv, 0.0, 1.0).reshape(-1, 2).astype(np.float32)
+    return uv, np.arange(3 * len(faces), dtype=np.int64).reshape(-1, 3), \
+        np.asarray(body_face_part)[face]

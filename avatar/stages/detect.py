@@ -1,0 +1,465 @@
+"""People and faces in a photo, from MediaPipe's offline models (mediapipe 0.10.21).
+
+Only the models bundled with mediapipe 0.10.21 are used: pose (``model_complexity=1``, with
+segmentation), full-range face detection and the 478-landmark face mesh. Nothing is downloaded.
+
+MediaPipe's pose model tracks one person per call; several people are found by running it
+once on the whole photo and once on a crop around each detected face that the first person
+does not explain.
+
+Coordinates are image pixels (see :mod:`avatar.geometry.frames`): u right, v down, origin at the
+top-left corner of the photo as loaded by :func:`avatar.stages.io.load_image`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from avatar.config import DetectConfig
+from avatar.errors import DependencyError, NoPersonError, PersonIndexError
+
+log = logging.getLogger(__name__)
+
+#: MediaPipe's 33 pose landmark names, in order.
+POSE_LANDMARKS = (
+    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
+    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
+    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
+    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip",
+    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel",
+    "right_heel", "left_foot_index", "right_foot_index",
+)
+_TORSO = (11, 12, 23, 24)
+TILE_FACE_SCORE = 0.8  #: minimum score of a face found only in a tile
+#: Face-mesh landmark standing in for each face landmark of the pose model (pose index ->
+#: face-mesh index), for a person seen only by the face detectors (a close-up).
+FACE_MESH_FOR_POSE = {0: 1, 1: 362, 2: 473, 3: 263, 4: 133, 5: 468, 6: 33, 7: 454, 8: 234,
+                      9: 291, 10: 61}
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
+class Face:
+    """A detected face.
+
+    Attributes:
+        box: (4,) float32 pixels (u0, v0, u1, v1).
+        score: detector confidence in [0, 1]; 0 for a face found by the face mesh alone (a
+            close-up the face detector missed).
+        landmarks: (478, 3) float32 face-mesh landmarks (u, v in pixels; z in pixels relative
+            to the face centre, smaller is nearer), or None when the mesh was not found.
+    """
+
+    box: np.ndarray
+    score: float
+    landmarks: np.ndarray | None = None
+
+    @property
+    def height(self) -> float:
+        return float(self.box[3] - self.box[1])
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
+class Person:
+    """A detected person.
+
+    Attributes:
+        keypoints: (33, 2) float32 pixels, MediaPipe pose landmarks (see :data:`POSE_LANDMARKS`).
+        visibility: (33,) float32 in [0, 1]; 0 for landmarks outside the photo.
+        mask: (H, W) bool, the person's silhouette.
+        box: (4,) float32 pixels (u0, v0, u1, v1) of the mask and visible keypoints.
+        prominence: box area (pixels) times mean torso visibility; people are sorted by it.
+        face: the face assigned to this person, or None.
+        source: "pose" (found by the pose model) or "face" (a close-up the pose model missed:
+            the face keypoints come from the face mesh, the mask from selfie segmentation).
+    """
+
+    keypoints: np.ndarray
+    visibility: np.ndarray
+    mask: np.ndarray
+    box: np.ndarray
+    prominence: float
+    face: Face | None = None
+    source: str = "pose"
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """Everything the detectors found in one photo.
+
+    Attributes:
+        persons: sorted by prominence, most prominent first.
+        faces: every detected face, assigned or not.
+        image_size: (H, W) pixels.
+        mask_source: "alpha" when the photo's alpha channel gave the mask, else "segmentation".
+        seconds: wall time per detector.
+    """
+
+    persons: tuple[Person, ...]
+    faces: tuple[Face, ...]
+    image_size: tuple[int, int]
+    mask_source: str
+    seconds: dict = field(default_factory=dict)
+
+    def select(self, index: int | None) -> Person:
+        """The person to reconstruct: ``index`` or, when None, the most prominent.
+
+        Raises:
+            NoPersonError: nobody was detected.
+            PersonIndexError: ``index`` is out of range.
+        """
+        if not self.persons:
+            raise NoPersonError("no person was detected in the photo: use a photo in which one "
+                                "person's head and shoulders at least are visible")
+        if index is None:
+            return self.persons[0]
+        if not 0 <= index < len(self.persons):
+            raise PersonIndexError(f"--person {index} was asked for but {len(self.persons)} "
+                                   f"person(s) were detected: choose 0..{len(self.persons) - 1}")
+        return self.persons[index]
+
+
+@contextlib.contextmanager
+def native_stderr_silenced():
+    """Silence what native libraries (TFLite, absl) write to file descriptor 2.
+
+    MediaPipe's graphs log start-up notices straight to the C-level stderr, around Python's
+    logging. They are hidden unless this module's logger is at DEBUG level; Python-level
+    errors and exceptions are unaffected.
+    """
+    if log.isEnabledFor(logging.DEBUG):
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _import_mediapipe():
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    try:
+        import mediapipe as mp
+        solutions = mp.solutions
+    except (ImportError, AttributeError) as exc:
+        raise DependencyError(
+            f"mediapipe 0.10.21 with its bundled models is needed ({exc}): run `make setup`, or "
+            "`pip install --no-deps mediapipe==0.10.21` (later releases ship no models)") from exc
+    return solutions
+
+
+class Detector:
+    """MediaPipe graphs, created once and reused for every photo (not thread-safe)."""
+
+    def __init__(self, config: DetectConfig = DetectConfig()) -> None:
+        solutions = _import_mediapipe()
+        self.config = config
+        with native_stderr_silenced():
+            self._make_graphs(solutions, config)
+
+    def _make_graphs(self, solutions, config: DetectConfig) -> None:
+        self._pose = solutions.pose.Pose(
+            static_image_mode=True, model_complexity=1, enable_segmentation=True,
+            min_detection_confidence=config.min_pose_confidence)
+        self._face_det = solutions.face_detection.FaceDetection(
+            model_selection=1, min_detection_confidence=config.min_face_confidence)
+        self._face_mesh = solutions.face_mesh.FaceMesh(
+            static_image_mode=True, max_num_faces=1, refine_landmarks=True,
+            min_detection_confidence=config.min_face_confidence)
+        self._solutions = solutions
+        self._selfie = None  # made on first use (close-ups only)
+
+    def close(self) -> None:
+        for graph in (self._pose, self._face_det, self._face_mesh, self._selfie):
+            if graph is not None:
+                graph.close()
+
+    def _selfie_mask(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W) bool person pixels from MediaPipe's selfie segmentation (general model)."""
+        if self._selfie is None:
+            with native_stderr_silenced():
+                self._selfie = self._solutions.selfie_segmentation.SelfieSegmentation(
+                    model_selection=0)
+        result = self._selfie.process(np.ascontiguousarray(rgb))
+        if result.segmentation_mask is None:
+            return np.zeros(rgb.shape[:2], bool)
+        return result.segmentation_mask > 0.5
+
+    def __enter__(self) -> "Detector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- single detectors -------------------------------------------------------------------
+    def _pose_in(self, rgb: np.ndarray, offset=(0, 0), full_size=None):
+        """Pose on ``rgb``; keypoints mapped into the full photo by ``offset`` (u, v)."""
+        h, w = rgb.shape[:2]
+        result = self._pose.process(np.ascontiguousarray(rgb))
+        if result.pose_landmarks is None:
+            return None
+        lm = result.pose_landmarks.landmark
+        kp = np.array([[p.x * w + offset[0], p.y * h + offset[1]] for p in lm], np.float32)
+        vis = np.array([p.visibility for p in lm], np.float32)
+        fh, fw = full_size or (h, w)
+        mask = np.zeros((fh, fw), bool)
+        if result.segmentation_mask is not None:
+            mask[offset[1]:offset[1] + h, offset[0]:offset[0] + w] = result.segmentation_mask > 0.5
+        inside = (kp[:, 0] >= 0) & (kp[:, 0] < fw) & (kp[:, 1] >= 0) & (kp[:, 1] < fh)
+        vis = np.where(inside, vis, 0.0).astype(np.float32)
+        return kp, vis, mask
+
+    def _face_boxes(self, rgb: np.ndarray, offset=(0, 0)) -> list[tuple[np.ndarray, float]]:
+        h, w = rgb.shape[:2]
+        result = self._face_det.process(np.ascontiguousarray(rgb))
+        boxes = []
+        for det in result.detections or []:
+            bb = det.location_data.relative_bounding_box
+            box = np.array([bb.xmin * w, bb.ymin * h, (bb.xmin + bb.width) * w,
+                            (bb.ymin + bb.height) * h], np.float32)
+            box = np.clip(box, 0, [w, h, w, h]) + np.array([*offset, *offset], np.float32)
+            boxes.append((box.astype(np.float32), float(det.score[0])))
+        return boxes
+
+    def _faces_in(self, rgb: np.ndarray) -> list[Face]:
+        """Faces in the whole photo and, for small faces, in four overlapping tiles.
+
+        The full-range detector sees the photo at 192 px, where a face of a few percent of a
+        large photo vanishes; the tiles (60% of each side, one per corner) see it larger.
+        """
+        h, w = rgb.shape[:2]
+        boxes = self._face_boxes(rgb)
+        if max(h, w) >= 384:
+            th, tw = int(0.6 * h), int(0.6 * w)
+            for v0 in (0, h - th):
+                for u0 in (0, w - tw):
+                    # Tiles see hands and patterns large too: ask more of their detections.
+                    boxes += [(box, score) for box, score in
+                              self._face_boxes(rgb[v0:v0 + th, u0:u0 + tw], offset=(u0, v0))
+                              if score >= TILE_FACE_SCORE]
+        faces = []
+        for box, score in sorted(boxes, key=lambda b: -b[1]):
+            if box[2] - box[0] < 4 or box[3] - box[1] < 4:
+                continue
+            if any(_box_iou(box, f.box) > 0.3 for f in faces):
+                continue  # the same face, seen again in a tile
+            faces.append(Face(box=box, score=score, landmarks=self._face_mesh_in(rgb, box)))
+            if len(faces) == self.config.max_people:
+                break
+        if not faces:
+            whole = self._face_mesh_whole(rgb)
+            if whole is not None:
+                faces.append(whole)
+        return faces
+
+    def _face_mesh_whole(self, rgb: np.ndarray) -> Face | None:
+        """The face mesh on the whole photo (its own short-range detector finds close-ups the
+        full-range one misses); the face's box is its landmarks' eyes-to-mouth extent."""
+        h, w = rgb.shape[:2]
+        side = self.config.face_mesh_crop
+        scale = side / max(h, w)
+        small = cv2.resize(rgb, (max(1, round(w * scale)), max(1, round(h * scale))),
+                           interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        result = self._face_mesh.process(np.ascontiguousarray(small))
+        if not result.multi_face_landmarks:
+            return None
+        sh, sw = small.shape[:2]
+        pts = np.array([[p.x * sw, p.y * sh, p.z * sw] for p in
+                        result.multi_face_landmarks[0].landmark], np.float32) / scale
+        # A box like the detector's: the face oval's width, brows to chin.
+        lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+        box = np.clip(np.array([lo[0], lo[1] + 0.2 * (hi[1] - lo[1]), hi[0], hi[1]], np.float32),
+                      0, [w, h, w, h])
+        return Face(box=box.astype(np.float32), score=0.0, landmarks=pts)
+
+    def _face_mesh_in(self, rgb: np.ndarray, box: np.ndarray) -> np.ndarray | None:
+        """478 landmarks of the face in ``box``, from a square crop twice the box's size."""
+        h, w = rgb.shape[:2]
+        cu, cv = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        half = 1.0 * max(box[2] - box[0], box[3] - box[1])
+        side = self.config.face_mesh_crop
+        scale = side / (2 * half)
+        # Affine crop (pads with black outside the photo, so faces at the border still work).
+        m = np.array([[scale, 0, side / 2 - scale * cu], [0, scale, side / 2 - scale * cv]])
+        crop = cv2.warpAffine(rgb, m, (side, side), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT)
+        result = self._face_mesh.process(crop)
+        if not result.multi_face_landmarks:
+            return None
+        pts = np.array([[p.x * side, p.y * side, p.z * side]
+                        for p in result.multi_face_landmarks[0].landmark], np.float32)
+        pts[:, 0] = (pts[:, 0] - m[0, 2]) / scale
+        pts[:, 1] = (pts[:, 1] - m[1, 2]) / scale
+        pts[:, 2] /= scale
+        del h, w
+        return pts
+
+    # -- the whole photo -----------------------------------------------------------------------
+    def detect(self, rgb: np.ndarray, alpha: np.ndarray | None = None) -> Detections:
+        """Detect people and faces.
+
+        Args:
+            rgb: (H, W, 3) uint8 photo.
+            alpha: optional (H, W) uint8 alpha; when given it is the person mask, and the photo
+                is composited over a neutral backdrop before detection.
+
+        Returns:
+            :class:`Detections`; ``persons`` may be empty (callers raise :class:`NoPersonError`
+            through :meth:`Detections.select`).
+        """
+        with native_stderr_silenced():
+            return self._detect(rgb, alpha)
+
+    def _detect(self, rgb: np.ndarray, alpha: np.ndarray | None) -> Detections:
+        h, w = rgb.shape[:2]
+        seconds = {}
+        if alpha is not None:
+            rgb = composite_on_backdrop(rgb, alpha)
+        t = time.perf_counter()
+        faces = self._faces_in(rgb)
+        seconds["faces"] = time.perf_counter() - t
+        t = time.perf_counter()
+        found = []
+        first = self._pose_in(rgb)
+        if first is not None:
+            found.append(first)
+        # Faces not explained by a found person: look for their person in a crop.
+        for face in faces:
+            if any(_face_explained(face, kp, vis) for kp, vis, _ in found):
+                continue
+            fw, fh = face.box[2] - face.box[0], face.box[3] - face.box[1]
+            u0 = int(max(0, face.box[0] - 2.5 * fw))
+            u1 = int(min(w, face.box[2] + 2.5 * fw))
+            v0 = int(max(0, face.box[1] - 1.0 * fh))
+            v1 = h
+            if u1 - u0 < 32 or v1 - v0 < 32:
+                continue
+            more = self._pose_in(rgb[v0:v1, u0:u1], offset=(u0, v0), full_size=(h, w))
+            if more is not None and _face_explained(face, more[0], more[1]) \
+                    and _new_person(more, found, self.config.keypoint_visibility):
+                found.append(more)
+        seconds["pose"] = time.perf_counter() - t
+        mask_source = "segmentation"
+        persons = []
+        for kp, vis, mask in found:
+            if alpha is not None and len(found) == 1:
+                mask, mask_source = alpha >= 128, "alpha"
+            persons.append(_make_person(kp, vis, mask, faces, self.config.keypoint_visibility))
+        if not found and any(f.landmarks is not None for f in faces):
+            # A close-up: the pose model needs shoulders in view; the face mesh does not.
+            t = time.perf_counter()
+            if alpha is not None:
+                mask, mask_source = alpha >= 128, "alpha"
+            else:
+                mask = self._selfie_mask(rgb)
+            for face in faces:
+                if face.landmarks is not None:
+                    persons.append(_face_person(face, mask, (h, w)))
+            seconds["selfie"] = time.perf_counter() - t
+        persons.sort(key=lambda p: -p.prominence)
+        return Detections(persons=tuple(persons), faces=tuple(faces), image_size=(h, w),
+                          mask_source=mask_source, seconds=seconds)
+
+
+def composite_on_backdrop(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Composite ``rgb`` over a neutral grey vertical gradient using ``alpha``.
+
+    Detectors trained on photos find people far more reliably on a photo-like backdrop than on
+    black. rgb: (H, W, 3) uint8; alpha: (H, W) uint8. Returns (H, W, 3) uint8.
+    """
+    h, w = alpha.shape
+    ramp = np.linspace(150, 110, h, dtype=np.float32)[:, None, None]
+    backdrop = np.broadcast_to(ramp, (h, w, 3))
+    a = alpha.astype(np.float32)[..., None] / 255.0
+    return np.clip(rgb * a + backdrop * (1 - a), 0, 255).astype(np.uint8)
+
+
+def _new_person(candidate, found, min_vis: float) -> bool:
+    """Whether a person found in a face crop is someone else: shoulders seen, and a silhouette
+    mostly outside the people already found."""
+    kp, vis, mask = candidate
+    if vis[11] < min_vis or vis[12] < min_vis:
+        return False
+    area = mask.sum()
+    if area == 0:
+        return True
+    return all((mask & other).sum() < 0.5 * area for _, _, other in found)
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two (u0, v0, u1, v1) boxes."""
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def _face_explained(face: Face, kp: np.ndarray, vis: np.ndarray) -> bool:
+    """Whether a person's nose or eyes lie in (a margin around) the face box."""
+    fw, fh = face.box[2] - face.box[0], face.box[3] - face.box[1]
+    box = face.box + np.array([-0.3 * fw, -0.3 * fh, 0.3 * fw, 0.3 * fh])
+    pts = kp[[0, 2, 5]]
+    inside = (pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1]) & (pts[:, 1] <= box[3])
+    return bool(inside.any())
+
+
+def _face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
+    """A person seen only through its face: the pose's face keypoints from the face mesh, the
+    mask's connected part that holds the face (or the face box when segmentation missed it)."""
+    import cv2
+
+    h, w = size
+    kp = np.zeros((len(POSE_LANDMARKS), 2), np.float32)
+    vis = np.zeros(len(POSE_LANDMARKS), np.float32)
+    for pose_i, mesh_i in FACE_MESH_FOR_POSE.items():
+        kp[pose_i] = face.landmarks[mesh_i, :2]
+    inside = (kp[:, 0] >= 0) & (kp[:, 0] < w) & (kp[:, 1] >= 0) & (kp[:, 1] < h)
+    vis[list(FACE_MESH_FOR_POSE)] = 1.0
+    vis = np.where(inside, vis, 0.0).astype(np.float32)
+    cu, cv = np.clip(face.landmarks[1, :2], 0, [w - 1, h - 1]).astype(int)
+    own = np.zeros((h, w), bool)
+    if mask.any():
+        _, labels = cv2.connectedComponents(mask.astype(np.uint8))
+        if labels[cv, cu] > 0:
+            own = labels == labels[cv, cu]
+    if not own.any():
+        u0, v0, u1, v1 = np.round(face.box).astype(int)
+        own[max(v0, 0):max(v1, 0), max(u0, 0):max(u1, 0)] = True
+    rows, cols = np.nonzero(own.any(axis=1))[0], np.nonzero(own.any(axis=0))[0]
+    box = np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], np.float32)
+    area = float((box[2] - box[0]) * (box[3] - box[1]))
+    return Person(keypoints=kp, visibility=vis, mask=own, box=box, prominence=0.1 * area,
+                  face=face, source="face")
+
+
+def _make_person(kp, vis, mask, faces, min_vis) -> Person:
+    h, w = mask.shape
+    seen = vis >= min_vis
+    us, vs = [kp[seen, 0]], [kp[seen, 1]]
+    if mask.any():
+        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+        us += [cols[[0, -1]].astype(np.float32)]
+        vs += [rows[[0, -1]].astype(np.float32)]
+    us, vs = np.concatenate(us), np.concatenate(vs)
+    if len(us) == 0:
+        us, vs = kp[:, 0], kp[:, 1]
+    box = np.clip(np.array([us.min(), vs.min(), us.max(), vs.max()], np.float32), 0, [w, h, w, h])
+    area = float(max(box[2] - box[0], 1) * max(box[3] - box[1], 1))
+    prominence = area * float(np.mean(vis[list(_TORSO)]) + 0.1)
+    face = next((f for f in faces if _face_explained(f, kp, vis)), None)
+    return Person(keypoints=kp, visibility=vis, mask=mask, box=box.astype(np.float32),
+                  prominence=prominence, face=face)

@@ -1,0 +1,74 @@
+"""Process-level helpers: thread counts, memory, file hashes.
+
+Nothing here changes global state at import; each helper changes only what its name says.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import resource
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file, read in 1 MiB chunks.
+
+    Raises:
+        OSError: the file cannot be read.
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, MB (Linux: ``ru_maxrss`` is in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mb() -> float:
+    """Current resident set size of this process in MB (Linux ``/proc``), else the peak."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except OSError:
+        return peak_rss_mb()
+
+
+def limit_threads(threads: int) -> None:
+    """Limit this process's native thread pools (OpenMP, MKL, OpenBLAS, torch) to ``threads``.
+
+    For worker processes: call before the heavy libraries start their pools.
+    """
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run torch ops with ``n`` intra-op threads, restoring the previous count afterwards.
+
+    The fits' tensors are small (13k vertices): one thread is about as fast as two on an idle
+    machine, and an order of magnitude faster when other processes load the cores (OpenMP
+    threads spin waiting for each other). ``None`` leaves torch's setting alone.
+    """
+    if n is None:
+        yield
+        return
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+__all__ = ["sha256_file", "peak_rss_mb", "current_rss_mb", "limit_threads", "torch_threads"]
