@@ -1,4 +1,11 @@
-"""``avatar build``: the stages wired together. Each stage lives in its own module.
+"""``avatar build``: the stages wired together, in the order the scene plan runs them.
+
+Each stage is a function of :mod:`avatar.stages` taking and returning typed, frozen records
+(:class:`~avatar.stages.io.Photo`, :class:`~avatar.stages.detect.Person`,
+:class:`~avatar.stages.plan.ScenePlan`, :class:`~avatar.fitting.body.BodyFit`,
+:class:`~avatar.stages.face.FaceStage`, :class:`~avatar.records.Surface`,
+:class:`~avatar.records.AvatarMesh`, :class:`~avatar.stages.verify.Verification`); this module
+only wires them, times them and writes the report. The plan alone decides what runs.
 
 Everything is computed in memory first and written at the end (each file atomically), so a
 photo that fails at any stage leaves no output file behind.
@@ -6,6 +13,7 @@ photo that fails at any stage leaves no output file behind.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -13,7 +21,6 @@ import logging
 import os
 import platform
 import re
-import resource
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,9 +29,17 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from avatar.config import BuildConfig, DetectConfig, PRESETS
-from avatar.errors import MeshError, OutputExistsError, OutputNotWritableError
+from avatar.errors import OutputExistsError, OutputNotWritableError
 from avatar.records import AvatarMesh
+from avatar.system import peak_rss_mb
+
+if TYPE_CHECKING:  # the stages import torch, MediaPipe and the models: only when a build runs
+    from avatar.fitting.body import BodyFit
+    from avatar.stages.face import FaceStage
+    from avatar.stages.plan import ScenePlan
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +60,7 @@ class BuildResult:
             was built on.
         mask: (H, W) bool, the person mask used (at the processed image's size).
         face: the :class:`~avatar.stages.face.FaceStage` (fit, placed head) or None (no face stage).
+        plan: the :class:`~avatar.stages.plan.ScenePlan` the build followed.
     """
 
     mesh: AvatarMesh
@@ -52,9 +68,10 @@ class BuildResult:
     renders: dict
     outputs: dict
     files: dict
-    fit: object = None
+    fit: "BodyFit | None" = None
     mask: np.ndarray | None = None
-    face: object = None
+    face: "FaceStage | None" = None
+    plan: "ScenePlan | None" = None
 
 
 def safe_name(stem: str) -> str:
@@ -69,13 +86,13 @@ def _import_renderer_in_background() -> None:
     native code; the OpenGL context itself is made later, on the thread that renders."""
     import threading
 
-    from avatar.render import _pyrender
+    from avatar.render import pyrender_module
 
     def target():
         try:
-            _pyrender()
+            pyrender_module()
         except Exception:  # noqa: BLE001 - the render stage reports the error itself
-            _pyrender.cache_clear()
+            pyrender_module.cache_clear()
 
     threading.Thread(target=target, name="avatar-import-pyrender", daemon=True).start()
 
@@ -130,35 +147,6 @@ def _versions() -> dict:
     return out
 
 
-def _available_stages(config: BuildConfig) -> frozenset[str]:
-    """The optional model stages installed for this config ("body_network", "face",
-    "face_detail")."""
-    from avatar.stages.bodynet import available_networks
-    from avatar.stages.face import detail_available
-    from avatar.face.model import MODEL_PATH
-
-    out = set()
-    if config.body_network.network in available_networks():
-        out.add("body_network")
-    if MODEL_PATH.is_file():
-        out.add("face")
-    if config.face.enabled and config.face.detail and detail_available(config.face):
-        out.add("face_detail")
-    return frozenset(out)
-
-
-def _disabled_stages(config: BuildConfig) -> frozenset[str]:
-    """The optional stages the configuration switches off."""
-    out = set()
-    if not config.body_network.enabled:
-        out.add("body_network")
-    if not config.face.enabled:
-        out.update(("face", "face_detail"))
-    if not config.face.detail:
-        out.add("face_detail")
-    return frozenset(out)
-
-
 def _network_sha(name: str) -> dict:
     from avatar.registry import registry
 
@@ -166,88 +154,37 @@ def _network_sha(name: str) -> dict:
     return {role: item["sha256"] for role, item in files.items() if role != "torch"}
 
 
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+class _StageClock:
+    """Wall time per stage, in the order they ran; ``progress(stage, seconds)`` after each."""
+
+    def __init__(self, progress: Progress | None):
+        self.started = time.perf_counter()
+        self.timings: dict[str, float] = {}
+        self.progress = progress
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        yield
+        self.timings[stage] = time.perf_counter() - t0
+        if self.progress is not None:
+            self.progress(stage, self.timings[stage])
+
+    def total(self) -> float:
+        return time.perf_counter() - self.started
 
 
-def _ground(fit, model):
-    """Move the fitted body so its lowest point is at y = 0 and its pelvis above the origin."""
-    pelvis = fit.bone_transforms[0, :3, 3]
-    return _translate(fit, np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]]))
+def _detect(photo, config: BuildConfig):
+    """Detections of the photo, while the body model (torch, anny; ~1.5 s on a cold start)
+    loads on a thread. Returns (detections, body model)."""
+    from concurrent.futures import ThreadPoolExecutor
 
+    from avatar.body.model import load_body_model
 
-def _translate(fit, offset: np.ndarray):
-    """The fit moved by ``offset`` (3,) metres (vertices, bones, keypoints and camera)."""
-    from dataclasses import replace
-
-    bones = fit.bone_transforms.copy()
-    bones[:, :3, 3] += offset
-    naked = None if fit.body_vertices is None else (fit.body_vertices + offset).astype(np.float32)
-    return replace(fit, vertices=(fit.vertices + offset).astype(np.float32), bone_transforms=bones,
-                   body_vertices=naked,
-                   keypoints_3d=(fit.keypoints_3d + offset).astype(np.float32),
-                   camera=fit.camera.translated(offset))
-
-
-def _overlay(rgb: np.ndarray, colour: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    out = rgb.astype(np.float32).copy()
-    out[mask] = 0.4 * out[mask] + 0.6 * colour[mask]
-    edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-    out[edge] = (255, 64, 32)
-    return out.astype(np.uint8)
-
-
-def _renders(mesh: AvatarMesh, camera, rgb, size: int):
-    """Front (photo camera), side and back views, textured and shaded, plus the overlay.
-
-    Returns (name -> (H, W, 3) uint8 image, front mask (H, W) bool at the photo's size).
-    """
-    from avatar.render import camera_view, get_renderer, look_from
-
-    source, uv, faces = mesh.split_by_uv()
-    verts = mesh.vertices[source]
-    r = get_renderer()
-    view, xmag, ymag = camera_view(camera)
-    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
-    centre = (lo + hi) / 2
-    half = 0.55 * float(np.max(hi - lo))
-    square = (size, size)
-    (front, front_mask, _), side, back = r.render_views(
-        verts, faces, [(view, xmag, ymag, (camera.width, camera.height)),
-                       (look_from(centre, 90), half, half, square),
-                       (look_from(centre, 180), half, half, square)],
-        uv=uv, texture=mesh.texture)
-    shaded_front, shaded_side = r.render_views(
-        mesh.vertices, mesh.faces, [(look_from(centre, 0), half, half, square),
-                                    (look_from(centre, 90), half, half, square)], flat=False)
-    out = {"front": front, "overlay": _overlay(rgb, front, front_mask), "side": side[0],
-           "back": back[0], "front_shaded": shaded_front[0], "side_shaded": shaded_side[0]}
-    return out, front_mask
-
-
-def _face_renders(mesh: AvatarMesh, placed, size: int) -> dict:
-    """The fused head, textured, from the front, at 3/4 (45 degrees) and in profile (90), and
-    shaded from the front with the ``jawOpen`` morph target at weight 1 (if exported)."""
-    from avatar.render import get_renderer, look_from
-
-    source, uv, faces = mesh.split_by_uv()
-    lo, hi = placed.vertices.min(axis=0), placed.vertices.max(axis=0)
-    centre = (lo + hi) / 2
-    half = 0.6 * float(np.max(hi - lo))
-    square = (size, size)
-    r = get_renderer()
-    views = [(look_from(centre, yaw), half, half, square) for yaw in (0, 45, 90)]
-    out = {}
-    for label, (img, _, _) in zip(("face_front", "face_34", "face_profile"),
-                                  r.render_views(mesh.vertices[source], faces, views, uv=uv,
-                                                 texture=mesh.texture)):
-        out[label] = img
-    if "jawOpen" in mesh.morph_names:
-        opened = mesh.vertices + mesh.morph_deltas[list(mesh.morph_names).index("jawOpen")]
-        pair = r.render_views(mesh.vertices, mesh.faces, views[:1], flat=False) + \
-            r.render_views(opened, mesh.faces, views[:1], flat=False)
-        out["face_jaw_open"] = np.concatenate([p[0] for p in pair], axis=1)
-    return out
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avatar-body-model") as loader:
+        body_model = loader.submit(load_body_model)
+        detections = get_detector(config.detect).detect(photo.rgb, photo.alpha)
+        return detections, body_model.result()
 
 
 def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESETS["balanced"],
@@ -271,26 +208,14 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         AvatarError subclasses: InputError (unusable photo), NoPersonError, FitError,
         MeshError, OutputExistsError / OutputNotWritableError, RenderError, DependencyError.
     """
-    from avatar.body.model import load_body_model
-    from avatar.fitting.body import fit_body
-    from avatar.stages.io import load_image
-    from avatar.stages.plan import plan_scene
-    from avatar.body.rig import Skeleton, top_k_weights
-    from avatar.stages.texture import bake_texture
-    from avatar.geometry.mesh import mesh_checks
-    from avatar.stages.verify import silhouette_iou
+    from avatar.body.rig import Skeleton
+    from avatar.stages.fit import body_surface, fit_person, translate_fit
+    from avatar.stages.io import load_photo
+    from avatar.stages.plan import plan_build
+    from avatar.stages.texture import textured_mesh
+    from avatar.stages.verify import verify
 
-    timings: dict[str, float] = {}
-    started = time.perf_counter()
-    clock = [started]
-
-    def done(stage: str) -> None:
-        now = time.perf_counter()
-        timings[stage] = now - clock[0]
-        clock[0] = now
-        if progress is not None:
-            progress(stage, timings[stage])
-
+    clock = _StageClock(progress)
     if config.render.enabled:
         _import_renderer_in_background()
     is_path = not isinstance(source, np.ndarray)
@@ -298,133 +223,90 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     if out_dir is not None:
         _check_output(Path(out_dir), name, config, force, Path(source) if is_path else None)
 
-    image = load_image(source, max_pixels=config.input.max_pixels, min_side=config.input.min_side)
-    rgb, alpha = image.rgb, image.alpha
-    scale = min(1.0, config.input.max_side / max(image.height, image.width))
-    if scale < 1.0:
-        size = (round(image.width * scale), round(image.height * scale))
-        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-        alpha = None if alpha is None else cv2.resize(alpha, size, interpolation=cv2.INTER_AREA)
-    if alpha is not None:
-        transparent = float((alpha < 128).mean())
-        if not 0.02 <= transparent <= 0.98:
-            alpha = None  # a few transparent pixels are not a matte
-    done("load")
+    with clock("load"):
+        photo = load_photo(source, config.input)
+    with clock("detect"):
+        detections, model = _detect(photo, config)
+        person = detections.select(config.person)
+    with clock("plan"):
+        plan = plan_build(person, detections.image_size, config)
+    with clock("body_fit"):
+        fit = fit_person(model, person, config.fit)
 
-    # The body model (torch, anny; ~1.5 s on a cold start) loads while MediaPipe detects.
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avatar-body-model") as loader:
-        body_model = loader.submit(load_body_model)
-        detections = get_detector(config.detect).detect(rgb, alpha)
-        model = body_model.result()
-    person_index = config.person
-    person = detections.select(person_index)
-    chosen = detections.persons.index(person)
-    done("detect")
-
-    plan = plan_scene(person, detections.image_size, config.plan, config.detect.keypoint_visibility,
-                      available=_available_stages(config), disabled=_disabled_stages(config))
-    done("plan")
-
-    done("body_model")
-    fit = _ground(fit_body(model, person.keypoints, person.visibility, person.mask, config.fit),
-                  model)
-    done("body_fit")
-
-    body_face_part = model.vertex_bone[model.faces[:, 0]]
-    face_stage = face_model = None
+    face = face_model = None
     if plan.runs("face"):
-        from avatar.stages.face import run_face
         from avatar.face.model import load_face_model
+        from avatar.stages.face import run_face
 
-        face_model = load_face_model()
-        face_stage = run_face(rgb, person.face.landmarks, fit.camera,
-                              fit.bone_transforms[model.bone("head"), :3, 3], config.face,
-                              detail=plan.runs("face_detail"))
-        done("face")
-    surface = blend = None
+        with clock("face"):
+            face_model = load_face_model()
+            face = run_face(photo.rgb, person.face.landmarks, fit.camera,
+                            fit.bone_transforms[model.bone("head"), :3, 3], config.face,
+                            detail=plan.runs("face_detail"))
+
+    clothed = field = None
     if plan.runs("body_network"):
-        from avatar.stages.bodynet import (load_body_network, reconstruct_body,
-                                    transfer_skin_weights, transfer_surface_attributes)
+        from avatar.stages.bodynet import clothed_surface, load_body_network, rigged_surface
+        from avatar.stages.fuse import face_field
 
-        if face_stage is not None:
-            # The network's grid takes the face's occupancy over the face region.
-            from avatar.stages.fuse import FaceField, fuse_face
-
-            bj, bw = top_k_weights(model.skin_indices, model.skin_weights, 4)
-            closed = fuse_face(fit.body_vertices, model.faces, model.uv, model.face_uv,
-                               body_face_part, bj, bw, face_stage.placed,
-                               head_vertex=face_model.body_vertex, levels=0)
-            from avatar.face.model import EYE_CAVITY, MOUTH_CAVITY
-
-            pockets = np.zeros(len(model.faces), bool)
-            head_part = face_model.face_part[:len(face_model.body_face)]
-            pockets[face_model.body_face[np.isin(head_part, (EYE_CAVITY, MOUTH_CAVITY))]] = True
-            blend = FaceField(face_stage.placed, closed.vertices, closed.faces, filled=pockets)
-        network = load_body_network(config.body_network.network, config.body_network.threads)
-        surface = reconstruct_body(network, rgb, person.mask, fit.camera, fit.body_vertices,
-                                   model.faces, config.body_network, blend=blend)
-        done("body_network")
-        # The clothed surface stands on the ground (shoes and hems move the lowest point).
-        lift = np.array([0.0, -float(surface.vertices[:, 1].min()), 0.0])
-        fit = _translate(fit, lift)
-        if face_stage is not None:
-            import dataclasses
-
-            face_stage = dataclasses.replace(face_stage,
-                                             placed=face_stage.placed.translated(lift))
-        vertices, faces = (surface.vertices + lift).astype(np.float32), surface.faces
-        joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
-                                                model.skin_indices, model.skin_weights,
-                                                model.num_bones)
-        uv, face_uv, face_part = transfer_surface_attributes(
-            vertices, faces, fit.vertices, model.faces, model.uv, model.face_uv, body_face_part)
-        done("rig")
+        with clock("body_network"):
+            if face is not None:  # the network's grid takes the face's occupancy there
+                field = face_field(body_surface(fit, model, naked=True), face.placed, face_model)
+            network = load_body_network(config.body_network.network, config.body_network.threads)
+            clothed = clothed_surface(network, photo.rgb, person.mask, fit, model.faces,
+                                      config.body_network, blend=field)
+            fit = translate_fit(fit, clothed.lift)
+            face = None if face is None else face.translated(clothed.lift)
+        with clock("rig"):
+            surface = rigged_surface(clothed.vertices, clothed.faces, fit, model)
     else:
-        vertices, faces, uv, face_uv = fit.vertices, model.faces, model.uv, model.face_uv
-        joints, weights = top_k_weights(model.skin_indices, model.skin_weights, 4)
-        face_part = body_face_part
-    fusion, morph_names, morph_deltas = None, (), None
-    if face_stage is not None:
-        from avatar.stages.fuse import SNAP_DISTANCE, fuse_face
+        surface = body_surface(fit, model)
 
-        head_vertex = face_model.body_vertex if surface is None else None
-        # The fitted body's mesh takes the face by vertex index; a surface of the body network
-        # already follows it (FaceField). Either is refined and snapped (within a grid cell of
-        # the network's surface) only to carry the detail, if any.
-        detail = face_stage.detail is not None
-        fusion = fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights,
-                           face_stage.placed, head_vertex=head_vertex,
-                           levels=2 * detail,
-                           snap_distance=SNAP_DISTANCE if surface is None else surface.voxel_m,
-                           coarse=surface is None, snap=detail)
-        vertices, faces, uv, face_uv = fusion.vertices, fusion.faces, fusion.uv, fusion.face_uv
-        face_part, joints, weights = fusion.face_part, fusion.joints, fusion.weights
-        morph_names, morph_deltas = fusion.morph_names, fusion.morph_deltas
-        done("fuse")
-    skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
-                        transforms=fit.bone_transforms)
-    texture = bake_texture(rgb, person.mask, vertices, faces, uv, face_uv, face_part, fit.camera,
-                           head_part=model.bone("head"), config=config.texture)
-    mesh = AvatarMesh(vertices=vertices, faces=faces, uv=texture.uv,
-                      face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
-                      joints=joints, weights=weights, morph_names=morph_names,
-                      morph_deltas=morph_deltas)
-    done("texture")
+    fusion = None
+    if face is not None:
+        from avatar.stages.fuse import fuse_into_body, fuse_into_network
 
-    checks = mesh_checks(mesh.vertices, mesh.faces)
-    if not (checks["finite"] and checks["watertight"] and checks["faces"] > 0):
-        raise MeshError(f"the avatar mesh failed its checks ({checks}); nothing was written")
-    renders, front_mask = {}, None
-    if config.render.enabled:
-        renders, front_mask = _renders(mesh, fit.camera, rgb, config.render.size)
-        if face_stage is not None:
-            renders.update(_face_renders(mesh, face_stage.placed, config.render.size))
-    iou = silhouette_iou(front_mask, person.mask) if front_mask is not None else None
-    done("verify")
+        with clock("fuse"):
+            fusion = (fuse_into_body(surface, face.placed, face_model.body_vertex)
+                      if clothed is None else
+                      fuse_into_network(surface, face.placed, clothed.info.voxel_m))
+            surface = fusion.surface
 
-    report = {
+    with clock("texture"):
+        skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
+                            transforms=fit.bone_transforms)
+        mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton, fit.camera,
+                                      head_part=model.bone("head"), config=config.texture)
+    with clock("verify"):
+        verification = verify(mesh, fit.camera, photo.rgb, person.mask,
+                              None if face is None else face.placed, config.render)
+
+    report = _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion,
+                     field, texture, verification, len(skeleton.names))
+    with clock("export"):
+        files = encode_outputs(mesh, verification.renders, report, name, config)
+    report["timings_s"] = dict(clock.timings, total=clock.total())
+    report["peak_rss_mb"] = peak_rss_mb()
+    files[f"{name}.report.json"] = json.dumps(report, indent=2).encode()
+    outputs = {}
+    if out_dir is not None:
+        from avatar.stages.export import write_files
+
+        outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
+    return BuildResult(mesh=mesh, report=report, renders=verification.renders, outputs=outputs,
+                       files=files, fit=fit, mask=person.mask, face=face, plan=plan)
+
+
+def _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion, field,
+            texture, verification, joints: int) -> dict:
+    """The build's ``report.json`` (all but the timings and memory, added last)."""
+    image, rgb = photo.image, photo.rgb
+    face_report = None
+    if face is not None:
+        extra = {} if field is None else {"network_field_points": field.points,
+                                          "network_field_seconds": round(field.seconds, 4)}
+        face_report = dict(face.report(), fusion=dict(fusion.stats, **extra))
+    return {
         "avatar": {"name": name, "preset": config.preset},
         "input": {"path": str(image.path) if image.path else None, "format": image.format,
                   "mode": image.mode, "size": [image.height, image.width],
@@ -433,7 +315,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                   "alpha_mask": detections.mask_source == "alpha"},
         "detections": {
             "persons": len(detections.persons), "faces": len(detections.faces),
-            "chosen_person": chosen, "person_requested": person_index,
+            "chosen_person": detections.persons.index(person), "person_requested": config.person,
             "person_boxes": [p.box.round(1).tolist() for p in detections.persons],
             "face_landmarks": person.face is not None and person.face.landmarks is not None,
             "visible_keypoints": int((person.visibility >= config.detect.keypoint_visibility).sum()),
@@ -443,34 +325,19 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                 "camera": {"model": "orthographic", "scale_px_per_m": fit.camera.scale,
                            "cx": fit.camera.cx, "cy": fit.camera.cy},
                 "losses": fit.losses, "iterations": fit.iterations},
-        "body_network": None if surface is None else dict(
-            surface.report(), network=config.body_network.network,
+        "body_network": None if clothed is None else dict(
+            clothed.report(), network=config.body_network.network,
             sha256=_network_sha(config.body_network.network)),
-        "face": None if face_stage is None else dict(
-            face_stage.report(), fusion=dict(
-                fusion.stats, **({} if blend is None else
-                                 {"network_field_points": blend.points,
-                                  "network_field_seconds": round(blend.seconds, 4)}))),
+        "face": face_report,
         "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction},
-        "mesh": checks,
-        "skeleton": {"joints": len(skeleton.names), "influences": 4},
-        "verify": {"silhouette_iou": iou, "keypoints": fit.keypoint_error()},
+        "mesh": verification.checks,
+        "skeleton": {"joints": joints, "influences": 4},
+        "verify": {"silhouette_iou": verification.silhouette_iou,
+                   "keypoints": fit.keypoint_error()},
         "units": "metres, +Y up, facing +Z",
         "config": config.to_dict(),
         "versions": _versions(),
     }
-    files = encode_outputs(mesh, renders, report, name, config)
-    done("export")
-    report["timings_s"] = dict(timings, total=time.perf_counter() - started)
-    report["peak_rss_mb"] = _peak_rss_mb()
-    files[f"{name}.report.json"] = json.dumps(report, indent=2).encode()
-    outputs = {}
-    if out_dir is not None:
-        from avatar.stages.export import write_files
-
-        outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
-    return BuildResult(mesh=mesh, report=report, renders=renders, outputs=outputs, files=files,
-                       fit=fit, mask=person.mask, face=face_stage)
 
 
 def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,

@@ -1,12 +1,45 @@
-"""Records passed between stages."""
+"""Records passed between stages: the avatar's surface while it is built, and the mesh as
+exported. Frames and units as :mod:`avatar.geometry.frames` fixes them (world metres, +Y up,
+facing +Z)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from avatar.body.rig import Skeleton
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
+class Surface:
+    """The avatar's surface between the stages: geometry, UV layout, body parts and skinning.
+
+    Attributes:
+        vertices: (V, 3) float32 world metres, in the bind pose (the fitted pose).
+        faces: (F, 3) int64, counter-clockwise seen from outside; closed and edge-manifold.
+        uv: (T, 2) float32 texture coordinates, v up (OpenGL, as the body model ships them).
+        face_uv: (F, 3) int64 into ``uv`` per face corner.
+        face_part: (F,) int body-part label (a bone index of the body model) per face.
+        joints: (V, 4) int joint indices per vertex; weights: (V, 4) float32, rows summing to 1.
+        morph_names: names of the morph targets (facial actions), T of them (may be empty).
+        morph_deltas: (T, V, 3) float32 metres, each target's vertex offsets at weight 1, or
+            None when T = 0.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    face_uv: np.ndarray
+    face_part: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    morph_names: tuple = field(default_factory=tuple)
+    morph_deltas: np.ndarray | None = None
+
+    def translated(self, offset: np.ndarray) -> "Surface":
+        """The same surface moved by ``offset`` (3,) metres."""
+        return replace(self, vertices=(self.vertices + np.asarray(offset)).astype(np.float32))
 
 
 @dataclass(frozen=True)

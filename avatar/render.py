@@ -1,6 +1,6 @@
 """Headless verification renders through pyrender (EGL on Mesa's software renderer).
 
-``PYOPENGL_PLATFORM`` must be chosen before OpenGL is first imported; :func:`_pyrender`
+``PYOPENGL_PLATFORM`` must be chosen before OpenGL is first imported; :func:`pyrender_module`
 sets it to ``egl`` unless the user chose a platform already, then imports pyrender lazily.
 """
 
@@ -15,7 +15,12 @@ from avatar.errors import RenderError
 
 
 @functools.lru_cache(maxsize=1)
-def _pyrender():
+def pyrender_module():
+    """The ``pyrender`` module, imported on first use with EGL as the default OpenGL platform.
+
+    Raises:
+        RenderError: pyrender (or its EGL libraries) cannot be imported.
+    """
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     try:
         import pyrender
@@ -33,7 +38,7 @@ class Renderer:
     """
 
     def __init__(self) -> None:
-        pyrender = _pyrender()
+        pyrender = pyrender_module()
         try:
             self._r = pyrender.OffscreenRenderer(64, 64)
         except (RuntimeError, OSError, ValueError, AttributeError, ImportError) as exc:
@@ -74,7 +79,7 @@ class Renderer:
         Returns:
             list of (colour, mask, depth), one per view.
         """
-        pyrender = _pyrender()
+        pyrender = pyrender_module()
         import trimesh
         from PIL import Image
 
@@ -105,15 +110,16 @@ class Renderer:
             scene.set_pose(light_node, view)
             self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
             colour, depth = self._r.render(scene, flags=flags)
-            out.append((_linear_to_srgb(colour[..., :3]), depth > 0, depth))
+            out.append((linear_to_srgb(colour[..., :3]), depth > 0, depth))
         return out
 
 
 _SRGB = np.clip(255.0 * (np.arange(256) / 255.0) ** (1 / 2.2), 0, 255).astype(np.uint8)
 
 
-def _linear_to_srgb(colour: np.ndarray) -> np.ndarray:
-    """pyrender decodes sRGB textures to linear light and writes linear values; re-encode."""
+def linear_to_srgb(colour: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 linear framebuffer values -> uint8 sRGB (pyrender decodes sRGB textures
+    to linear light and writes linear values; this re-encodes them, gamma 2.2)."""
     return _SRGB[colour]
 
 

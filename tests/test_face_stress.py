@@ -58,6 +58,7 @@ def test_face_stage_on_500_degraded_heads():
     from avatar.face.model import load_face_model
     from avatar.geometry.camera import Camera
     from avatar.fitting.face import similarity_start
+    from avatar.records import Surface
     from avatar.stages.fuse import fuse_face
     from avatar.pipeline import get_detector
     from avatar.geometry.grid import is_clean
@@ -97,9 +98,9 @@ def test_face_stage_on_500_degraded_heads():
         f = np.asarray(sphere.faces, np.int64)
         weights = np.zeros((len(v), 4), np.float32)
         weights[:, 0] = 1
-        fused = fuse_face(v, f, np.zeros((1, 2), np.float32), np.zeros_like(f),
-                          np.zeros(len(f), np.int64), np.zeros((len(v), 4), np.uint16), weights,
-                          placed, levels=1)
+        fused = fuse_face(Surface(v, f, np.zeros((1, 2), np.float32), np.zeros_like(f),
+                                  np.zeros(len(f), np.int64), np.zeros((len(v), 4), np.uint16),
+                                  weights), placed, levels=1).surface
         assert is_clean(fused.vertices, fused.faces), (seed, case)
         assert np.isfinite(fused.morph_deltas).all()
         outcomes[(case, "ok")] += 1

@@ -10,6 +10,7 @@ from avatar.config import FaceConfig
 from avatar.face.model import load_face_model
 from avatar.face.params import FaceParams
 from avatar.geometry.camera import Camera
+from avatar.records import Surface
 from avatar.stages.fuse import _blend_skin, fuse_face, place_face, region_weights
 from avatar.geometry.subdivide import refine
 from avatar.body.rig import top_k_weights
@@ -100,8 +101,9 @@ def test_fusion_into_the_body_mesh(fm, body_model, body):
                  width=500, height=500)
     placed = place_face(fm, _face_params(fm, 200.0), cam, head, FaceConfig())
     part = body_model.vertex_bone[body_model.faces[:, 0]]
-    fused = fuse_face(v, body_model.faces, body_model.uv, body_model.face_uv, part, joints,
-                      weights, placed, head_vertex=fm.body_vertex, levels=1)
+    fused = fuse_face(Surface(v, body_model.faces, body_model.uv, body_model.face_uv, part,
+                              joints, weights), placed, head_vertex=fm.body_vertex,
+                      levels=1).surface
     assert is_clean(fused.vertices, fused.faces)
     assert signed_volume(fused.vertices, fused.faces) > 0
     np.testing.assert_allclose(fused.weights.sum(axis=1), 1.0, atol=1e-6)
@@ -135,8 +137,9 @@ def test_fusion_by_closest_points_on_another_surface(fm):
     joints = np.zeros((len(v), 4), np.uint16)
     weights = np.zeros((len(v), 4), np.float32)
     weights[:, 0] = 1
-    fused = fuse_face(v, f, uv, np.zeros_like(f), np.zeros(len(f), np.int64), joints, weights,
-                      placed, head_vertex=None, levels=1)
+    fusion = fuse_face(Surface(v, f, uv, np.zeros_like(f), np.zeros(len(f), np.int64), joints,
+                               weights), placed, head_vertex=None, levels=1)
+    fused = fusion.surface
     assert is_clean(fused.vertices, fused.faces)
-    assert fused.stats["region_vertices"] > 0
+    assert fusion.stats["region_vertices"] > 0
     np.testing.assert_allclose(fused.weights.sum(axis=1), 1.0, atol=1e-6)

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from avatar.errors import BodyNetworkError, MeshError
+from avatar.records import Surface
 from avatar.registry import available, checked_file, entry, onnx_session
 
 #: Signed distances are clipped to this many metres and divided by it (so in [-1, 1]).
@@ -494,6 +495,69 @@ def _surface(values: np.ndarray, lo: np.ndarray, h: float, norm: Normaliser, max
         sub, step = sub[::2, ::2, ::2], 2 * step
     raise BodyNetworkError(f"the body network's surface could not be simplified to about "
                            f"{max_faces} faces without breaking it; raise max_faces")
+
+
+@dataclass(frozen=True, eq=False)
+class ClothedSurface:
+    """What the body-network stage made.
+
+    Attributes:
+        vertices: (V, 3) float32 world metres, standing on y = 0; faces: (F, 3) int64 (one
+            watertight, edge-manifold component, outward normals).
+        lift: (3,) metres the surface was moved to stand on the ground (shoes and hems move the
+            lowest point): the fit and the face move with it.
+        info: the network's :class:`BodySurface` (queries, resolution, timings; its vertices
+            are in the frame before the lift).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    lift: np.ndarray
+    info: BodySurface
+
+    def report(self) -> dict:
+        return self.info.report()
+
+
+def clothed_surface(network, rgb: np.ndarray, mask: np.ndarray, fit, faces: np.ndarray, config,
+                    blend=None) -> ClothedSurface:
+    """The body-network stage: the clothed surface from the photo and the fit, grounded.
+
+    Args:
+        network: from :func:`load_body_network`. rgb: (H, W, 3) uint8 photo; mask: (H, W) bool.
+        fit: the :class:`~avatar.fitting.body.BodyFit` (world frame, grounded).
+        faces: (F, 3) the body model's faces (of ``fit.body_vertices``).
+        config: :class:`~avatar.config.BodyNetConfig`.
+        blend: a field blended into the grid (:func:`avatar.stages.fuse.face_field`), or None.
+
+    Raises:
+        BodyNetworkError: no surface, or not one clean component.
+    """
+    info = reconstruct_body(network, rgb, mask, fit.camera, fit.body_vertices, faces, config,
+                            blend=blend)
+    lift = np.array([0.0, -float(info.vertices[:, 1].min()), 0.0])
+    return ClothedSurface(vertices=(info.vertices + lift).astype(np.float32), faces=info.faces,
+                          lift=lift, info=info)
+
+
+def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model) -> Surface:
+    """The rig stage of a new surface: skin weights, UVs and body parts carried over from the
+    fitted body (:func:`transfer_skin_weights`, :func:`transfer_surface_attributes`).
+
+    Args:
+        vertices: (V, 3) float32 world metres, faces: (F, 3) int64: the surface, in the same
+            pose and frame as ``fit.vertices``.
+        fit: the :class:`~avatar.fitting.body.BodyFit`; model: its
+            :class:`~avatar.body.model.BodyModel`.
+    """
+    joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
+                                            model.skin_indices, model.skin_weights,
+                                            model.num_bones)
+    uv, face_uv, face_part = transfer_surface_attributes(
+        vertices, faces, fit.vertices, model.faces, model.uv, model.face_uv,
+        model.vertex_bone[model.faces[:, 0]])
+    return Surface(vertices=vertices, faces=faces, uv=uv, face_uv=face_uv, face_part=face_part,
+                   joints=joints, weights=weights)
 
 
 # ----------------------------------------------------------------------------------------------

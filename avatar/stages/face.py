@@ -1,14 +1,15 @@
 """The face stage of ``avatar build``: crop -> regressor -> landmark fit -> detail -> placement.
 
-Each step is optional in the way the scene plan says (:mod:`avatar.stages.plan`): without a regressor
-installed the fit starts from the mean head aligned to the landmarks; without detail (small
-face, no detail network) the fused face is the fitted head's coarse surface.
+Which steps run is the scene plan's decision (:mod:`avatar.stages.plan`); within the stage,
+without a regressor installed (or a crop mostly outside the photo) the fit starts from the mean
+head aligned to the landmarks; without detail the fused face is the fitted head's coarse
+surface.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -38,6 +39,10 @@ class FaceStage:
     landmarks: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
     notes: dict = field(default_factory=dict)
+
+    def translated(self, offset: np.ndarray) -> "FaceStage":
+        """The same stage with the placed face moved by ``offset`` (3,) metres."""
+        return replace(self, placed=self.placed.translated(offset))
 
     def report(self) -> dict:
         out = {"fit": self.fit.report(), "crop_inside": round(self.crop_inside, 3),
@@ -73,7 +78,8 @@ def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.nda
         camera: the build's :class:`avatar.fitting.body.Camera` (its scale is shared).
         head_origin: (3,) world metres, the fitted body's head joint.
         config: :class:`~avatar.config.FaceConfig`.
-        detail: the plan allows the detail step.
+        detail: run the detail step: the plan's decision (it checked the configuration, the
+            face's size in pixels and that a detail network is installed).
 
     Returns:
         :class:`FaceStage`.
@@ -110,7 +116,7 @@ def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.nda
     fit = fit_face(model, landmarks, start, config, scale=camera.scale)
     done("fit")
     surface = None
-    if detail and config.detail and detail_available(config):
+    if detail:
         from avatar.face.detail import detail_surface, load_detail_network
 
         head = model.vertices(fit.params.identity[None], fit.params.expression[None],
@@ -118,8 +124,6 @@ def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.nda
         surface = detail_surface(load_detail_network(config.detail_network), rgb, fit.params,
                                  head)
         done("detail")
-    elif detail and config.detail:
-        notes["detail"] = "no face detail network installed"
     placed = place_face(model, fit.params, camera, head_origin, config, surface)
     done("place")
     return FaceStage(fit=fit, start_params=start, detail=surface, placed=placed,

@@ -38,6 +38,7 @@ from avatar.errors import MeshError
 from avatar.geometry.mesh import face_normals
 from avatar.geometry.sampling import smoothstep
 from avatar.geometry.subdivide import refine
+from avatar.records import Surface
 from avatar.face.model import EYE_CAVITY, MOUTH_CAVITY, SKIN, FaceModel
 from avatar.face.params import FaceParams
 
@@ -86,25 +87,16 @@ class PlacedFace:
 
 
 @dataclass(frozen=True, eq=False)
-class FusedSurface:
-    """The avatar surface with the face fused in (world frame, metres).
+class Fusion:
+    """The avatar surface with the face fused in, and what the fusion did.
 
     Attributes:
-        vertices (V, 3) float32, faces (F, 3) int64, uv (T, 2) float32, face_uv (F, 3) int64,
-        face_part (F,) per-face body part, joints (V, 4) uint16, weights (V, 4) float32 (rows
-        sum to 1), morph_names (T,), morph_deltas (T, V, 3) float32.
-        stats: what the fusion did (moved vertices, distances in mm, refined faces, seconds).
+        surface: the fused :class:`~avatar.records.Surface` (world metres; joints uint16; the
+            facial actions of the :class:`PlacedFace` as morph targets).
+        stats: moved vertices, distances in mm, refined faces, seconds.
     """
 
-    vertices: np.ndarray
-    faces: np.ndarray
-    uv: np.ndarray
-    face_uv: np.ndarray
-    face_part: np.ndarray
-    joints: np.ndarray
-    weights: np.ndarray
-    morph_names: tuple
-    morph_deltas: np.ndarray
+    surface: Surface
     stats: dict = field(default_factory=dict)
 
 
@@ -270,16 +262,49 @@ def _on_head(points: np.ndarray, face: PlacedFace):
     return dist, cp, tri_idx, bary, face.pocket[fi]
 
 
-def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: PlacedFace,
-              head_vertex: np.ndarray | None = None, levels: int = 1,
-              snap_distance: float = SNAP_DISTANCE, coarse: bool = True,
-              snap: bool = True) -> FusedSurface:
-    """Fuse a placed face into an avatar surface (see the module docstring).
+def fuse_into_body(body: Surface, face: PlacedFace, head_vertex: np.ndarray) -> Fusion:
+    """Fuse the face into the fitted body's own mesh (a face close-up, an upper-body photo).
+
+    The body's vertices *are* face-model vertices (``head_vertex``, by index): the face region
+    takes the placed head's shape; with a detailed face the region is refined twice and
+    snapped onto it.
+    """
+    detail = face.detail_vertices is not None
+    return fuse_face(body, face, head_vertex=head_vertex, levels=2 * detail,
+                     snap_distance=SNAP_DISTANCE, coarse=True, snap=detail)
+
+
+def fuse_into_network(surface: Surface, face: PlacedFace, voxel_m: float) -> Fusion:
+    """Fuse the face into the body network's surface, which already follows it
+    (:class:`FaceField`): the attributes (morph targets) are made, and with a detailed face
+    the region is refined twice and snapped within one grid cell (``voxel_m`` metres)."""
+    detail = face.detail_vertices is not None
+    return fuse_face(surface, face, head_vertex=None, levels=2 * detail,
+                     snap_distance=voxel_m, coarse=False, snap=detail)
+
+
+def face_field(body: Surface, face: PlacedFace, model: FaceModel) -> "FaceField":
+    """The face as an occupancy field for the body network's grid (:class:`FaceField`).
 
     Args:
-        vertices: (V, 3) world metres; faces: (F, 3) int64, closed and edge-manifold.
-        uv, face_uv: the surface's texture coordinates ((T, 2), (F, 3)); face_part: (F,) ints.
-        joints, weights: (V, 4) skin influences.
+        body: the fitted naked body's surface (its vertices are face-model vertices by index).
+        face: the placed face. model: the face model (its correspondence to the body).
+    """
+    closed = fuse_face(body, face, head_vertex=model.body_vertex, levels=0).surface
+    pockets = np.zeros(len(body.faces), bool)
+    head_part = model.face_part[:len(model.body_face)]
+    pockets[model.body_face[np.isin(head_part, (EYE_CAVITY, MOUTH_CAVITY))]] = True
+    return FaceField(face, closed.vertices, closed.faces, filled=pockets)
+
+
+def fuse_face(surface: Surface, face: PlacedFace, head_vertex: np.ndarray | None = None,
+              levels: int = 1, snap_distance: float = SNAP_DISTANCE, coarse: bool = True,
+              snap: bool = True) -> Fusion:
+    """Fuse a placed face into an avatar surface (see the module docstring); the pipeline
+    calls it through :func:`fuse_into_body`, :func:`fuse_into_network` and :func:`face_field`.
+
+    Args:
+        surface: the avatar's :class:`~avatar.records.Surface` (closed, edge-manifold).
         face: from :func:`place_face`.
         head_vertex: (Vh,) int64 avatar vertex of each face-model head vertex when the surface
             is the fitted body's own mesh (:attr:`FaceModel.body_vertex`), else None (closest
@@ -293,18 +318,18 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
         snap: step 4 (False: the surface keeps its shape; only the attributes are made).
 
     Returns:
-        :class:`FusedSurface`.
+        :class:`Fusion`.
 
     Raises:
         MeshError: the fused surface is not finite (nothing is returned half-made).
     """
     t0 = time.perf_counter()
-    v = np.array(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    uv = np.asarray(uv, np.float32)
-    face_uv = np.asarray(face_uv, np.int64)
-    face_part = np.asarray(face_part)
-    joints, weights = np.asarray(joints), np.asarray(weights, np.float32)
+    v = np.array(surface.vertices, np.float64)
+    f = np.asarray(surface.faces, np.int64)
+    uv = np.asarray(surface.uv, np.float32)
+    face_uv = np.asarray(surface.face_uv, np.int64)
+    face_part = np.asarray(surface.face_part)
+    joints, weights = np.asarray(surface.joints), np.asarray(surface.weights, np.float32)
     lo = face.vertices.min(axis=0) - 2 * SNAP_DISTANCE
     hi = face.vertices.max(axis=0) + 2 * SNAP_DISTANCE
 
@@ -399,10 +424,11 @@ def fuse_face(vertices, faces, uv, face_uv, face_part, joints, weights, face: Pl
              "snap_mm": _mm_stats(snap_d[w > 1e-6]), "snap_reverted": reverted,
              "detail": face.detail_vertices is not None,
              "seconds": round(time.perf_counter() - t0, 4)}
-    return FusedSurface(vertices=v.astype(np.float32), faces=f, uv=uv.astype(np.float32),
-                        face_uv=face_uv, face_part=face_part, joints=joints.astype(np.uint16),
-                        weights=weights.astype(np.float32), morph_names=face.morph_names,
-                        morph_deltas=deltas, stats=stats)
+    fused = Surface(vertices=v.astype(np.float32), faces=f, uv=uv.astype(np.float32),
+                    face_uv=face_uv, face_part=face_part, joints=joints.astype(np.uint16),
+                    weights=weights.astype(np.float32), morph_names=face.morph_names,
+                    morph_deltas=deltas)
+    return Fusion(surface=fused, stats=stats)
 
 
 def _snap_without_folds(v: np.ndarray, f: np.ndarray, target: np.ndarray, w: np.ndarray,

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from PIL import ExifTags, Image, ImageFile, ImageOps
 
+from avatar.config import InputConfig
 from avatar.errors import (
     CorruptImageError,
     ImageNotFoundError,
@@ -98,6 +99,47 @@ class LoadedImage:
     def width(self) -> int:
         """Number of columns ``W``."""
         return int(self.rgb.shape[1])
+
+
+@dataclass(frozen=True, eq=False)
+class Photo:
+    """The photo as the build processes it.
+
+    Attributes:
+        image: the :class:`LoadedImage` as decoded (original size).
+        rgb: (H, W, 3) uint8 RGB, downscaled so that its longer side is at most
+            :attr:`~avatar.config.InputConfig.max_side`.
+        alpha: (H, W) uint8 the alpha matte at that size, or None (no alpha, or one with so few
+            or so many transparent pixels that it is not a matte).
+    """
+
+    image: LoadedImage
+    rgb: np.ndarray
+    alpha: np.ndarray | None
+
+
+def load_photo(source: str | os.PathLike[str] | np.ndarray, config: InputConfig = InputConfig()
+               ) -> Photo:
+    """The load stage: :func:`load_image`, then downscaled to the processing size.
+
+    An alpha channel counts as a matte only when 2-98 % of its pixels are transparent (a few
+    transparent pixels are an editing artefact, not a cut-out person).
+
+    Raises:
+        InputError subclasses, as :func:`load_image`.
+    """
+    image = load_image(source, max_pixels=config.max_pixels, min_side=config.min_side)
+    rgb, alpha = image.rgb, image.alpha
+    scale = min(1.0, config.max_side / max(image.height, image.width))
+    if scale < 1.0:
+        size = (round(image.width * scale), round(image.height * scale))
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        alpha = None if alpha is None else cv2.resize(alpha, size, interpolation=cv2.INTER_AREA)
+    if alpha is not None:
+        transparent = float((alpha < 128).mean())
+        if not 0.02 <= transparent <= 0.98:
+            alpha = None
+    return Photo(image=image, rgb=rgb, alpha=alpha)
 
 
 def load_image(

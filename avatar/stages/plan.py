@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avatar.config import PlanConfig
+from avatar.config import BuildConfig, PlanConfig
 from avatar.stages.detect import POSE_LANDMARKS, Person
 
 _IDX = {name: i for i, name in enumerate(POSE_LANDMARKS)}
@@ -146,3 +146,39 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
         stages.append(Stage(name, True, "always"))
     return ScenePlan(framing=framing, view=view, face_visible=face_visible,
                      face_height_px=float(face_h), stages=tuple(stages))
+
+
+def installed_stages(config: BuildConfig) -> frozenset[str]:
+    """The optional model stages whose models are installed for this config: "body_network",
+    "face" (the face model file) and "face_detail" (the detail network)."""
+    from avatar.face.model import MODEL_PATH
+    from avatar.stages.bodynet import available_networks
+    from avatar.stages.face import detail_available
+
+    out = set()
+    if config.body_network.network in available_networks():
+        out.add("body_network")
+    if MODEL_PATH.is_file():
+        out.add("face")
+    if detail_available(config.face):
+        out.add("face_detail")
+    return frozenset(out)
+
+
+def disabled_stages(config: BuildConfig) -> frozenset[str]:
+    """The optional stages the configuration switches off."""
+    out = set()
+    if not config.body_network.enabled:
+        out.add("body_network")
+    if not config.face.enabled:
+        out.update(("face", "face_detail"))
+    if not config.face.detail:
+        out.add("face_detail")
+    return frozenset(out)
+
+
+def plan_build(person: Person, image_size: tuple[int, int], config: BuildConfig) -> ScenePlan:
+    """The plan of one build: :func:`plan_scene` with what this config switches off and what
+    is installed. The plan alone decides which stages run; the stages do not check again."""
+    return plan_scene(person, image_size, config.plan, config.detect.keypoint_visibility,
+                      available=installed_stages(config), disabled=disabled_stages(config))

@@ -16,7 +16,9 @@ import cv2
 import numpy as np
 
 from avatar.config import TextureConfig
+from avatar.body.rig import Skeleton
 from avatar.geometry.raster import depth_buffer, rasterize
+from avatar.records import AvatarMesh, Surface
 
 
 @dataclass(frozen=True)
@@ -171,3 +173,22 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     gl_uv = np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1).astype(np.float32)
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=float(seen.mean()),
                    seconds=time.perf_counter() - start)
+
+
+def textured_mesh(rgb: np.ndarray, mask: np.ndarray, surface: Surface, skeleton: Skeleton,
+                  camera, head_part: int | None = None,
+                  config: TextureConfig = TextureConfig()) -> tuple[AvatarMesh, Texture]:
+    """The texture stage: the photo baked into the surface's UV layout (:func:`bake_texture`),
+    and the avatar mesh as exported (UVs in glTF's convention, v down).
+
+    Returns:
+        (:class:`~avatar.records.AvatarMesh`, :class:`Texture`).
+    """
+    texture = bake_texture(rgb, mask, surface.vertices, surface.faces, surface.uv,
+                           surface.face_uv, surface.face_part, camera, head_part=head_part,
+                           config=config)
+    mesh = AvatarMesh(vertices=surface.vertices, faces=surface.faces, uv=texture.uv,
+                      face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
+                      joints=surface.joints, weights=surface.weights,
+                      morph_names=surface.morph_names, morph_deltas=surface.morph_deltas)
+    return mesh, texture

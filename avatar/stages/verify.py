@@ -1,13 +1,127 @@
-"""Checks of a built avatar: mesh invariants, silhouette agreement, keypoint reprojection."""
+"""The verify stage: the avatar checked and seen as a user sees it.
+
+Mesh invariants (:func:`avatar.geometry.mesh.mesh_checks`: closed, edge-manifold, finite),
+pyrender renders of the textured and shaded avatar (front through the photo's camera, side,
+back; with a face, the head from the front, at 3/4 and in profile) and the silhouette
+agreement of the front render with the person's mask.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
+import cv2
 import numpy as np
 
-from avatar.geometry.mesh import mesh_checks  # noqa: F401 - the verify stage reports it
+from avatar.config import RenderConfig
+from avatar.errors import MeshError
+from avatar.geometry.mesh import mesh_checks
+from avatar.records import AvatarMesh
 
 
 def silhouette_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two (H, W) bool masks (1.0 when both are empty)."""
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+@dataclass(frozen=True, eq=False)
+class Verification:
+    """What the verify stage found.
+
+    Attributes:
+        checks: :func:`~avatar.geometry.mesh.mesh_checks` of the avatar.
+        renders: name -> (H, W, 3) uint8 image (empty when renders are off).
+        silhouette_iou: of the front render against the person's mask, or None (no renders).
+    """
+
+    checks: dict
+    renders: dict = field(default_factory=dict)
+    silhouette_iou: float | None = None
+
+
+def verify(mesh: AvatarMesh, camera, rgb: np.ndarray, mask: np.ndarray, placed_face=None,
+           config: RenderConfig = RenderConfig()) -> Verification:
+    """Check the avatar and render it.
+
+    Args:
+        mesh: the avatar. camera: the build's camera (:class:`~avatar.geometry.camera.Camera`).
+        rgb: (H, W, 3) uint8 the processed photo; mask: (H, W) bool the person's mask.
+        placed_face: the :class:`~avatar.stages.fuse.PlacedFace` (face renders), or None.
+        config: :class:`~avatar.config.RenderConfig`.
+
+    Raises:
+        MeshError: the mesh is not finite, closed and non-empty (nothing may be written).
+        RenderError: the renderer failed.
+    """
+    checks = mesh_checks(mesh.vertices, mesh.faces)
+    if not (checks["finite"] and checks["watertight"] and checks["faces"] > 0):
+        raise MeshError(f"the avatar mesh failed its checks ({checks}); nothing was written")
+    if not config.enabled:
+        return Verification(checks=checks)
+    renders, front_mask = _renders(mesh, camera, rgb, config.size)
+    if placed_face is not None:
+        renders.update(_face_renders(mesh, placed_face, config.size))
+    return Verification(checks=checks, renders=renders,
+                        silhouette_iou=silhouette_iou(front_mask, mask))
+
+
+def _overlay(rgb: np.ndarray, colour: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    out = rgb.astype(np.float32).copy()
+    out[mask] = 0.4 * out[mask] + 0.6 * colour[mask]
+    edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    out[edge] = (255, 64, 32)
+    return out.astype(np.uint8)
+
+
+def _renders(mesh: AvatarMesh, camera, rgb, size: int):
+    """Front (photo camera), side and back views, textured and shaded, plus the overlay.
+
+    Returns (name -> (H, W, 3) uint8 image, front mask (H, W) bool at the photo's size).
+    """
+    from avatar.render import camera_view, get_renderer, look_from
+
+    source, uv, faces = mesh.split_by_uv()
+    verts = mesh.vertices[source]
+    r = get_renderer()
+    view, xmag, ymag = camera_view(camera)
+    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    centre = (lo + hi) / 2
+    half = 0.55 * float(np.max(hi - lo))
+    square = (size, size)
+    (front, front_mask, _), side, back = r.render_views(
+        verts, faces, [(view, xmag, ymag, (camera.width, camera.height)),
+                       (look_from(centre, 90), half, half, square),
+                       (look_from(centre, 180), half, half, square)],
+        uv=uv, texture=mesh.texture)
+    shaded_front, shaded_side = r.render_views(
+        mesh.vertices, mesh.faces, [(look_from(centre, 0), half, half, square),
+                                    (look_from(centre, 90), half, half, square)], flat=False)
+    out = {"front": front, "overlay": _overlay(rgb, front, front_mask), "side": side[0],
+           "back": back[0], "front_shaded": shaded_front[0], "side_shaded": shaded_side[0]}
+    return out, front_mask
+
+
+def _face_renders(mesh: AvatarMesh, placed, size: int) -> dict:
+    """The fused head, textured, from the front, at 3/4 (45 degrees) and in profile (90), and
+    shaded from the front with the ``jawOpen`` morph target at weight 1 (if exported)."""
+    from avatar.render import get_renderer, look_from
+
+    source, uv, faces = mesh.split_by_uv()
+    lo, hi = placed.vertices.min(axis=0), placed.vertices.max(axis=0)
+    centre = (lo + hi) / 2
+    half = 0.6 * float(np.max(hi - lo))
+    square = (size, size)
+    r = get_renderer()
+    views = [(look_from(centre, yaw), half, half, square) for yaw in (0, 45, 90)]
+    out = {}
+    for label, (img, _, _) in zip(("face_front", "face_34", "face_profile"),
+                                  r.render_views(mesh.vertices[source], faces, views, uv=uv,
+                                                 texture=mesh.texture)):
+        out[label] = img
+    if "jawOpen" in mesh.morph_names:
+        opened = mesh.vertices + mesh.morph_deltas[list(mesh.morph_names).index("jawOpen")]
+        pair = r.render_views(mesh.vertices, mesh.faces, views[:1], flat=False) + \
+            r.render_views(opened, mesh.faces, views[:1], flat=False)
+        out["face_jaw_open"] = np.concatenate([p[0] for p in pair], axis=1)
+    return out

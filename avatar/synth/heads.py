@@ -1153,9 +1153,9 @@ def _passes(v, f, colour_sets, cam: SynthCamera):
     Cameras as :func:`avatar.synth.people._flat_pass` makes them (ortho: avatar.render's near/far
     planes, so :func:`avatar.synth.people._ortho_depth` applies); no normals are computed.
     """
-    from avatar.render import _pyrender, get_renderer
+    from avatar.render import pyrender_module, get_renderer
 
-    pyrender = _pyrender()
+    pyrender = pyrender_module()
     renderer = get_renderer()._r
     scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(1.0, 1.0, 1.0))
     if cam.kind == "ortho":

@@ -1119,9 +1119,9 @@ _CAMERA_DISTANCE = 5.0  # avatar.render.camera_view's default
 @functools.lru_cache(maxsize=1)
 def _srgb_inverse() -> np.ndarray:
     """(256,) float: linear 0..255 framebuffer value for each sRGB value avatar.render returns."""
-    from avatar.render import _linear_to_srgb
+    from avatar.render import linear_to_srgb
 
-    lut = _linear_to_srgb(np.arange(256, dtype=np.uint8)).astype(np.float64)
+    lut = linear_to_srgb(np.arange(256, dtype=np.uint8)).astype(np.float64)
     out = np.empty(256)
     for o in range(256):
         hit = np.flatnonzero(lut == o)
@@ -1179,9 +1179,9 @@ def _flat_pass(vertices, faces, colors, cam: SynthCamera):
     # Perspective: avatar.render draws orthographic views only; use its OpenGL context.
     import trimesh
 
-    from avatar.render import _pyrender, get_renderer
+    from avatar.render import pyrender_module, get_renderer
 
-    pyrender = _pyrender()
+    pyrender = pyrender_module()
     renderer = get_renderer()._r
     tm = trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False)
     scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(1.0, 1.0, 1.0))
