@@ -5,11 +5,12 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.setup-done
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test test-slow benchmark clean
+.PHONY: setup demo test test-slow benchmark vendor-three clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/package-lock.json
+$(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/package-lock.json \
+          tools/browser/package-lock.json
 	bash scripts/setup_system.sh
 	$(PYTHON) -m venv $(VENV)
 	# torch first and alone: the pinned CPU build (a looser request pulls a CUDA build)
@@ -20,6 +21,8 @@ $(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/p
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.21
 	$(BIN)/python -m avatar.doctor
 	npm ci --prefix tools/gltf-validator --no-audit --no-fund --loglevel=error
+	# playwright-core drives Debian's Chromium in the viewer's browser test
+	npm ci --prefix tools/browser --no-audit --no-fund --loglevel=error
 	touch $(STAMP)
 
 demo: setup
@@ -33,6 +36,11 @@ test-slow: setup
 
 benchmark: setup
 	$(BIN)/python scripts/benchmark_build.py
+
+# Rebuild avatar/viewer/assets/three-viewer.min.js from the pinned three.js (tools/three).
+vendor-three: setup
+	npm ci --prefix tools/three --no-audit --no-fund --loglevel=error
+	$(BIN)/python scripts/vendor_three.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

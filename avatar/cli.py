@@ -31,8 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"avatar {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     b = sub.add_parser("build", help="build the avatar of the person in one photo",
-                       description="Build PHOTO's avatar: DIR/NAME.glb, DIR/NAME.report.json "
-                       "and DIR/NAME_renders/.")
+                       description="Build PHOTO's avatar: DIR/NAME.glb, DIR/NAME.html (an "
+                       "offline report with a 3D viewer), DIR/NAME.report.json and "
+                       "DIR/NAME_renders/.")
     b.add_argument("photo", help="JPEG, PNG, WebP, BMP or TIFF photo of a person")
     b.add_argument("-o", "--output", default="out", metavar="DIR",
                    help="output folder (default: %(default)s)")
@@ -45,6 +46,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--name", default=None, help="output base name (default: the photo's name)")
     b.add_argument("--force", action="store_true", help="overwrite existing outputs")
     b.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    b.add_argument("--no-html", action="store_true",
+                   help="do not write NAME.html (the offline report with a 3D viewer)")
     b.add_argument("--no-face", action="store_true",
                    help="skip the face stages (the fitted body's head is kept)")
     b.add_argument("--quiet", action="store_true", help="print nothing but errors")
@@ -62,10 +65,15 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--preset", choices=sorted(PRESETS), default="balanced")
     m.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]")
     m.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    m.add_argument("--no-html", action="store_true",
+                   help="no NAME.html per photo (OUT/index.html, the gallery, is still written)")
     m.add_argument("--no-face", action="store_true",
                    help="skip the face stages (the fitted body's head is kept)")
     m.add_argument("--resume", action="store_true",
-                   help="skip photos already done with the same content and config")
+                   help="skip photos already done with the same content and config, and "
+                   "failures that would repeat")
+    m.add_argument("--retry-failed", action="store_true",
+                   help="with --resume: build the photos whose last attempt failed again")
     m.add_argument("--force", action="store_true", help="start again in a folder with a batch")
     m.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="per-photo time limit in seconds (default: %(default)s)")
@@ -76,6 +84,17 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--quiet", action="store_true", help="no progress line or summary")
     m.add_argument("--json", action="store_true", help="print the summary as JSON")
     m.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+
+    v = sub.add_parser("view", help="write an offline 3D viewer page for any GLB",
+                       description="Write OUT.html (default: beside FILE.glb): FILE's model in an "
+                       "orbitable 3D view, with pose and morph-target controls; one "
+                       "self-contained file that opens from disk with no network.")
+    v.add_argument("glb", metavar="FILE.glb")
+    v.add_argument("-o", "--output", default=None, metavar="OUT.html",
+                   help="the page to write (default: FILE.html)")
+    v.add_argument("--force", action="store_true", help="overwrite an existing page")
+    v.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    v.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     return p
 
 
@@ -84,11 +103,12 @@ def _batch(args) -> int:
 
     config = _config(args)
     summary = run(args.inputs, args.output, config, args.workers, resume=args.resume,
-                  force=args.force, timeout_s=args.timeout, engine=args.engine,
-                  address=args.address, progress=not args.quiet)
+                  retry_failed=args.retry_failed, force=args.force, timeout_s=args.timeout,
+                  engine=args.engine, address=args.address, progress=not args.quiet)
     if args.json:
         print(json.dumps({"total": summary.total, "ok": summary.ok, "failed": summary.failed,
-                          "skipped": summary.skipped, "seconds": summary.seconds,
+                          "skipped": summary.skipped,
+                          "skipped_failed": summary.skipped_failed, "seconds": summary.seconds,
                           "interrupted": summary.interrupted,
                           "manifest": str(summary.manifest)}, indent=2))
     elif not args.quiet:
@@ -106,7 +126,8 @@ def _config(args, **fields):
     from avatar.config import preset
 
     base = preset(args.preset)
-    return preset(args.preset, export=dataclasses.replace(base.export, formats=args.format),
+    return preset(args.preset, export=dataclasses.replace(base.export, formats=args.format,
+                                                          html=not args.no_html),
                   render=dataclasses.replace(base.render, enabled=not args.no_renders),
                   face=dataclasses.replace(base.face, enabled=not args.no_face), **fields)
 
@@ -139,6 +160,30 @@ def _build(args) -> int:
     return 0
 
 
+def _view(args) -> int:
+    from pathlib import Path
+
+    from avatar.errors import InputError
+    from avatar.stages.export import write_bytes_atomic
+    from avatar.viewer import viewer_html
+
+    source = Path(args.glb)
+    try:
+        data = source.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read {source} ({exc.strerror}): give the path of a "
+                                 ".glb file") from None
+    try:
+        page = viewer_html(data, source.stem)
+    except ValueError as exc:
+        raise InputError(f"{source} is not a usable GLB file ({exc})") from None
+    out = Path(args.output) if args.output else source.with_suffix(".html")
+    write_bytes_atomic(out, page.encode("utf-8"), force=args.force)
+    if not args.quiet:
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``avatar`` console script; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -149,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
             return _build(args)
         if args.command == "batch":
             return _batch(args)
+        if args.command == "view":
+            return _view(args)
     except AvatarError as exc:
         if args.debug:
             traceback.print_exc()

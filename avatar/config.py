@@ -132,6 +132,8 @@ class ExportConfig:
 
     formats: tuple[str, ...] = ("glb",)  #: any of glb, obj, ply
     jpeg_quality: int = 92
+    #: write NAME.html beside NAME.glb: an offline report with a 3D viewer (:mod:`avatar.viewer`)
+    html: bool = True
 
 
 @dataclass(frozen=True)

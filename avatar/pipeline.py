@@ -105,18 +105,20 @@ def get_detector(config: DetectConfig):
     return Detector(config)
 
 
-def output_names(name: str, formats) -> list[str]:
+def output_names(name: str, formats, html: bool = False) -> list[str]:
     """The files a build writes into its output folder (renders excepted), by name."""
     names = [f"{name}.{fmt}" for fmt in formats] + [f"{name}.report.json"]
     if "obj" in formats:
         names += [f"{name}.mtl", f"{name}.png"]
+    if html and "glb" in formats:
+        names.append(f"{name}.html")
     return names
 
 
 def _check_output(out_dir: Path, name: str, config: BuildConfig, force: bool,
                   source: Path | None) -> None:
     """Fail before any work when the outputs could not be written (nothing is created here)."""
-    targets = [out_dir / n for n in output_names(name, config.export.formats)]
+    targets = [out_dir / n for n in output_names(name, config.export.formats, config.export.html)]
     targets.append(out_dir / f"{name}_renders")
     if source is not None and any(t.resolve() == source.resolve() for t in targets):
         raise OutputExistsError(f"writing {name} into {out_dir} would overwrite the input photo "
@@ -288,6 +290,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     report["timings_s"] = dict(clock.timings, total=clock.total())
     report["peak_rss_mb"] = peak_rss_mb()
     files[f"{name}.report.json"] = json.dumps(report, indent=2).encode()
+    if config.export.html and f"{name}.glb" in files:
+        files[f"{name}.html"] = report_page(files, report, name)
     outputs = {}
     if out_dir is not None:
         from avatar.stages.export import write_files
@@ -340,6 +344,17 @@ def _report(name, config, photo, detections, person, plan, fit, clothed, face, f
     }
 
 
+def report_page(files: dict[str, bytes], report: dict, name: str) -> bytes:
+    """``NAME.html``: the build's offline report with its 3D viewer (:func:`avatar.viewer.report_html`)
+    from the GLB, the report and the renders among ``files``."""
+    from avatar.viewer import report_html
+
+    prefix = f"{name}_renders/"
+    images = {k[len(prefix):]: v for k, v in files.items() if k.startswith(prefix)}
+    return report_html(files[f"{name}.glb"], report, images, title=f"{name} \u2014 avatar report"
+                       ).encode()
+
+
 def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,
                    config: BuildConfig) -> dict[str, bytes]:
     """Every output file of a build but the report, in memory: file name -> bytes.
@@ -352,5 +367,6 @@ def encode_outputs(mesh: AvatarMesh, renders: dict, report: dict, name: str,
     for label, img in renders.items():
         ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         files[f"{name}_renders/{label}.png"] = png.tobytes()
-    report["outputs"] = sorted(files) + [f"{name}.report.json"]
+    report["outputs"] = sorted(files) + [f"{name}.report.json"] + (
+        [f"{name}.html"] if config.export.html and f"{name}.glb" in files else [])
     return files

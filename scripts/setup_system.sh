@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # System packages the toolkit needs: Mesa's EGL for headless rendering, Node.js for the glTF
-# validator. Installs what is missing when run as root; otherwise says what to install.
+# validator, Chromium for the viewer's browser test. Installs what is missing when run as root; otherwise says what to install.
 set -euo pipefail
 need=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 chromium fonts-dejavu-core; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
 done
 command -v node >/dev/null 2>&1 || need+=(nodejs)

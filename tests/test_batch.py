@@ -108,6 +108,15 @@ def test_batch_records_every_item_and_goes_on(first_batch):
     assert (out / "people__ryota.glb").is_file() and (out / "people__astronaut.report.json").is_file()
     assert not list(out.rglob("*.part"))
     assert "DetectionError: 1" in summary.table()
+    # Every ok photo has its offline report; the gallery lists all five with their status.
+    assert (out / "people__ryota.html").is_file()
+    assert "people__ryota.html" in by_key["people__ryota"]["outputs"]
+    page = (out / "index.html").read_text()
+    assert summary.gallery == out / "index.html"
+    for key in by_key:
+        assert key in page
+    assert "5 photos" in page and "2 ok" in page and "3 failed" in page
+    assert 'href="people__ryota.html"' in page and "DetectionError" in page
 
 
 def test_rerun_needs_resume_or_force(first_batch, photos):
@@ -119,7 +128,14 @@ def test_rerun_needs_resume_or_force(first_batch, photos):
 def test_resume_skips_final_items_and_redoes_a_changed_photo(first_batch, photos, tmp_path):
     _, out = first_batch
     again = run([photos], out, FAST, workers=1, resume=True)
-    assert again.skipped == 5 and again.ok == 0 and again.failed == 0 and again.exit_code == 0
+    assert again.skipped == 5 and again.ok == 0 and again.failed == 0
+    # The three known failures are skipped, not forgotten: the exit code speaks for the whole
+    # manifest, and the summary says how many were skipped as failures.
+    assert again.skipped_failed == 3 and again.exit_code == 10
+    assert "3 known failures" in again.table()
+    retried = run([photos], out, FAST, workers=1, resume=True, retry_failed=True)
+    assert (retried.skipped, retried.failed, retried.skipped_failed) == (2, 3, 0)
+    assert retried.exit_code == 10
     before = _sha(out / "people__ryota.glb")
     img = np.array(Image.open(photos / "people" / "ryota.png"))
     img[0, 0] = 255 - img[0, 0]

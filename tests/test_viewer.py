@@ -41,26 +41,14 @@ CHROMIUM = os.environ.get("AVATAR_CHROMIUM", "/usr/bin/chromium")
 BROWSER_TIMEOUT_S = 240
 
 
-def _first(name: str, modules: tuple[str, ...]):
-    """``name`` from the first of ``modules`` that has it (the package is being reorganised:
-    new paths first, the old ones after)."""
-    for module in modules:
-        try:
-            return getattr(importlib.import_module(module), name)
-        except (ImportError, AttributeError):
-            continue
-    pytest.fail(f"{name} not found in {modules}: find it with `grep -rn 'def {name}\\|class "
-                f"{name}' avatar` and add its module here")
-
-
 def _toolkit():
-    """The exporter and its types, imported lazily."""
-    return {
-        "glb_bytes": _first("glb_bytes", ("avatar.stages.export", "avatar.export")),
-        "AvatarMesh": _first("AvatarMesh", ("avatar.records", "avatar.types")),
-        "Skeleton": _first("Skeleton", ("avatar.body.rig", "avatar.rig")),
-        "top_k_weights": _first("top_k_weights", ("avatar.body.rig", "avatar.rig")),
-    }
+    """The exporter and its types, imported lazily (torch and the body model are slow)."""
+    from avatar.body.rig import Skeleton, top_k_weights
+    from avatar.records import AvatarMesh
+    from avatar.stages.export import glb_bytes
+
+    return {"glb_bytes": glb_bytes, "AvatarMesh": AvatarMesh, "Skeleton": Skeleton,
+            "top_k_weights": top_k_weights}
 
 
 def _texture(size: int = 128) -> np.ndarray:
@@ -331,11 +319,13 @@ def _browser_missing() -> str | None:
 
 
 @pytest.fixture(scope="module")
-def browser(tmp_path_factory, toolkit_glb, mixamo_glb, plain_glb):
+def browser(tmp_path_factory, request):
     """Writes the pages, opens them all in one Chromium run, returns the results by name."""
     reason = _browser_missing()
     if reason:
         pytest.skip(f"browser check skipped: {reason}")
+    toolkit_glb, mixamo_glb, plain_glb = (request.getfixturevalue(name) for name in
+                                          ("toolkit_glb", "mixamo_glb", "plain_glb"))
     tmp = tmp_path_factory.mktemp("viewer")
     shots = Path(os.environ.get("AVATAR_VIEWER_SHOTS", tmp / "shots"))
     pages = {
@@ -450,3 +440,28 @@ def test_gallery_in_browser(browser):
     assert r["ascending"] == ["cat", "bob", "alice"]  # by seconds
     assert r["descending"] == ["alice", "bob", "cat"]
     assert r["ariaSort"] == "descending"
+
+
+def test_avatar_view_writes_a_page_for_any_glb(plain_glb, tmp_path):
+    from avatar.cli import main
+
+    glb = tmp_path / "box.glb"
+    glb.write_bytes(plain_glb)
+    assert main(["view", str(glb), "--quiet"]) == 0
+    page = (tmp_path / "box.html").read_text()
+    assert "<title>box" in page and _json_block(page, "avatar-viewer-config") is not None
+    assert main(["view", str(glb), "--quiet"]) == 5  # exists: --force to overwrite
+    assert main(["view", str(glb), "--quiet", "--force", "-o", str(tmp_path / "v.html")]) == 0
+
+
+def test_avatar_view_refuses_what_is_not_a_glb(tmp_path, capsys):
+    from avatar.cli import main
+
+    bad = tmp_path / "photo.glb"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n not a model")
+    assert main(["view", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "is not a usable GLB file" in err
+    assert main(["view", str(tmp_path / "missing.glb")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    assert not (tmp_path / "photo.html").exists()

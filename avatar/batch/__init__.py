@@ -9,11 +9,18 @@ batch goes on.
 
 ``--resume`` skips every input whose last manifest line is final for the same content hash
 and configuration: ``ok`` (outputs present) or a failure that would repeat (an unusable photo,
-no person, ...). Crashes, time-outs and internal errors are retried.
+no person, ...); ``retry_failed`` builds those failures again. Crashes, time-outs and internal
+errors are always retried. The exit code speaks for the whole manifest: a photo skipped as a
+known failure still counts as failed.
+
+``OUT/index.html`` (:func:`avatar.viewer.gallery_html`) shows every photo of the batch, its
+status, time and silhouette IoU, linking to its ``NAME.html`` report; it is rewritten
+atomically after every item, so it can be watched while the batch runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -58,19 +65,26 @@ class BatchSummary:
     manifest: Path
     results: tuple[ItemResult, ...]
     interrupted: bool = False
+    skipped_failed: int = 0  #: of ``skipped``, photos whose last attempt failed (known failures)
+    gallery: Path | None = None  #: ``OUT/index.html``
 
     @property
     def exit_code(self) -> int:
+        """0: every photo's last status is ok; 10: some photo's last status is failed (built now
+        or skipped as a known failure); 130: interrupted."""
         if self.interrupted:
             return EXIT_INTERRUPTED
-        return 0 if self.failed == 0 else EXIT_SOME_FAILED
+        return 0 if self.failed + self.skipped_failed == 0 else EXIT_SOME_FAILED
 
     def table(self) -> str:
         """A human-readable summary: counts, failures by type, throughput."""
         done = self.ok + self.failed
         rate = 60.0 * done / self.seconds if self.seconds > 0 else 0.0
         lines = [f"{'items':<10}{self.total:>6}", f"{'ok':<10}{self.ok:>6}",
-                 f"{'failed':<10}{self.failed:>6}", f"{'skipped':<10}{self.skipped:>6}",
+                 f"{'failed':<10}{self.failed:>6}",
+                 f"{'skipped':<10}{self.skipped:>6}"
+                 + (f"  ({self.skipped_failed} known failures: --retry-failed builds them again)"
+                    if self.skipped_failed else ""),
                  f"{'time':<10}{self.seconds:>6.0f} s  ({rate:.1f} photos/min)"]
         errors = Counter(r.error_type for r in self.results if r.status == "failed")
         for etype, n in errors.most_common():
@@ -106,19 +120,81 @@ class _Progress:
             sys.stderr.write("\n")
 
 
+class Gallery:
+    """``OUT/index.html``: every photo of the batch with its latest status, rewritten
+    atomically whenever an item finishes (:func:`avatar.viewer.gallery_html`)."""
+
+    THUMBNAIL_PX = 96
+
+    def __init__(self, out: Path, items: list[BatchItem]):
+        self.path = out / "index.html"
+        self.items = items
+        self.records: dict[str, dict] = {}
+        self._thumbs: dict[str, bytes | None] = {}
+
+    def set(self, key: str, record: dict) -> None:
+        """The latest manifest record (or :class:`ItemResult` as a dict) of item ``key``."""
+        self.records[key] = record
+
+    def _thumbnail(self, item: BatchItem) -> bytes | None:
+        if item.key not in self._thumbs:
+            self._thumbs[item.key] = _thumbnail(item.source, self.THUMBNAIL_PX)
+        return self._thumbs[item.key]
+
+    def write(self) -> None:
+        from avatar.stages.export import write_bytes_atomic
+        from avatar.viewer import gallery_html
+
+        rows = []
+        for item in self.items:
+            r = self.records.get(item.key)
+            status = "pending" if r is None else r.get("status")
+            outputs = () if r is None else r.get("outputs") or ()
+            html = f"{item.key}.html"
+            rows.append({"key": item.key, "source": str(item.source), "status": status,
+                         "error_type": None if r is None else r.get("error_type"),
+                         "error": None if r is None else r.get("error"),
+                         "seconds": None if r is None else r.get("seconds"),
+                         "iou": None if r is None else r.get("iou"),
+                         "report_href": html if html in outputs else None,
+                         "thumbnail": self._thumbnail(item) if status == "ok" else None})
+        page = gallery_html(rows, f"avatar batch \u2014 {len(self.items)} photos")
+        write_bytes_atomic(self.path, page.encode("utf-8"), force=True)
+
+
+def _thumbnail(path: Path, size: int) -> bytes | None:
+    """A small JPEG of a photo for the gallery (None when it cannot be read: the item's own
+    build says why)."""
+    import io
+
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            img = ImageOps.exif_transpose(img).convert("RGB")
+            img.thumbnail((size, size))
+            buf = io.BytesIO()
+            img.save(buf, format="JPEG", quality=80)
+            return buf.getvalue()
+    except (OSError, UnidentifiedImageError, ValueError, Image.DecompressionBombError):
+        return None
+
+
 def run(inputs, out, config: BuildConfig = PRESETS["balanced"], workers: int | None = None, *,
-        resume: bool = False, force: bool = False, timeout_s: float = 600.0,
+        resume: bool = False, retry_failed: bool = False, force: bool = False,
+        timeout_s: float = 600.0,
         engine: str = "local", address: str | None = None, progress: bool = False,
         on_result: Callable[[ItemResult], None] | None = None) -> BatchSummary:
     """Build the avatars of many photos.
 
     Args:
         inputs: photo files, folders (searched recursively) and list files.
-        out: the output folder (``OUT/<key>.glb``, ``.report.json``, ``_renders/``, and
-            ``OUT/manifest.jsonl``).
+        out: the output folder (``OUT/<key>.glb``, ``.html``, ``.report.json``, ``_renders/``,
+            ``OUT/manifest.jsonl`` and ``OUT/index.html``, the gallery).
         config: the build configuration of every item.
         workers: parallel workers (default: the machine's CPU count).
         resume: skip items already final in the manifest for the same photo and config.
+        retry_failed: with ``resume``, build again the items whose last attempt failed.
         force: start again in a folder that holds a batch (outputs are overwritten).
         timeout_s: per-item time limit; an item over it is killed and recorded as failed.
         engine: "local" (processes) or "ray" (``address``: a cluster, None: a local Ray).
@@ -155,17 +231,35 @@ def run(inputs, out, config: BuildConfig = PRESETS["balanced"], workers: int | N
 
     results: list[ItemResult] = []
     todo: list[tuple[int, BatchItem, str]] = []
+    gallery = Gallery(out, items)
+    skipped_failed = 0
     for index, item in enumerate(items):
         sha = file_sha256(item.source)
         record = previous.get(item.key)
-        if record is not None and is_final(record, sha, csha, out):
+        known_failure = record is not None and record.get("status") == "failed"
+        if record is not None and is_final(record, sha, csha, out) and not (
+                known_failure and retry_failed):
             results.append(ItemResult(key=item.key, source=str(item.source), sha256=sha,
                                       status="skipped", outputs=tuple(record.get("outputs", ())),
-                                      error_type=record.get("error_type")))
+                                      error_type=record.get("error_type"),
+                                      error=record.get("error")))
+            skipped_failed += known_failure
+            gallery.set(item.key, record)
         else:
             todo.append((index, item, sha))
+    gallery.write()
     manifest = Manifest(manifest_path, csha)
     bar = _Progress(len(todo), progress)
+
+    def record_result(result: ItemResult) -> None:
+        manifest.append(result)
+        results.append(result)
+        bar.update(result)
+        gallery.set(result.key, dataclasses.asdict(result))
+        gallery.write()
+        if on_result is not None:
+            on_result(result)
+
     interrupted = False
     pool = None
     try:
@@ -195,16 +289,12 @@ def run(inputs, out, config: BuildConfig = PRESETS["balanced"], workers: int | N
                         error_type=payload.get("error_type"), error=payload.get("error"),
                         seconds=payload["seconds"], timings=payload.get("timings") or {},
                         plan=payload.get("plan"), worker=pool.worker_name(slot),
-                        rss_mb=payload.get("rss_mb"))
+                        rss_mb=payload.get("rss_mb"), iou=payload.get("iou"))
                 else:
                     result = ItemResult(key=item.key, source=str(item.source), sha256=sha,
                                         status="failed", error_type="WorkerCrashed", error=value,
                                         seconds=time.perf_counter() - t0)
-                manifest.append(result)
-                results.append(result)
-                bar.update(result)
-                if on_result is not None:
-                    on_result(result)
+                record_result(result)
             now = time.perf_counter()
             for slot, (index, item, sha, t0) in list(busy.items()):
                 if now - t0 > timeout_s:
@@ -215,9 +305,7 @@ def run(inputs, out, config: BuildConfig = PRESETS["balanced"], workers: int | N
                                         error=f"the item took over {timeout_s:.0f} s and was "
                                               "stopped: raise --timeout for very large photos",
                                         seconds=now - t0)
-                    manifest.append(result)
-                    results.append(result)
-                    bar.update(result)
+                    record_result(result)
     except KeyboardInterrupt:
         interrupted = True  # items in flight are abandoned: nothing of theirs was written
     finally:
@@ -228,5 +316,6 @@ def run(inputs, out, config: BuildConfig = PRESETS["balanced"], workers: int | N
     counts = Counter(r.status for r in results)
     return BatchSummary(total=len(items), ok=counts["ok"], failed=counts["failed"],
                         skipped=counts["skipped"], seconds=time.perf_counter() - started,
-                        manifest=manifest_path, results=tuple(results), interrupted=interrupted)
+                        manifest=manifest_path, results=tuple(results), interrupted=interrupted,
+                        skipped_failed=skipped_failed, gallery=gallery.path)
 

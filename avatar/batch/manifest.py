@@ -33,6 +33,7 @@ class ItemResult:
     plan: dict | None = None
     worker: str | None = None
     rss_mb: float | None = None
+    iou: float | None = None  #: silhouette IoU of the front render (ok items with renders)
 
     def to_json(self, config_sha: str) -> str:
         record = dataclasses.asdict(self)

@@ -51,7 +51,8 @@ def build_item(source: Path | bytes, key: str, config: BuildConfig, label: str |
             source = Path(tmp)
         result = build(source, None, config, name=key)
         out = {"status": "ok", "files": result.files, "timings": result.report["timings_s"],
-               "plan": result.report["plan"]}
+               "plan": result.report["plan"],
+               "iou": result.report["verify"]["silhouette_iou"]}
     except AvatarError as exc:
         text = str(exc) if tmp is None or label is None else str(exc).replace(tmp, label)
         out = {"status": "failed", "files": {}, "error_type": error_family(exc),
