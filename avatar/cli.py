@@ -23,9 +23,21 @@ def _formats(text: str) -> tuple[str, ...]:
     return out
 
 
-def _parser() -> argparse.ArgumentParser:
+def _build_options(p: argparse.ArgumentParser, html_help: str) -> None:
+    """The options that make a build's configuration, shared by build and batch."""
     from avatar.config import PRESETS
 
+    p.add_argument("--preset", choices=sorted(PRESETS), default="balanced",
+                   help="speed/quality preset (default: %(default)s)")
+    p.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]",
+                   help="glb (default), obj, ply; comma-separated for several")
+    p.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    p.add_argument("--no-html", action="store_true", help=html_help)
+    p.add_argument("--no-face", action="store_true",
+                   help="skip the face stages (the fitted body's head is kept)")
+
+
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="avatar", description="One photo of a person -> a "
                                 "watertight, rigged, textured 3D avatar (GLB).")
     p.add_argument("--version", action="version", version=f"avatar {__version__}")
@@ -37,19 +49,11 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("photo", help="JPEG, PNG, WebP, BMP or TIFF photo of a person")
     b.add_argument("-o", "--output", default="out", metavar="DIR",
                    help="output folder (default: %(default)s)")
-    b.add_argument("--preset", choices=sorted(PRESETS), default="balanced",
-                   help="speed/quality preset (default: %(default)s)")
     b.add_argument("--person", type=int, default=None, metavar="N",
                    help="which detected person to reconstruct, 0 = most prominent (default)")
-    b.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]",
-                   help="glb (default), obj, ply; comma-separated for several")
     b.add_argument("--name", default=None, help="output base name (default: the photo's name)")
     b.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    b.add_argument("--no-renders", action="store_true", help="skip the verification renders")
-    b.add_argument("--no-html", action="store_true",
-                   help="do not write NAME.html (the offline report with a 3D viewer)")
-    b.add_argument("--no-face", action="store_true",
-                   help="skip the face stages (the fitted body's head is kept)")
+    _build_options(b, "do not write NAME.html (the offline report with a 3D viewer)")
     b.add_argument("--quiet", action="store_true", help="print nothing but errors")
     b.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     b.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
@@ -62,13 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder")
     m.add_argument("--workers", type=int, default=None, metavar="N",
                    help="parallel workers (default: the CPU count)")
-    m.add_argument("--preset", choices=sorted(PRESETS), default="balanced")
-    m.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]")
-    m.add_argument("--no-renders", action="store_true", help="skip the verification renders")
-    m.add_argument("--no-html", action="store_true",
-                   help="no NAME.html per photo (OUT/index.html, the gallery, is still written)")
-    m.add_argument("--no-face", action="store_true",
-                   help="skip the face stages (the fitted body's head is kept)")
+    _build_options(m, "no NAME.html per photo (OUT/index.html, the gallery, is still written)")
     m.add_argument("--resume", action="store_true",
                    help="skip photos already done with the same content and config, and "
                    "failures that would repeat")

@@ -60,6 +60,14 @@ class FitConfig:
     w_shape_prior: float = 0.02
     w_upright: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
+    #: MediaPipe's world landmarks: weight of the limb-direction term (0: unused)
+    w_world: float = 0.0
+    world_rho: float = 0.35  #: its Geman-McClure scale (unit-vector difference; ~20 degrees)
+    world_depth_scale: float = 0.9  #: their depth, scaled (0.88 fits synthetic renders best)
+    #: the limb-direction network that corrects them (registry name; None: MediaPipe's own)
+    lift_network: str | None = "limb_lift"
+    world_min_visibility: float = 0.3  #: limbs whose ends are less visible are left out
+    w_face_head: float = 0.0  #: the face mesh's orientation on the head bone (0: unused)
     iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
     max_offset: float = 0.06  #: metres outwards
     max_inset: float = 0.015  #: metres inwards

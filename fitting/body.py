@@ -26,6 +26,7 @@ from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
 from avatar.config import FitConfig
 from avatar.errors import FitError
 from avatar.geometry.camera import Camera
+from avatar.fitting.losses import gmof
 from avatar.system import torch_threads
 from avatar.geometry.mesh import vertex_normals
 
@@ -44,6 +45,15 @@ FITTED_BONES: dict[str, tuple[float, float]] = {
 }
 #: Knees are hinges about the anny +X axis (flexion positive).
 HINGES = ("lowerleg01.L", "lowerleg01.R")
+#: Limbs (pairs of body keypoints) whose 3D direction the world-landmark term compares with
+#: MediaPipe's ``pose_world_landmarks``; the last four (the torso) also set the start's yaw.
+WORLD_LIMBS = (("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
+               ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
+               ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
+               ("right_hip", "right_knee"), ("right_knee", "right_ankle"),
+               ("left_ankle", "left_big_toe"), ("right_ankle", "right_big_toe"),
+               ("right_shoulder", "left_shoulder"), ("right_hip", "left_hip"),
+               ("left_hip", "left_shoulder"), ("right_hip", "right_shoulder"))
 #: Per-keypoint weight of the reprojection term (face and feet points are less reliable).
 KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
                    "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
@@ -73,6 +83,8 @@ class BodyFit:
         body_vertices: (V, 3) float32 metres, world: the naked fitted body (``vertices``
             without the offsets).
         losses: final values of each loss term.
+        cues: what the fit read from the photo ("keypoints", "silhouette", "world_landmarks",
+            "face_orientation"); a cue that is missing is left out, never an error.
         iterations: iterations run per stage.
         seconds: wall time of the fit.
     """
@@ -94,6 +106,7 @@ class BodyFit:
     body_vertices: np.ndarray | None = None
     seconds: float = 0.0
     stage_seconds: dict = field(default_factory=dict)
+    cues: tuple = ()
 
     def keypoint_error(self) -> dict:
         """Reprojection error over the detected keypoints: pixels and fraction of body height."""
@@ -125,11 +138,6 @@ def _facing(target: np.ndarray, weight: np.ndarray, labels) -> str:
         if np.linalg.norm(ls - rs) < 0.35 * torso:
             return "right" if target[idx["nose"], 0] > (ls[0] + rs[0]) / 2 else "left"
     return "back" if ls[0] < rs[0] else "front"
-
-
-def _gmof(residual_sq: torch.Tensor, rho: float) -> torch.Tensor:
-    """Geman-McClure robust penalty of squared residuals."""
-    return rho ** 2 * residual_sq / (residual_sq + rho ** 2)
 
 
 class _Silhouette:
@@ -185,7 +193,8 @@ class _Silhouette:
 
 
 def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
-             config: FitConfig = FitConfig()) -> BodyFit:
+             config: FitConfig = FitConfig(), limb_directions: np.ndarray | None = None,
+             face_landmarks: np.ndarray | None = None) -> BodyFit:
     """Fit the body model to one detected person.
 
     Args:
@@ -194,6 +203,11 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         visibility: (33,) in [0, 1]; values below ``config``'s threshold are ignored.
         mask: (H, W) bool person silhouette.
         config: :class:`~avatar.config.FitConfig`.
+        limb_directions: (14, 3) unit directions of :data:`WORLD_LIMBS` in world axes, from
+            MediaPipe's world landmarks (:func:`avatar.body.lift.limb_directions`), or None.
+            They set the start's yaw and each limb's direction in depth (the world term).
+        face_landmarks: (478, 3) face-mesh landmarks in pixels, or None: they set the head's
+            orientation (the face-orientation term).
 
     Returns:
         :class:`BodyFit`.
@@ -203,11 +217,63 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             non-finite value.
     """
     with torch_threads(config.threads):
-        return _fit_body(model, keypoints, visibility, mask, config)
+        return _fit_body(model, keypoints, visibility, mask, config, limb_directions,
+                         face_landmarks)
+
+
+def _world_limbs(labels, limb_directions, visibility, config: FitConfig):
+    """The world term's data: body keypoint index pairs (L, 2), the unit limb directions
+    (L, 3), and per-limb weights (L,) (the lower visibility of the two ends; 0 where a
+    direction is unusable), or None when no limb is usable."""
+    if limb_directions is None:
+        return None
+    pairs, dirs, weights = [], [], []
+    for (a, b), d in zip(WORLD_LIMBS, np.asarray(limb_directions, np.float64)):
+        ia, ib = MEDIAPIPE_FOR_KEYPOINT[a], MEDIAPIPE_FOR_KEYPOINT[b]
+        n = float(np.linalg.norm(d))
+        ok = bool(np.isfinite(d).all()) and n > 0.5
+        vis = float(min(visibility[ia], visibility[ib]))
+        pairs.append((labels.index(a), labels.index(b)))
+        dirs.append(d / n if ok else np.zeros(3))
+        weights.append(vis if ok and vis >= config.world_min_visibility else 0.0)
+    if sum(weights) == 0:
+        return None
+    return (torch.tensor(pairs), torch.tensor(np.array(dirs), dtype=torch.float32),
+            torch.tensor(weights, dtype=torch.float32))
+
+
+def _world_yaw(world) -> float | None:
+    """The yaw (radians about the vertical, 0 facing the camera, +pi/2 facing the photo's
+    right) of the torso in MediaPipe's world landmarks: the facing direction is
+    (left - right) x up, from the shoulders and the hips; None when they are unusable."""
+    if world is None:
+        return None
+    pairs, dirs, weights = world
+    across = torch.zeros(3)
+    for k in (len(WORLD_LIMBS) - 4, len(WORLD_LIMBS) - 3):  # right->left shoulders, hips
+        across += weights[k] * dirs[k]
+    if float(across[[0, 2]].norm()) < 0.3:
+        return None
+    facing = torch.linalg.cross(across, torch.tensor([0.0, 1.0, 0.0]))
+    return float(torch.atan2(facing[0], facing[2]))
+
+
+def face_rotation(face_landmarks: np.ndarray | None) -> np.ndarray | None:
+    """(3, 3) the head frame -> world rotation that aligns the face model's mean face to the
+    face mesh's 478 landmarks (closed form, :func:`avatar.fitting.face.similarity_start`), or
+    None without landmarks (or with non-finite ones)."""
+    if face_landmarks is None or not np.isfinite(face_landmarks).all():
+        return None
+    from avatar.face.model import MODEL_PATH, load_face_model
+    from avatar.fitting.face import similarity_start
+
+    if not MODEL_PATH.is_file():
+        return None
+    return np.asarray(similarity_start(load_face_model(), face_landmarks).rotation, np.float64)
 
 
 def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
-              config: FitConfig) -> BodyFit:
+              config: FitConfig, limb_directions=None, face_landmarks=None) -> BodyFit:
     """The fit itself, run under :func:`torch_threads`."""
     start = time.perf_counter()
     h, w = mask.shape
@@ -234,6 +300,17 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
 
     facing = _facing(target, weight, labels)
     yaw = {"front": 0.0, "back": math.pi, "right": math.pi / 2, "left": -math.pi / 2}[facing]
+    world = _world_limbs(labels, limb_directions, visibility, config) if config.w_world > 0 \
+        else None
+    cues = ["keypoints", "silhouette"] + (["world_landmarks"] if world is not None else [])
+    world_yaw = _world_yaw(world)
+    if world_yaw is not None:
+        yaw = world_yaw
+    head_rot = face_rotation(face_landmarks) if config.w_face_head > 0 else None
+    if head_rot is not None:
+        cues.append("face_orientation")
+        head_rot = torch.from_numpy(head_rot.astype(np.float32))
+        head_bone = model.bone("head")
 
     bones = [model.bone(name) for name in FITTED_BONES]
     limits = torch.tensor([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
@@ -284,7 +361,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         kp = out.keypoints[0]
         uv = torch.stack((s * kp[:, 0] + cx, -s * kp[:, 1] + cy), dim=1)
         res = ((uv - t_target) / size_px).pow(2).sum(dim=1)
-        terms = {"keypoints": config.w_keypoints * (t_weight * _gmof(res, 0.05)).sum()
+        terms = {"keypoints": config.w_keypoints * (t_weight * gmof(res, 0.05)).sum()
                  / t_weight.sum() * 100.0}
         if full:
             v = out.vertices[0, vsub]
@@ -299,6 +376,20 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
             terms["hinge"] = 10.0 * config.w_pose_prior * (
                 rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
             terms["shape_prior"] = config.w_shape_prior * (torch.sigmoid(phen_raw) - 0.5).pow(2).sum()
+        if world is not None:
+            pairs, dirs, lw = world
+            if not full:  # the limbs are not fitted yet: the torso sets the orientation
+                lw = lw * torch.tensor([0.0] * (len(WORLD_LIMBS) - 4) + [1.0] * 4)
+            d = kp[pairs[:, 1]] - kp[pairs[:, 0]]
+            d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-6)
+            res_w = (d - dirs).pow(2).sum(dim=1)
+            terms["world_landmarks"] = config.w_world * (
+                lw * gmof(res_w, config.world_rho)).sum() / lw.sum().clamp_min(1e-6) * 100.0
+        if head_rot is not None and full:
+            posed = out.bone_transforms[0, head_bone, :3, :3]
+            rest = out.rest_bone_transforms[0, head_bone, :3, :3]
+            res_h = (posed @ rest.T - head_rot).pow(2).sum()
+            terms["face_orientation"] = config.w_face_head * gmof(res_h, 0.5) * 100.0
         # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
         up = roma.rotvec_to_rotmat(root)[0, :, 2]  # the body's up axis, anny frame
         terms["upright"] = config.w_upright * (up[0] ** 2 + up[1] ** 2)
@@ -352,7 +443,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         keypoints_3d=kp3.astype(np.float32), keypoints_2d=cam.project(kp3).astype(np.float32),
         target_2d=target, target_weight=weight,
         phenotypes={n: float(v) for n, v in zip(PHENOTYPES, torch.sigmoid(phen_raw).detach()[0])},
-        pose=pose, camera=cam, facing=facing, losses=losses,
+        pose=pose, camera=cam, facing=facing, losses=losses, cues=tuple(cues),
         iterations={"camera": config.iterations_camera, "full": config.iterations_full,
                     "offsets": config.iterations_offsets},
         offsets=offsets, body_vertices=naked,

@@ -32,7 +32,7 @@ from avatar.errors import FitError
 from avatar.face.model import (EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel,
                               rotation_matrices)
 from avatar.face.params import FaceParams
-from avatar.fitting.body import _gmof
+from avatar.fitting.losses import gmof
 from avatar.system import torch_threads
 
 #: Landmarks of the inner face (eyes, nose, mouth, brows: MediaPipe's own inner points) have a
@@ -287,9 +287,9 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
         q = _landmark_points(b, identity, expression, eyes) @ rot.T * s
         uv = torch.stack((q[:, 0], -q[:, 1]), dim=1) + trans
         res2 = (uv - target).pow(2).sum(dim=1)
-        data = (w * _gmof(res2, rho)).sum() / n_used / sigma2
+        data = (w * gmof(res2, rho)).sum() / n_used / sigma2
         z = q[:, 2] - (w * q[:, 2]).sum() / w.sum()
-        depth = (w * _gmof((z - target_z) ** 2, rho)).sum() / n_used / sigma2
+        depth = (w * gmof((z - target_z) ** 2, rho)).sum() / n_used / sigma2
         return {"landmarks": data, "depth": config.w_depth * depth,
                 "identity": w_id * (identity - prior_centre).pow(2).sum() / n_used,
                 "expression": config.w_expression * expression.pow(2).sum() / n_used,

@@ -19,7 +19,7 @@ See :mod:`avatar.stages.bodynet` for how crops, points and body features are mad
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn

@@ -27,7 +27,6 @@ from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def batch_cmd(photos: Path, out: Path, workers: int, preset: str, resume: bool) -> list[str]:
@@ -56,7 +55,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="avatar-fault-"))
     photos = args.photos
     if photos is None:
-        import batch_photos
+        from avatar.synth import photos as batch_photos
 
         photos = tmp / "photos"
         batch_photos.make(photos, good=25, synthetic=5, bad=6, seed=args.seed)

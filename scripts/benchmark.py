@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def configurations():
@@ -51,7 +50,7 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "pareto")
     args = parser.parse_args()
     import avatar
-    from evaluate_thuman import load_scan, render_view, rotation_y, score, to_scan_frame
+    from avatar.eval.thuman import load_scan, render_view, rotation_y, score, to_scan_frame
 
     ids = [s.strip() for s in (args.data / "all.txt").read_text().splitlines() if s.strip()]
     ids = ids[: args.limit]

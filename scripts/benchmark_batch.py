@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def timed_batch(photos: Path, out: Path, config, workers: int, engine: str = "local") -> dict:
@@ -45,7 +44,7 @@ def main() -> int:
     args = parser.parse_args()
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # Ray on loopback only
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-    import batch_photos
+    from avatar.synth import photos as batch_photos
     from avatar.config import preset
 
     config = preset(args.preset)

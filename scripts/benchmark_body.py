@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def main() -> int:
@@ -42,7 +41,8 @@ def main() -> int:
     from avatar.body.model import load_body_model
     from avatar.stages.bodynet import load_body_network, reconstruct_body
     from avatar.config import preset
-    from evaluate_thuman import git_revision, load_scan, render_view, rotation_y, score, to_scan_frame
+    from avatar.eval.provenance import git_revision
+    from avatar.eval.thuman import load_scan, render_view, rotation_y, score, to_scan_frame
 
     config = preset(args.preset)
     config = dataclasses.replace(config, render=dataclasses.replace(config.render, enabled=False))
@@ -84,7 +84,7 @@ def main() -> int:
         summary[mode]["steps_s"] = {k: float(np.mean([r["steps_s"][k] for r in rs]))
                                     for k in rs[0]["steps_s"]}
     base = summary.get("octree")
-    lines = [f"| mode | s | queries | grid points | Chamfer | P2S | Normal |", "|---|---|---|---|---|---|---|"]
+    lines = ["| mode | s | queries | grid points | Chamfer | P2S | Normal |", "|---|---|---|---|---|---|---|"]
     for mode, m in summary.items():
         lines.append(f"| {mode} | {m['seconds']:.2f} | {m['queries']:,.0f} | {m['grid_points']:,.0f} "
                      f"| {m['chamfer_icon']:.3f} | {m['p2s_icon']:.3f} | {m['normal']:.4f} |")

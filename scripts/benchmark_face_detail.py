@@ -93,7 +93,6 @@ def main() -> int:
     parser.add_argument("--crop-radius", type=float, default=0.095)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "faces"))
     args = parser.parse_args()
-    sys.path.insert(0, str(ROOT))
 
     from avatar.face.detail import (
         apply_map,

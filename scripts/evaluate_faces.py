@@ -62,10 +62,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from evaluate_thuman import git_revision  # noqa: E402  (a script beside this one)
 
-from avatar.synth.heads import STRENGTHS  # noqa: E402
+from avatar.eval.provenance import git_revision
+from avatar.synth.heads import STRENGTHS
 
 METHODS = ("avatar", "fitted-body", "face-regressor", "face-fit", "face-detail", "gt-coarse",
            "gt-neutral", "mean-neutral")

@@ -34,11 +34,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import logging
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -47,6 +45,8 @@ import numpy as np
 import torch
 
 from avatar.errors import DependencyError
+from avatar.eval.provenance import git_revision
+from avatar.system import sha256_file
 from avatar.face.model import (EYE_CAVITY, EYE_LEFT, EYE_RIGHT, FORMAT_VERSION, JOINTS,
                               MEDIAPIPE_LANDMARKS, MODEL_PATH, MOUTH_CAVITY, NUM_LANDMARKS, SKIN,
                               FaceModel, head_to_world)
@@ -76,7 +76,7 @@ def load_anny():
     body = load_body_model()
     model = anny.Anny(rig="makehuman", skinning_method="lbs", local_changes="all",
                       facial_actions="all", phenotypes="all").to(dtype=torch.float64)
-    ref = body._anny.template_vertices.double()
+    ref = body.anny.template_vertices.double()
     if model.template_vertices.shape != ref.shape or \
             float((model.template_vertices - ref).abs().max()) > 1e-6:
         raise DependencyError("anny's MakeHuman-rig model has other vertices than the body "
@@ -584,15 +584,7 @@ def correspondence(fm_mean: np.ndarray, topo: dict, first_seed: int, identities:
 
 
 def _sha256(path: Path) -> str | None:
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
-
-
-def _git_revision() -> str | None:
-    try:
-        return subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
+    return sha256_file(path) if path.is_file() else None
 
 
 def build(args) -> dict:
@@ -645,7 +637,7 @@ def build(args) -> dict:
 
     jaw_w = skin_weights(model, topo["anny_vertex"], "jaw")
     eye_w = np.stack([skin_weights(model, topo["anny_vertex"], b) for b in ("eye.L", "eye.R")])
-    default_eye_w = np.stack([skin_weights(body._anny, topo["anny_vertex"], b)
+    default_eye_w = np.stack([skin_weights(body.anny, topo["anny_vertex"], b)
                               for b in ("eye.L", "eye.R")])
 
     fm = FaceModel(
@@ -740,7 +732,7 @@ def build(args) -> dict:
     provenance = {
         "format_version": FORMAT_VERSION, "anny_version": anny.__version__,
         "mediapipe_version": mediapipe.__version__, "torch_version": torch.__version__,
-        "git_revision": _git_revision(),
+        "git_revision": git_revision(REPO),
         "script_sha256": _sha256(Path(__file__)),
         "synth_head_sha256": _sha256(REPO / "avatar" / "synth_head.py"),
         "anny_model": "Anny(rig='makehuman', local_changes='all', facial_actions='all', "

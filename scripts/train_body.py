@@ -31,36 +31,16 @@ import math
 import os
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
 
 POINTS_NEAR = 3000  # sigma 1 cm
 POINTS_MID = 3000  # sigma 4 cm
 POINTS_UNIFORM = 2000  # uniform in the extraction volume
 RENDER_SIZE = 512
-
-
-def rotate_person(person, degrees: float):
-    """The ClothedPerson turned by ``degrees`` about +Y through its bounding-box centre."""
-    a = math.radians(degrees)
-    r = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-    lo, hi = person.vertices.min(axis=0), person.vertices.max(axis=0)
-    c = 0.5 * (lo + hi)
-    c[1] = 0.0
-
-    def turn(p):
-        return ((np.asarray(p, np.float64) - c) @ r.T + c).astype(np.float32)
-
-    bones = np.array(person.bone_transforms, np.float64).copy()
-    bones[:, :3, :3] = r @ bones[:, :3, :3]
-    bones[:, :3, 3] = (bones[:, :3, 3] - c) @ r.T + c
-    return replace(person, vertices=turn(person.vertices), body_vertices=turn(person.body_vertices),
-                   keypoints_3d=turn(person.keypoints_3d), bone_transforms=bones.astype(np.float32)), turn
 
 
 def mediapipe_keypoints(sample, rng, noise_px: float = 2.0):
@@ -121,10 +101,10 @@ def make_sample(person, model, seed: int, angle: float, proxy=None) -> dict:
     from avatar.stages.bodynet import BodyField, body_point_features, make_normaliser, network_image
     from avatar.config import FitConfig
     from avatar.fitting.body import fit_body
-    from avatar.synth.people import occupancy_samples, render_sample
+    from avatar.synth.people import occupancy_samples, render_sample, rotated_person
 
     rng = np.random.default_rng([seed, int(angle * 10) % 36000, 0xB0D1])
-    turned, turn = rotate_person(person, angle)
+    turned, turn = rotated_person(person, angle)
     if proxy is not None:
         body_v = turn(proxy) + np.array([0, 0, rng.normal(0, 0.02)], np.float32)
     sample = render_sample(turned, seed, size=RENDER_SIZE, camera="ortho")
@@ -286,7 +266,6 @@ def evaluate_points(net, data, body_features: bool, batch: int = 8) -> dict:
 def train(args) -> int:
     import torch
 
-    sys.path.insert(0, str(ROOT))
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
     torch.manual_seed(args.seed)
@@ -360,7 +339,6 @@ def export(args) -> int:
 
     import torch
 
-    sys.path.insert(0, str(ROOT))
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
 
     run = Path(args.run)

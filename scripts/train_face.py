@@ -92,7 +92,7 @@ class Labeller:
                       for b, rv in spec.pose)
         pose = torch.cat((m.body.pose_from_rotvecs(spec.pose), m.body.pose_from_rotvecs(still)))
         with torch.no_grad():
-            out = m._anny(pose_parameters=pose, phenotype_kwargs=phen,
+            out = m.anny(pose_parameters=pose, phenotype_kwargs=phen,
                           local_changes_kwargs=local, facial_actions=actions)
         posed = anny_to_world_transforms(out["bone_poses"][:1].double().numpy())
         rest = anny_to_world_transforms(out["rest_bone_poses"][:1].double().numpy())
@@ -100,7 +100,7 @@ class Labeller:
         verts = out["vertices"].double().numpy() @ ANNY_TO_WORLD.T
         eyes = []
         for i in range(2):
-            idx = m._eye_index[i].numpy()
+            idx = m.eye_index[i].numpy()
             moved, still_v = ((verts[k, idx] - hw[:3, 3]) @ hw[:3, :3] for k in (0, 1))
             a, b = still_v - still_v.mean(axis=0), moved - moved.mean(axis=0)
             u, _, vt = np.linalg.svd(b.T @ a)
@@ -447,7 +447,6 @@ def evaluate(net, data: dict, geo: Geometry, prior: dict | None = None, batch: i
 def train(args) -> int:
     import torch
 
-    sys.path.insert(0, str(ROOT))
     from avatar.models.face import FaceRegressor, FaceRegressorConfig
 
     torch.manual_seed(args.seed)
@@ -553,7 +552,6 @@ def export(args) -> int:
 
     from avatar.system import sha256_file
 
-    sys.path.insert(0, str(ROOT))
     from avatar.models.face import FaceRegressor, FaceRegressorConfig, export_onnx
 
     run = Path(args.run)

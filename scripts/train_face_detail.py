@@ -330,7 +330,6 @@ def export(args) -> int:
 
 
 def main() -> int:
-    sys.path.insert(0, str(ROOT))
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("prepare", help="training maps from synthetic heads")

@@ -17,14 +17,14 @@ the bundle is about a third of three's unminified ``build/`` files.
 Pinned versions live in ``tools/three/package.json`` (and its lock file). Usage::
 
     npm ci --prefix tools/three --no-audit --no-fund
-    python scripts/vendor_three.py          # writes avatar/viewer/assets/
+    python scripts/vendor_three.py          # writes avatar/viewer/assets/vendor/
     python scripts/vendor_three.py --check  # exits 1 if the committed assets are stale
 
 Outputs (commit them: the toolkit never needs npm at run time):
 
-- ``avatar/viewer/assets/three-viewer.min.js``: the bundle (global ``AvatarThree``).
-- ``avatar/viewer/assets/LICENSE-three.txt``: three.js's MIT licence.
-- ``avatar/viewer/assets/three-viewer.json``: versions, size and sha256 of the bundle.
+- ``avatar/viewer/assets/vendor/three-viewer.min.js``: the bundle (global ``AvatarThree``).
+- ``avatar/viewer/assets/vendor/LICENSE-three.txt``: three.js's MIT licence.
+- ``avatar/viewer/assets/vendor/three-viewer.json``: versions, size and sha256 of the bundle.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "tools" / "three"
-ASSETS = ROOT / "avatar" / "viewer" / "assets"
+ASSETS = ROOT / "avatar" / "viewer" / "assets" / "vendor"
 BUNDLE = "three-viewer.min.js"
 LICENSE = "LICENSE-three.txt"
 MANIFEST = "three-viewer.json"
@@ -140,7 +140,7 @@ def bundle(out_dir: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: bundle into avatar/viewer/assets/, or ``--check`` that it is up to date.
+    """Command line: bundle into avatar/viewer/assets/vendor/, or ``--check`` that it is up to date.
 
     Returns:
         0 on success; 1 when ``--check`` finds the committed assets differ from a fresh build.

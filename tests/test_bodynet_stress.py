@@ -70,5 +70,9 @@ def test_body_network_on_200_random_inputs(body_model):
             assert 0.2 < height < 3.0, (seed, name, height)
             outcomes[f"{name}: ok"] += 1
     print(dict(outcomes))
-    assert sum(outcomes.values()) == 200
-    assert sum(v for k, v in outcomes.items() if k.endswith("ok")) >= 190, outcomes
+    # Bounds on what matters, per variant of the 50 people: the photo as rendered and the
+    # degraded one always give a surface; tiny and truncated photos at most rarely give a
+    # typed error instead.
+    ok = {name: outcomes[f"{name}: ok"] for name in ("as_rendered", "tiny", "truncated", "degraded")}
+    assert ok["as_rendered"] == 50 and ok["degraded"] == 50, outcomes
+    assert ok["tiny"] >= 45 and ok["truncated"] >= 45, outcomes

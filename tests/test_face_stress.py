@@ -105,6 +105,8 @@ def test_face_stage_on_500_degraded_heads():
         assert np.isfinite(fused.morph_deltas).all()
         outcomes[(case, "ok")] += 1
     print(dict(outcomes))
-    assert sum(outcomes.values()) == HEADS
+    per_case = HEADS / len(CASES)
+    for case in CASES:  # a FitError is allowed but rare, on any degradation
+        assert outcomes[(case, "FitError")] <= 0.05 * per_case, (case, outcomes)
     assert sum(n for (case, what), n in outcomes.items() if case == "clean" and what == "ok") \
         >= 0.8 * HEADS / len(CASES)  # the clean renders mostly get a face

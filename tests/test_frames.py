@@ -104,3 +104,42 @@ def test_project_orthographic_torch_matches_numpy_and_broadcasts():
     np.testing.assert_allclose(out.numpy(), [[[7.0, 3.0]], [[9.0, -1.0]]], atol=1e-12)
     np.testing.assert_allclose(out[0].numpy(), project_orthographic(pts[0], 10.0, 5.0, 7.0),
                                atol=1e-12)
+
+
+# -- the frame functions as the pipeline calls them ------------------------------------------
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_transforms_torch_matches_numpy(dtype):
+    """The body and head models convert their bone frames through the torch path."""
+    rng = np.random.default_rng(3)
+    t = np.tile(np.eye(4), (2, 5, 1, 1))
+    t[..., :3, 3] = rng.normal(size=(2, 5, 3))
+    out = anny_to_world_transforms(torch.tensor(t, dtype=dtype))
+    assert isinstance(out, torch.Tensor) and out.dtype == dtype and out.shape == (2, 5, 4, 4)
+    np.testing.assert_allclose(out.numpy(), anny_to_world_transforms(t),
+                               atol=1e-6 if dtype == torch.float32 else 0)
+
+
+def test_body_model_bones_are_in_the_vertices_frame(body_model):
+    """Each bone's origin (its transform's translation, as exported to the GLB) lies among the
+    vertices it moves most, and the head bone above the pelvis: bones and vertices share the
+    world frame (a bone frame left in anny's Z-up frame would put the head joint ~1 m off)."""
+    out = body_model(torch.full((1, 6), 0.5), body_model.identity_pose())
+    v = out.vertices[0].numpy()
+    bones = out.bone_transforms[0].numpy()
+    for name in ("head", "upperarm01.L", "upperleg01.R", "foot.L"):
+        b = body_model.bone(name)
+        mine = v[body_model.vertex_bone == b]
+        lo, hi = mine.min(axis=0) - 0.05, mine.max(axis=0) + 0.05
+        assert ((bones[b, :3, 3] >= lo) & (bones[b, :3, 3] <= hi)).all(), name
+    assert bones[body_model.bone("head"), 1, 3] > bones[0, 1, 3] + 0.3
+
+
+def test_camera_projects_as_the_frames_define():
+    from avatar.geometry.camera import Camera
+
+    cam = Camera(scale=100.0, cx=320.0, cy=240.0, width=640, height=480)
+    pts = np.random.default_rng(4).normal(size=(10, 3))
+    np.testing.assert_array_equal(cam.project(pts), project_orthographic(pts, 100.0, 320.0, 240.0))
+    moved = cam.translated(np.array([0.1, -0.2, 0.3]))
+    np.testing.assert_allclose(moved.project(pts + [0.1, -0.2, 0.3]), cam.project(pts), atol=1e-9)

@@ -11,7 +11,7 @@ from avatar.face.model import load_face_model
 from avatar.face.params import FaceParams
 from avatar.geometry.camera import Camera
 from avatar.records import Surface
-from avatar.stages.fuse import _blend_skin, fuse_face, place_face, region_weights
+from avatar.stages.fuse import midpoint_skin, fuse_face, place_face, region_weights
 from avatar.geometry.subdivide import refine
 from avatar.body.rig import top_k_weights
 from avatar.geometry.grid import is_clean
@@ -52,7 +52,7 @@ def test_blended_skin_weights_sum_to_one():
     w = rng.random((50, 4))
     joints, weights = top_k_weights(idx, w, 4)
     edges = rng.integers(0, 50, (30, 2))
-    j2, w2 = _blend_skin(joints, weights, edges)
+    j2, w2 = midpoint_skin(joints, weights, edges)
     np.testing.assert_allclose(w2.sum(axis=1), 1.0, atol=1e-6)
     for row in range(30):  # no joint twice in a row
         used = j2[row][w2[row] > 0]

@@ -8,7 +8,10 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PROBE = ("import avatar, avatar.models, avatar.fitting.body, avatar.pipeline; "
+PROBE = ("import avatar, avatar.models, avatar.fitting.body, avatar.pipeline, avatar.viewer; "
+         "from avatar.face.model import MODEL_PATH; from avatar.viewer.pages import asset_text; "
+         "assert MODEL_PATH.is_file(), MODEL_PATH; "
+         "assert len(asset_text('vendor/three-viewer.min.js')) > 100_000; "
          "print(avatar.__file__); print(avatar.fitting.body.__file__)")
 
 
@@ -26,6 +29,10 @@ def test_wheel_installs_models_and_fitting_inside_avatar(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert "avatar/fitting/body.py" in names and "avatar/models/__init__.py" in names
     assert "avatar/data/samples/ryota.png" in names
+    for package in ("stages", "geometry", "body", "face", "batch", "eval", "synth", "viewer"):
+        assert f"avatar/{package}/__init__.py" in names, package
+    assert "avatar/viewer/assets/vendor/three-viewer.min.js" in names
+    assert "avatar/models/face_model.npz" in names
     assert not any(n.startswith(("models/", "fitting/")) for n in names)  # no top-level clash
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)

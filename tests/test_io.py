@@ -20,7 +20,7 @@ from avatar.errors import (
     ImageTooSmallError,
     NotAnImageError,
 )
-from avatar.stages.io import _ORIENT, LoadedImage, load_image
+from avatar.stages.io import EXIF_ORIENTATIONS, LoadedImage, load_image
 
 H, W = 80, 96
 
@@ -95,7 +95,7 @@ def test_orientation_table_matches_pillow() -> None:
     pillow = {2: t.FLIP_LEFT_RIGHT, 3: t.ROTATE_180, 4: t.FLIP_TOP_BOTTOM, 5: t.TRANSPOSE,
               6: t.ROTATE_270, 7: t.TRANSVERSE, 8: t.ROTATE_90}  # as in ImageOps.exif_transpose
     for orientation, method in pillow.items():
-        assert np.array_equal(_ORIENT[orientation](arr), np.asarray(img.transpose(method)))
+        assert np.array_equal(EXIF_ORIENTATIONS[orientation](arr), np.asarray(img.transpose(method)))
 
 
 def test_grayscale(tmp_path: Path) -> None:

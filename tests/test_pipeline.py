@@ -124,7 +124,10 @@ def test_body_network_switched_off(tmp_path):
         assert not stages[name]["run"]
         assert stages[name]["reason"] == "switched off in the configuration"
     assert result.report["body_network"] is None and result.report["face"] is None
-    assert len(result.mesh.faces) == 26692  # the fitted Anny body
+    from avatar.body.model import load_body_model
+
+    body = load_body_model()
+    np.testing.assert_array_equal(result.mesh.faces, body.faces)  # the fitted body's own mesh
     assert result.mesh.morph_deltas is None
 
 

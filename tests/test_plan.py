@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from avatar.config import PlanConfig
-from avatar.stages.detect import FACE_MESH_FOR_POSE, POSE_LANDMARKS, Face, Person, _face_person
+from avatar.stages.detect import FACE_MESH_FOR_POSE, POSE_LANDMARKS, Face, Person, face_person
 from avatar.stages.plan import plan_scene
 
 ALL = frozenset({"body_network", "face", "face_detail"})
@@ -103,7 +103,7 @@ def test_face_person_keypoints_come_from_the_face_mesh():
     face = Face(box=np.array([10, 10, 60, 60], np.float32), score=0.0, landmarks=lm)
     mask = np.zeros((100, 500), bool)
     mask[30:90, 200:480] = True
-    person = _face_person(face, mask, (100, 500))
+    person = face_person(face, mask, (100, 500))
     for pose_i, mesh_i in FACE_MESH_FOR_POSE.items():
         if mesh_i < 500:
             assert person.keypoints[pose_i, 0] == mesh_i

@@ -210,14 +210,14 @@ def test_no_nan_over_random_seeds_and_extremes(model):
     base = synth.sample_person(7)
     specs += [dataclasses.replace(base, phenotypes=p)
               for p in ((0.0,) * 6, (1.0,) * 6, (0.0, 1.0, 0.0, 1.0, 0.0, 1.0))]
-    tpl = synth._template(model)
+    tpl = synth.garment_template(model)
     phen = torch.tensor([s.phenotypes for s in specs], dtype=torch.float32)
     pose = torch.cat([synth.pose_tensor(s, model) for s in specs])
     with torch.no_grad():
         out = model(phen, pose)
     assert torch.isfinite(out.vertices).all() and torch.isfinite(out.keypoints).all()
     for s in specs:
-        off, label = synth._garment_fields(s, tpl, 1.0)
+        off, label = synth.garment_fields(s, tpl, 1.0)
         assert np.isfinite(off).all() and off.min() >= 0 and off.max() < 0.15
     # The full pipeline on the extremes (a baby-like and a maximal body).
     for s in specs[-3:]:
@@ -266,7 +266,7 @@ def test_stress_1000_seeds(request, model):
     expr = request.config.getoption("markexpr") or ""
     if "slow" not in expr or "not slow" in expr:
         pytest.skip("stress test: run with -m slow")
-    tpl = synth._template(model)
+    tpl = synth.garment_template(model)
     specs = [synth.sample_person(s) for s in range(1000)]
     for s in specs:
         _within_bounds(s)
@@ -278,7 +278,7 @@ def test_stress_1000_seeds(request, model):
             out = model(phen, torch.cat([synth.pose_tensor(s, model) for s in batch]))
         assert torch.isfinite(out.vertices).all() and torch.isfinite(out.keypoints).all()
         for s in batch:
-            off, _ = synth._garment_fields(s, tpl, 1.0)
+            off, _ = synth.garment_fields(s, tpl, 1.0)
             assert np.isfinite(off).all()
     for s in specs[::40]:  # 25 full meshes and renders
         p = synth.clothed_mesh(s, model)

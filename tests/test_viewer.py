@@ -19,7 +19,6 @@ Mixamo-named box figure (another rig's names), and an unskinned box (no pose con
 
 from __future__ import annotations
 
-import importlib
 import io
 import json
 import os
@@ -65,7 +64,8 @@ def _texture(size: int = 128) -> np.ndarray:
 def toolkit_glb() -> bytes:
     """The body model in its rest pose exported like a build: 104 joints, two morph targets."""
     torch = pytest.importorskip("torch")
-    load_body_model = _first("load_body_model", ("avatar.body.model", "avatar.bodymodel"))
+    from avatar.body.model import load_body_model
+
     t = _toolkit()
     model = load_body_model()
     out = model(torch.full((1, 6), 0.5), model.identity_pose())

@@ -64,6 +64,8 @@ class BodyModel:
         bone_labels: J bone names; bone_parents: (J,) parent index, -1 for the root.
         keypoint_labels: K names of the regressed keypoints (COCO 17 + 6 foot points).
         vertex_bone: (V,) the bone of highest weight per vertex (a body-part label).
+        anny: the underlying ``anny.Anny`` model (float32, all vertices, anny frame);
+            keypoint_regressor: anny's COCO keypoint regressor on it.
     """
 
     def __init__(self) -> None:
@@ -78,9 +80,9 @@ class BodyModel:
                  cache)
         # Plain torch skinning: as fast as warp's on a CPU, and no native start-up output.
         model = anny.Anny(skinning_method="lbs").to(dtype=torch.float32)
-        self._anny = model
-        self._regressor = anny.KeypointsRegressor.coco(model)
-        self.keypoint_labels: tuple[str, ...] = tuple(self._regressor.labels)
+        self.anny = model
+        self.keypoint_regressor = anny.KeypointsRegressor.coco(model)
+        self.keypoint_labels: tuple[str, ...] = tuple(self.keypoint_regressor.labels)
         self.bone_labels: tuple[str, ...] = tuple(model.bone_labels)
         self.bone_parents = np.asarray(model.bone_parents, dtype=np.int64)
         faces_all = model.faces.numpy().astype(np.int64)
@@ -140,11 +142,11 @@ class BodyModel:
         Returns:
             :class:`BodyOutput` in the world frame.
         """
-        out = self._anny(
+        out = self.anny(
             pose_parameters=pose,
             phenotype_kwargs={name: phenotypes[:, i] for i, name in enumerate(PHENOTYPES)},
         )
-        keypoints = self._regressor(out)
+        keypoints = self.keypoint_regressor(out)
         return BodyOutput(
             vertices=anny_to_world_points(out["vertices"][:, self.vertex_index]),
             bone_transforms=anny_to_world_transforms(out["bone_poses"]),

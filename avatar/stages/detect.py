@@ -79,6 +79,10 @@ class Person:
         face: the face assigned to this person, or None.
         source: "pose" (found by the pose model) or "face" (a close-up the pose model missed:
             the face keypoints come from the face mesh, the mask from selfie segmentation).
+        world_landmarks: (33, 3) float32 metres, the pose model's 3D landmarks (its
+            ``pose_world_landmarks``, learned from real people): origin between the hips, in the
+            toolkit's world axes (x to the photo's right, y up, z towards the camera), or None
+            (a person found through the face only).
     """
 
     keypoints: np.ndarray
@@ -88,6 +92,7 @@ class Person:
     prominence: float
     face: Face | None = None
     source: str = "pose"
+    world_landmarks: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,7 +225,12 @@ class Detector:
             mask[offset[1]:offset[1] + h, offset[0]:offset[0] + w] = result.segmentation_mask > 0.5
         inside = (kp[:, 0] >= 0) & (kp[:, 0] < fw) & (kp[:, 1] >= 0) & (kp[:, 1] < fh)
         vis = np.where(inside, vis, 0.0).astype(np.float32)
-        return kp, vis, mask
+        world = None
+        if result.pose_world_landmarks is not None:
+            # MediaPipe: x right, y down, z smaller nearer the camera -> world x, -y, -z.
+            world = np.array([[p.x, -p.y, -p.z] for p in result.pose_world_landmarks.landmark],
+                             np.float32)
+        return kp, vis, mask, world
 
     def _face_boxes(self, rgb: np.ndarray, offset=(0, 0)) -> list[tuple[np.ndarray, float]]:
         h, w = rgb.shape[:2]
@@ -338,7 +348,7 @@ class Detector:
             found.append(first)
         # Faces not explained by a found person: look for their person in a crop.
         for face in faces:
-            if any(_face_explained(face, kp, vis) for kp, vis, _ in found):
+            if any(_face_explained(face, kp, vis) for kp, vis, _, _ in found):
                 continue
             fw, fh = face.box[2] - face.box[0], face.box[3] - face.box[1]
             u0 = int(max(0, face.box[0] - 2.5 * fw))
@@ -354,10 +364,11 @@ class Detector:
         seconds["pose"] = time.perf_counter() - t
         mask_source = "segmentation"
         persons = []
-        for kp, vis, mask in found:
+        for kp, vis, mask, world in found:
             if alpha is not None and len(found) == 1:
                 mask, mask_source = alpha >= 128, "alpha"
-            persons.append(_make_person(kp, vis, mask, faces, self.config.keypoint_visibility))
+            persons.append(_make_person(kp, vis, mask, faces, self.config.keypoint_visibility,
+                                        world))
         if not found and any(f.landmarks is not None for f in faces):
             # A close-up: the pose model needs shoulders in view; the face mesh does not.
             t = time.perf_counter()
@@ -367,7 +378,7 @@ class Detector:
                 mask = self._selfie_mask(rgb)
             for face in faces:
                 if face.landmarks is not None:
-                    persons.append(_face_person(face, mask, (h, w)))
+                    persons.append(face_person(face, mask, (h, w)))
             seconds["selfie"] = time.perf_counter() - t
         persons.sort(key=lambda p: -p.prominence)
         return Detections(persons=tuple(persons), faces=tuple(faces), image_size=(h, w),
@@ -390,13 +401,13 @@ def composite_on_backdrop(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
 def _new_person(candidate, found, min_vis: float) -> bool:
     """Whether a person found in a face crop is someone else: shoulders seen, and a silhouette
     mostly outside the people already found."""
-    kp, vis, mask = candidate
+    kp, vis, mask, _ = candidate
     if vis[11] < min_vis or vis[12] < min_vis:
         return False
     area = mask.sum()
     if area == 0:
         return True
-    return all((mask & other).sum() < 0.5 * area for _, _, other in found)
+    return all((mask & other).sum() < 0.5 * area for _, _, other, _ in found)
 
 
 def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -417,7 +428,7 @@ def _face_explained(face: Face, kp: np.ndarray, vis: np.ndarray) -> bool:
     return bool(inside.any())
 
 
-def _face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
+def face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
     """A person seen only through its face: the pose's face keypoints from the face mesh, the
     mask's connected part that holds the face (or the face box when segmentation missed it)."""
     import cv2
@@ -446,7 +457,7 @@ def _face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
                   face=face, source="face")
 
 
-def _make_person(kp, vis, mask, faces, min_vis) -> Person:
+def _make_person(kp, vis, mask, faces, min_vis, world=None) -> Person:
     h, w = mask.shape
     seen = vis >= min_vis
     us, vs = [kp[seen, 0]], [kp[seen, 1]]
@@ -462,4 +473,4 @@ def _make_person(kp, vis, mask, faces, min_vis) -> Person:
     prominence = area * float(np.mean(vis[list(_TORSO)]) + 0.1)
     face = next((f for f in faces if _face_explained(f, kp, vis)), None)
     return Person(keypoints=kp, visibility=vis, mask=mask, box=box.astype(np.float32),
-                  prominence=prominence, face=face)
+                  prominence=prominence, face=face, world_landmarks=world)

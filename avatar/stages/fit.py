@@ -29,7 +29,13 @@ def fit_person(model: BodyModel, person: Person, config: FitConfig = FitConfig()
     Raises:
         FitError: the fit diverged.
     """
-    fit = fit_body(model, person.keypoints, person.visibility, person.mask, config)
+    from avatar.body.lift import limb_directions
+
+    face = None if person.face is None else person.face.landmarks
+    directions, _ = limb_directions(person.keypoints, person.visibility, person.world_landmarks,
+                                    config.lift_network, config.world_depth_scale)
+    fit = fit_body(model, person.keypoints, person.visibility, person.mask, config,
+                   limb_directions=directions, face_landmarks=face)
     pelvis = fit.bone_transforms[0, :3, 3]
     return translate_fit(fit, np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]]))
 

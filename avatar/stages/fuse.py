@@ -228,7 +228,7 @@ class FaceField:
         return w.astype(np.float32), logit.astype(np.float32)
 
 
-def _blend_skin(joints: np.ndarray, weights: np.ndarray, edges: np.ndarray):
+def midpoint_skin(joints: np.ndarray, weights: np.ndarray, edges: np.ndarray):
     """Skin weights of edge midpoints: the mean of the ends' influences, top 4, renormalised."""
     from avatar.body.rig import top_k_weights
 
@@ -375,7 +375,7 @@ def fuse_face(surface: Surface, face: PlacedFace, head_vertex: np.ndarray | None
             break
         nf, edges, parent, corner = refine(f, len(v), marked)
         v = np.concatenate((v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])))
-        j_new, w_new = _blend_skin(joints, weights, edges)
+        j_new, w_new = midpoint_skin(joints, weights, edges)
         joints = np.concatenate((joints, j_new))
         weights = np.concatenate((weights, w_new))
         # Per-face UVs: corner (i, j) of a new face is the midpoint of its parent's slots i, j.

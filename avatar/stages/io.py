@@ -50,7 +50,7 @@ _MAGIC: tuple[tuple[bytes, str], ...] = (
 
 # Pillow transposition of each EXIF orientation, as array operations (for the 16-bit PNG path,
 # whose pixels come from OpenCV rather than Pillow).
-_ORIENT: dict[int, Callable[[np.ndarray], np.ndarray]] = {
+EXIF_ORIENTATIONS: dict[int, Callable[[np.ndarray], np.ndarray]] = {
     2: lambda a: a[:, ::-1],
     3: lambda a: a[::-1, ::-1],
     4: lambda a: a[::-1],
@@ -192,7 +192,7 @@ def load_image(
         # Pillow reduces 16-bit colour PNGs to 8 bits by truncation; OpenCV reads them exactly.
         pixels = _decode_png16(path)
         try:
-            orient = _ORIENT.get(img.getexif().get(ExifTags.Base.Orientation, 1))
+            orient = EXIF_ORIENTATIONS.get(img.getexif().get(ExifTags.Base.Orientation, 1))
         except _DECODE_ERRORS as exc:
             log.warning("%s: unreadable EXIF orientation ignored (%s)", path, exc)
             orient = None

@@ -52,8 +52,8 @@ from avatar.body.model import PHENOTYPES, BodyModel
 from avatar.errors import DependencyError
 from avatar.geometry.sampling import smoothstep
 from avatar.geometry.subdivide import subdivide
-from avatar.synth.people import (_GARMENT_COLOURS, _HAIR_COLOURS, _SKIN_TONES, SynthCamera, _backdrop,
-                          _blur, _colour, _ortho_depth, _sample_phenotypes)
+from avatar.synth.common import (GARMENT_COLOURS, HAIR_COLOURS, SKIN_TONES, SynthCamera, backdrop,
+                                 blur, ortho_depth, pick_colour, sample_phenotypes)
 
 log = logging.getLogger(__name__)
 
@@ -183,7 +183,7 @@ class HeadModel:
         self.body = body
         model = anny.Anny(skinning_method="lbs", facial_actions="all",
                           local_changes=list(FACE_LOCAL_CHANGES), phenotypes="all")
-        self._anny = model.to(dtype=torch.float32)
+        self.anny = model.to(dtype=torch.float32)
         self.phenotype_labels = tuple(model.phenotype_labels)
         self.local_change_labels = tuple(model.local_change_labels)
         self.facial_action_labels = tuple(model.facial_action_labels)
@@ -220,9 +220,9 @@ class HeadModel:
         if len(parts) != 3 or len(eyes[0][0]) != len(eyes[1][0]):
             raise DependencyError("anny's mesh does not have two eyeballs and a tongue beside the "
                                   "body: this anny version is not supported")
-        self._eye_index = torch.from_numpy(np.stack([e[0] for e in eyes]))
+        self.eye_index = torch.from_numpy(np.stack([e[0] for e in eyes]))
         self.eye_faces = np.stack([e[1] for e in eyes])
-        self._tongue_index = torch.from_numpy(parts[2][0])
+        self.tongue_index = torch.from_numpy(parts[2][0])
         self.tongue_faces = parts[2][1]
 
     def neutral_inputs(self, batch: int = 1):
@@ -247,11 +247,11 @@ class HeadModel:
         """
         from avatar.geometry.frames import anny_to_world_points, anny_to_world_transforms
 
-        out = self._anny(pose_parameters=pose, phenotype_kwargs=phenotypes,
+        out = self.anny(pose_parameters=pose, phenotype_kwargs=phenotypes,
                          local_changes_kwargs=local_changes, facial_actions=facial_actions)
         v = anny_to_world_points(out["vertices"])
-        return HeadOutput(vertices=v[:, self.body.vertex_index], eyes=v[:, self._eye_index],
-                          tongue=v[:, self._tongue_index],
+        return HeadOutput(vertices=v[:, self.body.vertex_index], eyes=v[:, self.eye_index],
+                          tongue=v[:, self.tongue_index],
                           bone_transforms=anny_to_world_transforms(out["bone_poses"]))
 
     __call__ = forward
@@ -359,7 +359,7 @@ class HeadSpec:
 def _sample_identity(rng) -> tuple[tuple, tuple]:
     """11 phenotypes (race, cup size and firmness after the 6 of avatar.synth.people) and local
     changes (mostly symmetric left/right, a few identities extreme)."""
-    phen = list(_sample_phenotypes(rng))
+    phen = list(sample_phenotypes(rng))
     # Ages (Anny: 1/3 child, 2/3 young adult, 1 old): mostly adults, some children.
     phen[1] = rng.uniform(0.35, 0.6) if rng.random() < 0.12 else 0.6 + 0.4 * rng.beta(1.3, 2.0)
     phen += [rng.beta(2, 2), rng.beta(2, 2)]
@@ -453,13 +453,13 @@ def sample_head(seed: int) -> HeadSpec:
     female, age = phen[0], phen[1]
     african = phen[8]
     # Skin tone: darker with African ancestry, jittered (avatar.synth.people's palette).
-    tone = _SKIN_TONES[int(np.clip(round(african * 5 + rng.normal(0.8, 1.0)), 0, 6))]
-    skin = _colour(rng, tone[None], 8)
+    tone = SKIN_TONES[int(np.clip(round(african * 5 + rng.normal(0.8, 1.0)), 0, 6))]
+    skin = pick_colour(rng, tone[None], 8)
     w = np.array([0.08 + 0.3 * (1 - female) * (age > 0.8), 0.15 + 0.2 * (1 - female), 0.45,
                   0.2 + 0.4 * female])
     hair = str(rng.choice(HAIRS, p=w / w.sum()))
     grey = age > 0.85 and rng.random() < 0.6
-    hair_colour = _colour(rng, _HAIR_COLOURS[6:] if grey else _HAIR_COLOURS[:6], 8)
+    hair_colour = pick_colour(rng, HAIR_COLOURS[6:] if grey else HAIR_COLOURS[:6], 8)
     hair_offset = {"none": 0.0, "buzz": u(0.001, 0.003), "short": u(0.004, 0.012),
                    "thick": u(0.012, 0.025)}[hair]
     recede = (1 - female) * max(0.0, age - 0.6) * u(0.0, 0.05)
@@ -472,8 +472,8 @@ def sample_head(seed: int) -> HeadSpec:
         strength=strength, facial_actions=actions, pose=pose, skin=skin, hair=hair,
         hair_colour=hair_colour, hair_offset=float(hair_offset),
         hairline=float(u(0.045, 0.065) + recede), brow_thickness=float(u(0.006, 0.012)),
-        eye_colour=_colour(rng, _EYE_COLOURS, 10), lip_tint=float(u(0.2, 1.0)),
-        stubble=float(stubble), top_colour=_colour(rng, _GARMENT_COLOURS),
+        eye_colour=pick_colour(rng, _EYE_COLOURS, 10), lip_tint=float(u(0.2, 1.0)),
+        stubble=float(stubble), top_colour=pick_colour(rng, GARMENT_COLOURS),
         pores=float(pores), wrinkles=float(wrinkles), light=_sample_light(rng))
 
 
@@ -1174,7 +1174,7 @@ def _passes(v, f, colour_sets, cam: SynthCamera):
         colour, depth = renderer.render(scene, flags=flags)
         scene.remove_node(node)
         out.append(colour[..., :3].astype(np.float64) / 255.0)
-    depth = _ortho_depth(depth) if cam.kind == "ortho" else depth.astype(np.float32)
+    depth = ortho_depth(depth) if cam.kind == "ortho" else depth.astype(np.float32)
     return out, depth
 
 
@@ -1197,7 +1197,7 @@ def _shadow(v, f, points, mask, direction, centre, softness: float) -> np.ndarra
     lit = np.ones(mask.shape, np.float32)
     lit[mask] = ((occluder <= 0) | (-q[:, 2] <= occluder + bias)).astype(np.float32)
     m = mask.astype(np.float32)
-    return np.clip(_blur(lit * m, softness) / np.maximum(_blur(m, softness), 1e-6), 0, 1)
+    return np.clip(blur(lit * m, softness) / np.maximum(blur(m, softness), 1e-6), 0, 1)
 
 
 def _masked_blur(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
@@ -1205,8 +1205,8 @@ def _masked_blur(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
     m = mask.astype(np.float32)
     if img.ndim == 3:
         m = m[..., None]
-    num = _blur((img * m).astype(np.float32), sigma)
-    den = _blur(mask.astype(np.float32), sigma)
+    num = blur((img * m).astype(np.float32), sigma)
+    den = blur(mask.astype(np.float32), sigma)
     return num / np.maximum(den if img.ndim == 2 else den[..., None], 1e-6)
 
 
@@ -1302,8 +1302,8 @@ def render_head(head: HeadMesh, seed: int, size: int = 224, camera: str | None =
     person = np.clip(x * (1 + x / 6.0) / (1 + x), 0, 1) ** (1 / 2.2)
 
     # Backdrop (avatar.synth.people's, out of focus), composite, then the camera's own effects.
-    bg, info = _backdrop(rng, cam.height, cam.width, cam.height)
-    bg = _blur(bg, u(0.5, 4.0) * size / 224)
+    bg, info = backdrop(rng, cam.height, cam.width, cam.height)
+    bg = blur(bg, u(0.5, 4.0) * size / 224)
     a = alpha[..., None]
     rgb = person * a + bg * (1 - a)
     rgb = rgb * rng.uniform(0.94, 1.06, 3)  # white balance
@@ -1311,7 +1311,7 @@ def render_head(head: HeadMesh, seed: int, size: int = 224, camera: str | None =
     r2 = ((xx - cam.width / 2) ** 2 + (yy - cam.height / 2) ** 2) / (0.5 * size) ** 2
     rgb = rgb * (1 - u(0.0, 0.2) * r2 / 2)[..., None]  # vignetting
     if rng.random() < 0.5:
-        rgb = _blur(rgb.astype(np.float32), u(0.3, 1.0) * size / 224)
+        rgb = blur(rgb.astype(np.float32), u(0.3, 1.0) * size / 224)
     grain = rng.normal(0, u(0.002, 0.015), rgb.shape[:2])[..., None]
     rgb = rgb + grain + rng.normal(0, 0.004, rgb.shape)
     rgb = np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)

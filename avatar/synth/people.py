@@ -41,7 +41,7 @@ import functools
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -51,6 +51,9 @@ from avatar.errors import MeshError
 from avatar.fitting.body import FITTED_BONES
 from avatar.geometry.camera import Camera
 from avatar.geometry.grid import grid_surface, simplify as _simplify
+from avatar.synth.common import (GARMENT_COLOURS, HAIR_COLOURS, SKIN_TONES, SynthCamera, backdrop,
+                                 blur, noise_field, ortho_depth, pick_colour,
+                                 sample_phenotypes)
 
 log = logging.getLogger(__name__)
 
@@ -68,20 +71,9 @@ PATTERNS = ("plain", "stripes", "checks")
 # Body parts of the template (from each vertex's main bone).
 _TORSO, _HEAD, _ARM, _HAND, _LEG, _FOOT = range(6)
 
-_GARMENT_COLOURS = np.array([
-    (30, 30, 32), (235, 235, 230), (128, 128, 128), (190, 190, 190), (30, 40, 80),
-    (60, 90, 140), (120, 150, 190), (180, 160, 120), (210, 190, 160), (110, 75, 50),
-    (100, 105, 60), (40, 80, 50), (110, 30, 40), (180, 30, 35), (220, 120, 40),
-    (225, 190, 60), (230, 150, 170), (100, 60, 120), (40, 120, 130), (130, 180, 220)], float)
 _TROUSER_COLOURS = np.array([
     (30, 30, 32), (60, 90, 140), (45, 60, 95), (120, 150, 190), (128, 128, 128),
     (180, 160, 120), (100, 105, 60), (110, 75, 50), (30, 40, 80), (210, 190, 160)], float)
-_SKIN_TONES = np.array([
-    (250, 222, 196), (238, 196, 168), (222, 172, 140), (196, 138, 104), (160, 104, 76),
-    (122, 78, 56), (88, 58, 42)], float)
-_HAIR_COLOURS = np.array([
-    (25, 20, 18), (55, 38, 28), (95, 65, 40), (140, 100, 60), (200, 170, 110),
-    (140, 60, 30), (150, 150, 150), (220, 220, 215)], float)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -92,7 +84,7 @@ _HAIR_COLOURS = np.array([
 class Garment:
     """One garment (or hair, or shoes) of a :class:`PersonSpec`.
 
-    Lengths are in the template's body coordinates (see :func:`_template`), offsets in metres
+    Lengths are in the template's body coordinates (see :func:`garment_template`), offsets in metres
     for a 1.7 m adult (scaled with the body).
 
     Attributes:
@@ -169,30 +161,11 @@ class PersonSpec:
         return d
 
 
-def _colour(rng, table, jitter=12.0):
-    c = table[rng.integers(len(table))] * rng.uniform(0.85, 1.15) + rng.uniform(-jitter, jitter, 3)
-    return tuple(int(x) for x in np.clip(np.round(c), 0, 255))
-
-
 def _pattern(rng, p_plain=0.6):
     r = rng.random()
     if r < p_plain:
         return "plain"
     return "stripes" if r < p_plain + (1 - p_plain) * 0.6 else "checks"
-
-
-def _sample_phenotypes(rng) -> tuple:
-    r = rng.random()
-    gender = rng.uniform(0, 0.2) if r < 0.45 else (
-        rng.uniform(0.8, 1.0) if r < 0.9 else rng.random())
-    r = rng.random()
-    age = rng.uniform(0.12, 0.5) if r < 0.12 else (rng.uniform(0.5, 0.85) if r < 0.85
-                                                     else rng.uniform(0.85, 1.0))
-    values = [gender, age] + [rng.beta(2.0, 2.0) for _ in range(4)]
-    for i in range(6):  # extremes, each phenotype independently
-        if rng.random() < 0.08:
-            values[i] = float(rng.integers(2))
-    return tuple(float(np.clip(v, 0.0, 1.0)) for v in values)
 
 
 def _mirror(rv):
@@ -282,7 +255,7 @@ def sample_person(seed: int) -> PersonSpec:
     """Draw a person: phenotypes, pose, garments, colours. Deterministic for ``seed``."""
     rng = np.random.default_rng([int(seed), 0x5E17])
     u = rng.uniform
-    phen = _sample_phenotypes(rng)
+    phen = sample_phenotypes(rng)
     female = phen[0]
     family = str(rng.choice(POSE_FAMILIES, p=(0.35, 0.2, 0.2, 0.1, 0.15)))
     pose = _sample_pose(rng, family)
@@ -296,8 +269,8 @@ def sample_person(seed: int) -> PersonSpec:
     r = rng.random()
     sleeve = u(0.0, 0.05) if r < 0.2 else (u(0.18, 0.32) if r < 0.55 else (
         u(0.45, 0.6) if r < 0.65 else u(0.9, 1.0)))
-    c1 = _colour(rng, _GARMENT_COLOURS)
-    c2 = _colour(rng, _GARMENT_COLOURS)
+    c1 = pick_colour(rng, GARMENT_COLOURS)
+    c2 = pick_colour(rng, GARMENT_COLOURS)
     pattern = _pattern(rng)
     if top_kind == "none":
         top = Garment("none")
@@ -316,8 +289,8 @@ def sample_person(seed: int) -> PersonSpec:
     else:
         w = np.array([0.55, 0.2, 0.0 if sitting else 0.02 + 0.35 * female])
         bottom_kind = str(rng.choice(BOTTOMS[:3], p=w / w.sum()))
-    b1 = _colour(rng, _TROUSER_COLOURS if bottom_kind == "trousers" else _GARMENT_COLOURS)
-    b2 = _colour(rng, _GARMENT_COLOURS)
+    b1 = pick_colour(rng, _TROUSER_COLOURS if bottom_kind == "trousers" else GARMENT_COLOURS)
+    b2 = pick_colour(rng, GARMENT_COLOURS)
     bpattern = _pattern(rng, 0.85 if bottom_kind == "trousers" else 0.6)
     skirt_length = u(0.3, 0.95)
     if bottom_kind == "trousers":
@@ -343,18 +316,18 @@ def sample_person(seed: int) -> PersonSpec:
     w = np.array([0.03 + 0.15 * (1 - female) * (age > 0.7), 0.6 - 0.3 * female, 0.1 + 0.5 * female])
     hair_kind = str(rng.choice(HAIRS, p=w / w.sum()))
     grey = age > 0.85 and rng.random() < 0.6
-    hair_colour = _colour(rng, _HAIR_COLOURS[6:] if grey else _HAIR_COLOURS[:6], 8)
+    hair_colour = pick_colour(rng, HAIR_COLOURS[6:] if grey else HAIR_COLOURS[:6], 8)
     hair = Garment(hair_kind, length=u(0.12, 0.35) if hair_kind == "long" else 0.0,
                    offset={"none": 0.0, "short": u(0.004, 0.02), "long": u(0.01, 0.025)}[hair_kind],
                    colour=hair_colour, colour2=hair_colour)
     shoe_kind = str(rng.choice(SHOE_KINDS, p=(0.07, 0.73, 0.2)))
-    shoe_colour = _colour(rng, _GARMENT_COLOURS[:12])
-    sole = _colour(rng, _GARMENT_COLOURS[:4], 6)
+    shoe_colour = pick_colour(rng, GARMENT_COLOURS[:12])
+    sole = pick_colour(rng, GARMENT_COLOURS[:4], 6)
     top_of_shoe = {"barefoot": 2.0, "shoes": 0.96, "boots": u(0.65, 0.85)}[shoe_kind]
     shoes = Garment(shoe_kind, length=top_of_shoe,
                     offset=u(0.008, 0.015) if shoe_kind != "barefoot" else 0.0,
                     colour=shoe_colour, colour2=sole, pattern="plain")
-    skin = _colour(rng, _SKIN_TONES, 6)
+    skin = pick_colour(rng, SKIN_TONES, 6)
     return PersonSpec(seed=int(seed), phenotypes=phen, pose_family=family, pose=pose, top=top,
                       bottom=bottom, hair=hair, shoes=shoes, skin=skin)
 
@@ -364,7 +337,7 @@ def sample_person(seed: int) -> PersonSpec:
 
 
 @dataclass(frozen=True, eq=False)
-class _Template:
+class GarmentTemplate:
     rest: np.ndarray          # (V, 3) rest vertices of the mean body (world)
     part: np.ndarray          # (V,) body part (_TORSO, ...)
     arm: np.ndarray           # (V,) position along the arm (0 shoulder .. 1 wrist; hands 1.2)
@@ -397,7 +370,9 @@ def _polyline_param(points, nodes):
 
 
 @functools.lru_cache(maxsize=4)
-def _template(model: BodyModel) -> _Template:
+def garment_template(model: BodyModel) -> GarmentTemplate:
+    """The body model's rest-pose template with the coordinates garments are placed in (height,
+    along the arms and legs, body parts), computed once per model."""
     import scipy.sparse
 
     with torch.no_grad():
@@ -462,7 +437,7 @@ def _template(model: BodyModel) -> _Template:
     head = out.bone_transforms[0, model.bone("head")].numpy().astype(np.float64)
     mouth = np.array([0.0, kp["nose"][1] - 0.033, kp["nose"][2] - 0.057])
     eyes = out.bone_transforms[0, [model.bone("eye.L"), model.bone("eye.R")], :3, 3].numpy()
-    return _Template(rest=rest, part=part, arm=arm, leg=leg, height=height, face=face,
+    return GarmentTemplate(rest=rest, part=part, arm=arm, leg=leg, height=height, face=face,
                      ears=ears, sole_y=float(rest[part == _FOOT, 1].min() + 0.018),
                      front_z=float(rest[part == _TORSO, 2].mean()),
                      smooth=smooth.tocsr(), height_m=float(j("head")[1] - ankle_y),
@@ -515,7 +490,7 @@ def pose_tensor(spec: PersonSpec, model: BodyModel) -> torch.Tensor:
     return model.pose_from_rotvecs(spec.pose)
 
 
-def _regions(spec: PersonSpec, tpl: _Template, part, h, s, t, rest, face):
+def _regions(spec: PersonSpec, tpl: GarmentTemplate, part, h, s, t, rest, face):
     """Garment offset (metres, for a 1.7 m adult) and region label of body points.
 
     Args:
@@ -568,14 +543,14 @@ def _regions(spec: PersonSpec, tpl: _Template, part, h, s, t, rest, face):
     return off, label
 
 
-def _scalp(tpl: _Template, part, rest):
+def _scalp(tpl: GarmentTemplate, part, rest):
     """(N,) bool: head points above the hairline (higher at the forehead than at the nape)."""
     yr, zr = rest[:, 1] - tpl.ears[1], rest[:, 2] - tpl.ears[2]
     line = np.where(zr > 0, 0.035 + 0.45 * zr, 0.035 + 0.85 * zr)
     return (part == _HEAD) & (yr > line)
 
 
-def _garment_fields(spec: PersonSpec, tpl: _Template, k: float):
+def garment_fields(spec: PersonSpec, tpl: GarmentTemplate, k: float):
     """Per body vertex: outward offset (metres, scaled by ``k``, hems softened) and label."""
     off, label = _regions(spec, tpl, tpl.part, tpl.height, tpl.arm, tpl.leg, tpl.rest, tpl.face)
     off = off * k
@@ -930,7 +905,7 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
         model = load_body_model()
     seconds = {}
     t0 = time.perf_counter()
-    tpl = _template(model)
+    tpl = garment_template(model)
     skirt = spec.bottom.kind == "skirt" or spec.top.kind == "dress"
     phen = torch.tensor([spec.phenotypes], dtype=torch.float32)
     pose = pose_tensor(spec, model)
@@ -949,7 +924,7 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
     if not np.isfinite(body_v).all():
         raise MeshError(f"the body model produced non-finite vertices for seed {spec.seed} "
                         f"(phenotypes {spec.phenotypes}); this is a bug: please report it")
-    offsets, _ = _garment_fields(spec, tpl, k)
+    offsets, _ = garment_fields(spec, tpl, k)
     volumes = []
     if skirt:
         g = spec.bottom
@@ -1028,56 +1003,6 @@ def clothed_mesh(spec: PersonSpec, model: BodyModel | None = None, resolution: i
 
 # ----------------------------------------------------------------------------------------------
 # Rendering
-
-
-@dataclass(frozen=True, eq=False)
-class SynthCamera:
-    """The camera of a :class:`Sample`.
-
-    Attributes:
-        kind: "ortho" (looks down world -Z; ``u = scale * x + cx``, ``v = -scale * y + cy``,
-            as :class:`avatar.fitting.body.Camera`) or "persp" (pinhole, intrinsics fx, fy,
-            cx, cy in pixels, pose ``view``).
-        width, height: image size, pixels.
-        view: (4, 4) camera -> world pose (the camera looks down its -Z, +Y up).
-        scale: ortho pixels per metre; fx, fy: persp focal lengths, pixels.
-        cx, cy: ortho: pixel of the world origin; persp: principal point.
-        xmag, ymag: ortho half-width and half-height of the view, metres.
-    """
-
-    kind: str
-    width: int
-    height: int
-    view: np.ndarray
-    scale: float = 0.0
-    fx: float = 0.0
-    fy: float = 0.0
-    cx: float = 0.0
-    cy: float = 0.0
-    xmag: float = 0.0
-    ymag: float = 0.0
-
-    @property
-    def fit_camera(self) -> Camera:
-        """The :class:`avatar.fitting.body.Camera` of an orthographic view."""
-        if self.kind != "ortho":
-            raise ValueError("only an orthographic SynthCamera is a fit Camera")
-        return Camera(self.scale, self.cx, self.cy, self.width, self.height)
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world metres -> (N, 2) float64 pixels (u right, v down)."""
-        p = np.asarray(points, np.float64)
-        if self.kind == "ortho":
-            return np.stack((self.scale * p[:, 0] + self.cx, -self.scale * p[:, 1] + self.cy), 1)
-        q = (p - self.view[:3, 3]) @ self.view[:3, :3]  # camera coordinates
-        z = np.where(-q[:, 2] > 1e-9, -q[:, 2], 1e-9)
-        return np.stack((self.fx * q[:, 0] / z + self.cx, -self.fy * q[:, 1] / z + self.cy), 1)
-
-    def to_json(self) -> dict:
-        d = {k: getattr(self, k) for k in ("kind", "width", "height", "scale", "fx", "fy", "cx",
-                                            "cy", "xmag", "ymag")}
-        d["view"] = np.asarray(self.view).tolist()
-        return d
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
@@ -1175,7 +1100,7 @@ def _flat_pass(vertices, faces, colors, cam: SynthCamera):
         colour, _, depth = get_renderer().render(
             vertices, faces, size=(cam.width, cam.height), colors=colors, view=cam.view,
             xmag=cam.xmag, ymag=cam.ymag, flat=True)
-        return _srgb_inverse()[colour] / 255.0, _ortho_depth(depth)
+        return _srgb_inverse()[colour] / 255.0, ortho_depth(depth)
     # Perspective: avatar.render draws orthographic views only; use its OpenGL context.
     import trimesh
 
@@ -1192,70 +1117,6 @@ def _flat_pass(vertices, faces, colors, cam: SynthCamera):
     flags = pyrender.RenderFlags.RGBA | pyrender.RenderFlags.FLAT
     colour, depth = renderer.render(scene, flags=flags)
     return colour[..., :3].astype(np.float64) / 255.0, depth.astype(np.float32)
-
-
-def _ortho_depth(depth: np.ndarray) -> np.ndarray:
-    """pyrender 0.1.45 linearises an orthographic depth buffer with the perspective formula
-    (its values are then ~0.013 for a surface 5 m away). Undo that: metres from the camera."""
-    seen = depth > 0
-    if not seen.any() or np.median(depth[seen]) > 0.5:  # already metric
-        return depth.astype(np.float32)
-    n, f = 0.01, 20.0  # avatar.render's znear and depth range
-    d = depth[seen].astype(np.float64)
-    z_ndc = (f + n - 2.0 * n * f / d) / (f - n)
-    out = np.zeros(depth.shape, np.float32)
-    out[seen] = n + 0.5 * (z_ndc + 1.0) * (f - n)
-    return out
-
-
-def _blur(img, sigma):
-    import cv2
-
-    if sigma <= 0:
-        return img
-    return cv2.GaussianBlur(img, (0, 0), sigma)
-
-
-def _noise_field(rng, h, w, cells, amplitude):
-    """Smooth random field (h, w) in [-amplitude, amplitude]."""
-    import cv2
-
-    small = rng.uniform(-1, 1, (cells, cells)).astype(np.float32)
-    return amplitude * cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-
-
-def _backdrop(rng, h, w, floor_v):
-    """(h, w, 3) float sRGB 0..1 photo-like background and its parameters."""
-    kind = str(rng.choice(("studio", "room", "outdoor")))
-
-    def muted():
-        base = rng.uniform(0.15, 0.85)
-        return np.clip(base + rng.uniform(-0.12, 0.12, 3), 0, 1)
-
-    y = np.linspace(0, 1, h)[:, None, None]
-    x = np.linspace(0, 1, w)[None, :, None]
-    top, bottom = muted(), muted()
-    angle = rng.uniform(-0.4, 0.4)
-    ramp = np.clip(y * math.cos(angle) + (x - 0.5) * math.sin(angle), 0, 1)
-    img = top * (1 - ramp) + bottom * ramp
-    horizon = int(np.clip(floor_v + rng.uniform(-0.25, 0.05) * h, 0.3 * h, h))
-    if kind in ("room", "outdoor"):
-        wall = muted() if kind == "room" else np.array([0.55, 0.7, 0.9]) * rng.uniform(0.7, 1.1)
-        ground = muted() if kind == "room" else np.array(
-            [(0.35, 0.45, 0.25), (0.45, 0.42, 0.38), (0.6, 0.6, 0.6)][rng.integers(3)])
-        img = np.where(np.arange(h)[:, None, None] < horizon, wall * (0.85 + 0.15 * (1 - y)),
-                       ground * (0.8 + 0.2 * y))
-        for _ in range(rng.integers(0, 5)):  # furniture, windows, trees: blurred boxes
-            x0, y0 = rng.integers(0, w), rng.integers(0, max(horizon, 1))
-            bw, bh = rng.integers(w // 12, w // 3), rng.integers(h // 12, h // 2)
-            box = np.zeros((h, w), np.float32)
-            box[y0:y0 + bh, x0:x0 + bw] = 1.0
-            box = _blur(box, rng.uniform(1, 6))[..., None]
-            img = img * (1 - box) + muted() * box
-        img = _blur(img.astype(np.float32), 1.0)
-    img = img * (1 + _noise_field(rng, h, w, 6, rng.uniform(0.03, 0.12)))[..., None]
-    img = img + rng.normal(0, rng.uniform(0.005, 0.02), img.shape)
-    return np.clip(img, 0, 1).astype(np.float32), {"backdrop": kind, "horizon": horizon}
 
 
 def render_sample(person: ClothedPerson, seed: int, size: int = 512,
@@ -1309,13 +1170,13 @@ def render_sample(person: ClothedPerson, seed: int, size: int = 512,
     if rng.random() < 0.4:
         lights.append((direction(u(150, 210), u(10, 50)), u(0.3, 0.9) * tint()))
     sky, ground = u(0.15, 0.45) * tint(), u(0.05, 0.25) * tint()
-    lin = albedo ** 2.2 * (1.0 + _noise_field(rng, cam.height, cam.width, 48, 0.03)[..., None])
+    lin = albedo ** 2.2 * (1.0 + noise_field(rng, cam.height, cam.width, 48, 0.03)[..., None])
     up = n[..., 1:2]
     shade = sky * (0.5 + 0.5 * up) + ground * (0.5 - 0.5 * up)
     # Cavities (pixels behind their neighbourhood) get less ambient light.
     dsig = max(1.0, 0.03 * (cam.scale if cam.kind == "ortho" else cam.fy / 3.0))
     m = mask.astype(np.float32)
-    mean_depth = _blur(depth * m, dsig) / np.maximum(_blur(m, dsig), 1e-6)
+    mean_depth = blur(depth * m, dsig) / np.maximum(blur(m, dsig), 1e-6)
     ao = 1.0 - 0.6 * np.clip((depth - mean_depth) / 0.06, 0, 1)
     shade = shade * ao[..., None]
     ks, shine = u(0.01, 0.06), u(4, 20)  # cloth and skin: weak, broad highlights
@@ -1331,15 +1192,15 @@ def render_sample(person: ClothedPerson, seed: int, size: int = 512,
     # Backdrop with a soft shadow of the person, then the composite and camera effects.
     rows = np.flatnonzero(mask.any(axis=1))
     floor_v = rows[-1] if len(rows) else cam.height * 0.9
-    bg, info = _backdrop(rng, cam.height, cam.width, floor_v)
-    shadow = _blur(m, u(6, 25))
+    bg, info = backdrop(rng, cam.height, cam.width, floor_v)
+    shadow = blur(m, u(6, 25))
     dx, dy = int(-math.sin(math.radians(key_az)) * u(5, 40)), int(u(0, 20))
     shadow = np.roll(np.roll(shadow, dx, axis=1), dy, axis=0)
     bg = bg * (1 - u(0.1, 0.4) * shadow)[..., None]
     a = alpha[..., None]
     rgb = person_rgb * a + bg * (1 - a)
     if rng.random() < 0.5:
-        rgb = _blur(rgb.astype(np.float32), u(0.3, 0.9))
+        rgb = blur(rgb.astype(np.float32), u(0.3, 0.9))
     rgb = rgb + rng.normal(0, u(0.002, 0.012), rgb.shape)
     rgb = np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
     if rng.random() < 0.5:
@@ -1426,7 +1287,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     model = load_body_model()
-    _template(model)
+    garment_template(model)
     from avatar.render import get_renderer
 
     get_renderer()
@@ -1458,3 +1319,25 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def rotated_person(person: "ClothedPerson", degrees: float):
+    """The person turned by ``degrees`` about +Y through its bounding-box centre.
+
+    Returns:
+        (the turned :class:`ClothedPerson`, the function that turns (N, 3) points alike).
+    """
+    a = math.radians(degrees)
+    r = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    lo, hi = person.vertices.min(axis=0), person.vertices.max(axis=0)
+    c = 0.5 * (lo + hi)
+    c[1] = 0.0
+
+    def turn(p):
+        return ((np.asarray(p, np.float64) - c) @ r.T + c).astype(np.float32)
+
+    bones = np.array(person.bone_transforms, np.float64).copy()
+    bones[:, :3, :3] = r @ bones[:, :3, :3]
+    bones[:, :3, 3] = (bones[:, :3, 3] - c) @ r.T + c
+    return replace(person, vertices=turn(person.vertices), body_vertices=turn(person.body_vertices),
+                   keypoints_3d=turn(person.keypoints_3d), bone_transforms=bones.astype(np.float32)), turn

@@ -33,7 +33,7 @@ GLB_MAGIC = b"glTF"
 DEFAULT_IMAGE_QUALITY = 85
 MAX_BYTES_WITHOUT_GLB = 1_000_000  #: a report page without its GLB stays under 1 MB
 _ASSETS = "assets"
-_THREE_BUNDLE = "three-viewer.min.js"
+_THREE_BUNDLE = "vendor/three-viewer.min.js"
 
 #: Scene plan framings whose report opens the 3D view on the face.
 FACE_FRAMINGS = ("face_closeup",)
@@ -82,7 +82,7 @@ def asset_text(name: str) -> str:
 def _three_version() -> str:
     """The vendored three.js version ("0.187.0"), or "" when its manifest is missing."""
     try:
-        return str(json.loads(asset_text("three-viewer.json")).get("three", ""))
+        return str(json.loads(asset_text("vendor/three-viewer.json")).get("three", ""))
     except (FileNotFoundError, ValueError):
         return ""
 
@@ -90,7 +90,7 @@ def _three_version() -> str:
 @functools.lru_cache(maxsize=1)
 def _three_script() -> str:
     """three.js's licence (as a comment) and the vendored bundle, ready to inline."""
-    licence = asset_text("LICENSE-three.txt").replace("*/", "* /")
+    licence = asset_text("vendor/LICENSE-three.txt").replace("*/", "* /")
     bundle = asset_text(_THREE_BUNDLE)
     if "</script" in bundle.lower():  # vendor_three.py checks this too
         raise ValueError(f"{_THREE_BUNDLE} contains '</script' and cannot be inlined")
