@@ -37,6 +37,12 @@ def _build_options(p: argparse.ArgumentParser, html_help: str) -> None:
                    help="skip the face stages (the fitted body's head is kept)")
 
 
+def _console_options(p: argparse.ArgumentParser, quiet_help: str, json_help: str) -> None:
+    p.add_argument("--quiet", action="store_true", help=quiet_help)
+    p.add_argument("--json", action="store_true", help=json_help)
+    p.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="avatar", description="One photo of a person -> a "
                                 "watertight, rigged, textured 3D avatar (GLB).")
@@ -54,9 +60,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--name", default=None, help="output base name (default: the photo's name)")
     b.add_argument("--force", action="store_true", help="overwrite existing outputs")
     _build_options(b, "do not write NAME.html (the offline report with a 3D viewer)")
-    b.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    b.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
-    b.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    _console_options(b, "print nothing but errors", "print the report as JSON on stdout")
 
     m = sub.add_parser("batch", help="build many photos in parallel, resumably",
                        description="Build the avatar of every photo in INPUT (files, folders "
@@ -79,9 +83,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="local processes (default) or Ray tasks")
     m.add_argument("--address", default=None, metavar="HOST:PORT",
                    help="Ray cluster to join (default: a local Ray)")
-    m.add_argument("--quiet", action="store_true", help="no progress line or summary")
-    m.add_argument("--json", action="store_true", help="print the summary as JSON")
-    m.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    _console_options(m, "no progress line or summary", "print the summary as JSON")
 
     v = sub.add_parser("view", help="write an offline 3D viewer page for any GLB",
                        description="Write OUT.html (default: beside FILE.glb): FILE's model in an "

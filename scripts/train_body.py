@@ -266,13 +266,10 @@ def evaluate_points(net, data, body_features: bool, batch: int = 8) -> dict:
 def train(args) -> int:
     import torch
 
+    from avatar.models.training import start_run
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    rng, out = start_run(args.seed, args.threads, args.out)
     data = load_samples(args.data)
     val = load_samples(args.val) if args.val else None
     config = PifuConfig(body_features=args.variant == "full")

@@ -447,13 +447,10 @@ def evaluate(net, data: dict, geo: Geometry, prior: dict | None = None, batch: i
 def train(args) -> int:
     import torch
 
+    from avatar.models.training import start_run
     from avatar.models.face import FaceRegressor, FaceRegressorConfig
 
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    rng, out = start_run(args.seed, args.threads, args.out)
     data = load_samples(args.data)
     val = load_samples(args.val) if args.val else None
     config = FaceRegressorConfig(identity=args.identity)

@@ -181,14 +181,11 @@ def evaluate(net, data: dict, x_all: np.ndarray, batch: int = 8) -> dict:
 def train(args) -> int:
     import torch
 
+    from avatar.models.training import start_run
     from avatar.face.detail import detail_domain
     from avatar.models.face_detail import DetailConfig, DetailUNet
 
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    rng, out = start_run(args.seed, args.threads, args.out)
     data = load_data(args.data)
     val = load_data(args.val) if args.val else None
     dom = detail_domain()

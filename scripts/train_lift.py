@@ -127,10 +127,9 @@ def train(args) -> int:
 
     from avatar.body.lift import mediapipe_directions, network_input
     from avatar.models.lift import LiftConfig, LimbLift
+    from avatar.models.training import start_run
 
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
+    rng, out = start_run(args.seed, args.threads, args.out)
     data, val = load(args.data), load(args.val)
 
     def tensors(d):
@@ -169,8 +168,6 @@ def train(args) -> int:
             print(json.dumps(row), flush=True)
             if best is None or row["val_deg_mean"] < best["val_deg_mean"]:
                 best, best_err = row, err
-                out = Path(args.out)
-                out.mkdir(parents=True, exist_ok=True)
                 torch.save({"state": net.state_dict(), "config": dict(config.__dict__)},
                            out / "best.pt")
     per_limb_net = np.median(best_err, axis=0)

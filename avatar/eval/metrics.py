@@ -115,21 +115,9 @@ def sample_surface(vertices, faces, n: int, seed=0) -> tuple[np.ndarray, np.ndar
 
 
 def point_to_surface(points, vertices, faces) -> np.ndarray:
-    """Exact distance from each point to a triangle mesh's surface.
-
-    Parameters
-    ----------
-    points : (n, 3) array_like of float
-        Query points, in the mesh's unit.
-    vertices : (V, 3) array_like of float
-    faces : (F, 3) array_like of int
-
-    Returns
-    -------
-    (n,) ndarray of float64
-        Unsigned distance to the nearest point of any triangle (not the nearest vertex), in the
-        mesh's unit. Unreferenced vertices are ignored.
-    """
+    """(n,) float64 exact distance from each of (n, 3) ``points`` to the surface of the mesh
+    ``vertices`` (V, 3), ``faces`` (F, 3): the nearest point of any triangle, not the nearest
+    vertex, in the mesh's unit (:func:`avatar.geometry.closest.closest_points`)."""
     return closest_points(points, vertices, faces)[0]
 
 
