@@ -32,6 +32,9 @@ def _build_options(p: argparse.ArgumentParser, html_help: str) -> None:
     p.add_argument("--format", type=_formats, default=("glb",), metavar="FMT[,FMT]",
                    help="glb (default), obj, ply; comma-separated for several")
     p.add_argument("--no-renders", action="store_true", help="skip the verification renders")
+    p.add_argument("--renders", choices=("check", "all"), default="check",
+                   help="check (default): the silhouette and its overlay on the photo; all: "
+                   "also textured and shaded front, side and back views (and the face's)")
     p.add_argument("--no-html", action="store_true", help=html_help)
     p.add_argument("--no-face", action="store_true",
                    help="skip the face stages (the fitted body's head is kept)")
@@ -128,7 +131,8 @@ def _config(args, **fields):
     base = preset(args.preset)
     return preset(args.preset, export=dataclasses.replace(base.export, formats=args.format,
                                                           html=not args.no_html),
-                  render=dataclasses.replace(base.render, enabled=not args.no_renders),
+                  render=dataclasses.replace(base.render, enabled=not args.no_renders,
+                                             level=args.renders),
                   face=dataclasses.replace(base.face, enabled=not args.no_face), **fields)
 
 

@@ -61,12 +61,14 @@ class FitConfig:
     w_upright: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
     #: MediaPipe's world landmarks: weight of the limb-direction term (0: unused)
-    w_world: float = 0.0
+    w_world: float = 1.0
     world_rho: float = 0.35  #: its Geman-McClure scale (unit-vector difference; ~20 degrees)
     world_depth_scale: float = 0.9  #: their depth, scaled (0.88 fits synthetic renders best)
     #: the limb-direction network that corrects them (registry name; None: MediaPipe's own)
     lift_network: str | None = "limb_lift"
     world_min_visibility: float = 0.3  #: limbs whose ends are less visible are left out
+    world_depth_only: bool = False  #: compare only each limb direction's depth component
+    world_final: float = 0.1  #: the term's weight at the fit's last step, a fraction of its start
     w_face_head: float = 0.0  #: the face mesh's orientation on the head bone (0: unused)
     iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
     max_offset: float = 0.06  #: metres outwards
@@ -87,6 +89,9 @@ class BodyNetConfig:
     band: int = 1  #: coarse cells around the surface that are refined too
     octree: bool = True  #: False: evaluate the dense grid (the reference procedure)
     skip_outside_mask: bool = True  #: points outside the (dilated) silhouette are outside, unqueried
+    mask_margin_px: int = 3  #: the silhouette grown by this many crop pixels before that test
+    limb_gaps: bool = True  #: keep the surface from bridging two limbs (stages.bodynet.LimbGaps)
+    garment_reach: bool = True  #: nothing farther out than garments reach (GARMENT_REACH_M)
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 
@@ -149,7 +154,15 @@ class RenderConfig:
     """Verification renders."""
 
     size: int = 512  #: the longer side of side/back renders (pixels)
-    enabled: bool = True
+    enabled: bool = True  #: False: no renders and no silhouette check
+    #: "check": the silhouette (rasterised, no OpenGL) and its overlay on the photo, enough for
+    #: the silhouette IoU and the report; "all": also pyrender's textured and shaded front,
+    #: side and back views and, with a face, the head from the front, at 3/4 and in profile
+    level: str = "check"
+
+    def __post_init__(self):
+        if self.level not in ("check", "all"):
+            raise ConfigError(f"unknown render level {self.level!r}: choose check or all")
 
 
 @dataclass(frozen=True)

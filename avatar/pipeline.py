@@ -218,7 +218,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     from avatar.stages.verify import verify
 
     clock = _StageClock(progress)
-    if config.render.enabled:
+    if config.render.enabled and config.render.level == "all":
         _import_renderer_in_background()
     is_path = not isinstance(source, np.ndarray)
     name = safe_name(name or (Path(source).stem if is_path else "avatar"))
@@ -256,7 +256,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                 field = face_field(body_surface(fit, model, naked=True), face.placed, face_model)
             network = load_body_network(config.body_network.network, config.body_network.threads)
             clothed = clothed_surface(network, photo.rgb, person.mask, fit, model.faces,
-                                      config.body_network, blend=field)
+                                      config.body_network, blend=field,
+                                      limb_groups=model.limb_groups)
             fit = translate_fit(fit, clothed.lift)
             face = None if face is None else face.translated(clothed.lift)
         with clock("rig"):

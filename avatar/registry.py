@@ -17,7 +17,8 @@ from avatar.system import sha256_file
 #: What each kind of network is called in messages, and the script that trains it.
 KINDS = {"body": ("body network", "scripts/train_body.py"),
          "face": ("face regressor", "scripts/train_face.py"),
-         "face_detail": ("face detail network", "scripts/train_face_detail.py")}
+         "face_detail": ("face detail network", "scripts/train_face_detail.py"),
+         "limb_lift": ("limb-direction network", "scripts/train_lift.py")}
 
 
 def models_dir() -> Path:

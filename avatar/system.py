@@ -24,6 +24,28 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def cpu_model() -> str:
+    """The CPU's model name and this process's usable core count, e.g. ``"AMD EPYC 7B13 (2 cores)"``.
+
+    Benchmarks print it beside every timing: machines of one kind differ up to 3x. Reads Linux's
+    ``/proc/cpuinfo``; elsewhere ``platform.processor()``.
+    """
+    import platform
+
+    name = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    name = name or platform.processor() or platform.machine() or "unknown CPU"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{name} ({cores} cores)"
+
+
 def peak_rss_mb() -> float:
     """Peak resident set size of this process so far, MB (Linux: ``ru_maxrss`` is in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import roma
 import torch
 import torch.nn.functional as F
 
@@ -26,6 +25,8 @@ from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
 from avatar.config import FitConfig
 from avatar.errors import FitError
 from avatar.geometry.camera import Camera
+from avatar.geometry.frames import ANNY_TO_WORLD
+from avatar.geometry.rotations import rotvec_to_matrix
 from avatar.fitting.losses import gmof
 from avatar.system import torch_threads
 from avatar.geometry.mesh import vertex_normals
@@ -324,15 +325,25 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
 
     def forward(phen_raw, root, joints_raw):
-        pose = model.identity_pose()
-        rot = roma.rotvec_to_rotmat(torch.cat((root, limits * torch.tanh(joints_raw / limits))))
-        pose = pose.clone()
+        rot = rotvec_to_matrix(torch.cat((root, limits * torch.tanh(joints_raw / limits))))
+        pose = model.identity_pose().clone()
         pose[0, [0] + bones, :3, :3] = rot
         return model(torch.sigmoid(phen_raw), pose)
 
+    a2w = torch.from_numpy(ANNY_TO_WORLD.astype(np.float32))
+
+    def turned(points, pivot, root):
+        """Points of the body at root rotation 0 as the root rotation ``root`` places them:
+        the root bone turns the whole body about its joint, in anny's axes."""
+        r = a2w @ rotvec_to_matrix(root)[0] @ a2w.T
+        return (points - pivot) @ r.T + pivot
+
     # Camera initialisation: least squares of the rest body's keypoints onto the detections.
+    # The camera stage moves only the root and the camera: its body is computed once.
     with torch.no_grad():
-        kp0 = forward(phen_raw, root, joints_raw).keypoints[0].numpy()
+        still = forward(phen_raw, torch.zeros(1, 3), joints_raw)
+        still_kp, pivot = still.keypoints[0], still.bone_transforms[0, 0, :3, 3]
+        kp0 = turned(still_kp, pivot, root).numpy()
     a = np.zeros((2 * len(seen), 3))
     a[0::2, 0], a[0::2, 1] = kp0[seen, 0], 1.0
     a[1::2, 0], a[1::2, 2] = -kp0[seen, 1], 1.0
@@ -355,10 +366,13 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
                                                replace=False)))
     losses: dict = {}
 
-    def objective(full: bool):
-        out = forward(phen_raw, root, joints_raw)
+    def objective(full: bool, world_scale: float = 1.0):
+        if full:
+            out = forward(phen_raw, root, joints_raw)
+            kp = out.keypoints[0]
+        else:
+            kp = turned(still_kp, pivot, root)
         s, cx, cy = camera(cam_raw)
-        kp = out.keypoints[0]
         uv = torch.stack((s * kp[:, 0] + cx, -s * kp[:, 1] + cy), dim=1)
         res = ((uv - t_target) / size_px).pow(2).sum(dim=1)
         terms = {"keypoints": config.w_keypoints * (t_weight * gmof(res, 0.05)).sum()
@@ -382,8 +396,11 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
                 lw = lw * torch.tensor([0.0] * (len(WORLD_LIMBS) - 4) + [1.0] * 4)
             d = kp[pairs[:, 1]] - kp[pairs[:, 0]]
             d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-6)
-            res_w = (d - dirs).pow(2).sum(dim=1)
-            terms["world_landmarks"] = config.w_world * (
+            # The image-plane part of a limb's direction is the 2D keypoints' to set: only its
+            # depth (the unit direction's z) is compared (config.world_depth_only).
+            res_w = (d[:, 2] - dirs[:, 2]).pow(2) if config.world_depth_only else \
+                (d - dirs).pow(2).sum(dim=1)
+            terms["world_landmarks"] = world_scale * config.w_world * (
                 lw * gmof(res_w, config.world_rho)).sum() / lw.sum().clamp_min(1e-6) * 100.0
         if head_rot is not None and full:
             posed = out.bone_transforms[0, head_bone, :3, :3]
@@ -391,7 +408,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
             res_h = (posed @ rest.T - head_rot).pow(2).sum()
             terms["face_orientation"] = config.w_face_head * gmof(res_h, 0.5) * 100.0
         # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
-        up = roma.rotvec_to_rotmat(root)[0, :, 2]  # the body's up axis, anny frame
+        up = rotvec_to_matrix(root)[0, :, 2]  # the body's up axis, anny frame
         terms["upright"] = config.w_upright * (up[0] ** 2 + up[1] ** 2)
         return terms
 
@@ -406,7 +423,11 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
               "lr": config.learning_rate * config.shape_lr_factor}], lr=config.learning_rate)
         for it in range(iterations):
             optimiser.zero_grad()
-            terms = objective(full)
+            # The limb directions choose each limb's side in depth early; their weight then
+            # falls to config.world_final (x its start) so that the last steps fit the 2D
+            # keypoints, which are more precise, within that choice.
+            frac = it / max(iterations - 1, 1) if full else 0.0
+            terms = objective(full, 1.0 - (1.0 - config.world_final) * frac)
             loss = sum(terms.values())
             if not torch.isfinite(loss):
                 raise FitError(f"the body fit diverged in stage {stage!r} at iteration {it} "

@@ -29,8 +29,8 @@ import torch
 
 from avatar.config import FaceConfig
 from avatar.errors import FitError
-from avatar.face.model import (EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel,
-                              rotation_matrices)
+from avatar.face.model import EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel
+from avatar.geometry.rotations import rotvec_to_matrix
 from avatar.face.params import FaceParams
 from avatar.fitting.losses import gmof
 from avatar.system import torch_threads
@@ -127,7 +127,7 @@ def _landmark_points(b: _LandmarkBasis, identity, expression, eyes) -> torch.Ten
         + torch.einsum("e,elc->lc", expression, b.expression)
     joints = b.eye_mean + torch.einsum("k,kjc->jc", identity, b.eye_identity) \
         + torch.einsum("e,ejc->jc", expression, b.eye_expression)
-    r = rotation_matrices(eyes)  # (2, 3, 3)
+    r = rotvec_to_matrix(eyes)  # (2, 3, 3)
     out = p
     for i in range(2):
         on = (b.eye_of == i)[:, None]
@@ -282,7 +282,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     n_used = float(used.sum())
 
     def terms():
-        rot = rotation_matrices(d_rot[None])[0] @ r0
+        rot = rotvec_to_matrix(d_rot[None])[0] @ r0
         s = s0 * torch.exp(d_log_s[0]) / iod  # IOD units per metre
         q = _landmark_points(b, identity, expression, eyes) @ rot.T * s
         uv = torch.stack((q[:, 0], -q[:, 1]), dim=1) + trans
@@ -323,7 +323,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     with torch.no_grad():
         parts, uv = terms()
     uv_px = uv.numpy().astype(np.float64) * iod + centre.numpy()
-    rot = (rotation_matrices(d_rot.detach()[None])[0] @ r0).numpy()
+    rot = (rotvec_to_matrix(d_rot.detach()[None])[0] @ r0).numpy()
     ident = np.zeros(model.num_identity, np.float32)
     ident[:k] = identity.detach().numpy()
     params = replace(start, identity=ident, expression=expression.detach().numpy().copy(),

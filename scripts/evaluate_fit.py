@@ -27,7 +27,6 @@ import argparse
 import dataclasses
 import json
 import pickle
-import platform
 import statistics
 import sys
 import time
@@ -189,15 +188,30 @@ def score(record: dict, fit) -> dict:
             "pa_mpjpe_mm": 1000 * float(pa.mean()),
             "chamfer_cm_icp": float(shapes["chamfer_cm_icp"]),
             "depth_checked": int(checked), "depth_wrong": int(wrong),
-            "fit_s": float(fit.seconds), "terms": sorted(fit.losses)}
+            "fit_s": float(fit.seconds), "keypoint_px": float(fit.keypoint_error()["median_px"]),
+            "terms": sorted(fit.losses)}
 
 
 def _variant(name: str):
-    """The fit configuration of an ablation variant."""
+    """The fit configuration of an ablation variant: a name, optionally followed by
+    ``:field=value,field=value`` overrides of :class:`~avatar.config.FitConfig` fields."""
     import dataclasses as dc
 
     from avatar.config import FitConfig
 
+    if ":" in name:
+        name, _, extra = name.partition(":")
+        overrides = {}
+        for item in extra.split(";"):
+            key, _, value = item.partition("=")
+            kind = type(getattr(FitConfig(), key))
+            if value == "None":
+                overrides[key] = None
+            elif kind is bool:
+                overrides[key] = value.lower() in ("1", "true", "yes")
+            else:
+                overrides[key] = kind(value)
+        return dc.replace(_variant(name), **overrides)
     base = FitConfig()
     variants = {
         "baseline": dc.replace(base, w_world=0.0, w_face_head=0.0),
@@ -217,6 +231,7 @@ def run(data: Path, variants: list[str], out: Path | None, limit: int | None) ->
     from avatar.body.model import load_body_model
     from avatar.errors import FitError
     from avatar.fitting.body import fit_body
+    from avatar.system import cpu_model
 
     model = load_body_model()
     records = [r for r in _load(data) if r["person"] is not None][:limit]
@@ -247,13 +262,14 @@ def run(data: Path, variants: list[str], out: Path | None, limit: int | None) ->
             "chamfer_cm_icp_mean": statistics.fmean(x["chamfer_cm_icp"] for x in rows),
             "depth_order_wrong": sum(x["depth_wrong"] for x in rows) / max(checked, 1),
             "fit_s_median": statistics.median(x["fit_s"] for x in rows),
+            "keypoint_px_median": statistics.median(x["keypoint_px"] for x in rows),
         }
         results[name] = {"summary": summary, "subjects": rows}
         print(f"{name:<12} " + "  ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                                          for k, v in summary.items()), flush=True)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        report = {"data": str(data), "cpu": platform.processor() or platform.machine(),
+        report = {"data": str(data), "cpu": cpu_model(),
                   "date": time.strftime("%Y-%m-%d"), "results": results}
         (out / "fit_ablation.json").write_text(json.dumps(report, indent=1))
     return 0
@@ -272,7 +288,8 @@ def main(argv=None) -> int:
     lm.add_argument("data", type=Path)
     r = sub.add_parser("run")
     r.add_argument("data", type=Path)
-    r.add_argument("--variants", default="baseline,world,world+head")
+    r.add_argument("--variants", default="baseline,world,world+lift",
+                   help="comma-separated; each NAME or NAME:field=value;field=value")
     r.add_argument("--out", type=Path, default=None)
     r.add_argument("--limit", type=int, default=None)
     args = parser.parse_args(argv)

@@ -104,6 +104,24 @@ def load(folder: str) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
 
 
+def mirrored(data: dict) -> dict:
+    """The samples as their mirror images would be seen (x -> -x, left <-> right)."""
+    from avatar.body.model import load_body_model
+    from avatar.stages.detect import MIRROR as MP_MIRROR
+
+    labels = list(load_body_model().keypoint_labels)
+    swap = [labels.index(n.replace("left_", "@").replace("right_", "left_").replace("@", "right_"))
+            for n in labels]
+    kp = data["mp_kp"][:, MP_MIRROR].copy()
+    kp[..., 0] = data["image_hw"][:, None, 1] - kp[..., 0]
+    world = data["mp_world"][:, MP_MIRROR].copy()
+    world[..., 0] *= -1
+    true = data["true_kp3"][:, swap].copy()
+    true[..., 0] *= -1
+    return {"mp_kp": kp, "mp_vis": data["mp_vis"][:, MP_MIRROR], "mp_world": world,
+            "true_kp3": true, "image_hw": data["image_hw"]}
+
+
 def targets(true_kp3: np.ndarray) -> np.ndarray:
     """(N, L, 3) the true bodies' unit limb directions (world axes)."""
     from avatar.body.model import load_body_model
@@ -138,6 +156,9 @@ def train(args) -> int:
         return torch.from_numpy(x), torch.from_numpy(y.astype(np.float32))
 
     x, y = tensors(data)
+    if args.mirror:
+        xm, ym = tensors(mirrored(data))
+        x, y = torch.cat((x, xm)), torch.cat((y, ym))
     xv, yv = tensors(val)
     config = LiftConfig()
     net = LimbLift(config)
@@ -243,6 +264,7 @@ def main(argv=None) -> int:
     t.add_argument("--lr", type=float, default=2e-3)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--mirror", type=int, default=1, help="add mirror images of the samples")
     e = sub.add_parser("export")
     e.add_argument("--run", required=True)
     e.add_argument("--name", default="limb_lift")

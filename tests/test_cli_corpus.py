@@ -327,10 +327,11 @@ def test_output_parent_is_a_file(tmp_path, capsys):
 
 
 def test_existing_output_needs_force(tmp_path, capsys):
-    """A balanced build with renders, then the same without --force (refused), then --force."""
+    """A balanced build with all renders, then the same without --force (refused), then
+    --force."""
     photo = _save(tmp_path / "astronaut.jpg", _astronaut(), quality=95)
     out_dir = tmp_path / "out"
-    name, report = _build_ok(capsys, photo, out_dir)
+    name, report = _build_ok(capsys, photo, out_dir, "--renders", "all")
     assert report["avatar"]["preset"] == "balanced"
     renders = sorted(p.name for p in (out_dir / f"{name}_renders").glob("*.png"))
     assert {"front.png", "overlay.png", "side.png", "back.png"} <= set(renders), renders

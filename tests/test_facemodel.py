@@ -18,8 +18,8 @@ from avatar.face.model import (
     PARTS,
     FaceModel,
     head_to_world,
-    rotation_matrices,
 )
+from avatar.geometry.rotations import rotvec_to_matrix
 
 ROOT = Path(__file__).resolve().parent.parent
 #: MediaPipe landmarks that mirror each other: eye corners, mouth corners, iris centres,
@@ -143,7 +143,7 @@ def test_rotation_matrices_match_scipy():
 
     rv = np.array([[0, 0, 0], [1e-6, -2e-6, 0], [0.3, -0.2, 0.1], [0, 0, np.pi - 1e-3],
                    [-1.2, 0.4, 2.0]])
-    r = rotation_matrices(torch.tensor(rv, dtype=torch.float64)).numpy()
+    r = rotvec_to_matrix(torch.tensor(rv, dtype=torch.float64)).numpy()
     np.testing.assert_allclose(r, Rotation.from_rotvec(rv).as_matrix(), atol=1e-9)
 
 

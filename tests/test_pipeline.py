@@ -20,8 +20,12 @@ SAMPLE = Path(avatar.__file__).parent / "data" / "samples" / "ryota.png"
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
+    import dataclasses
+
     out = tmp_path_factory.mktemp("build")
-    result = avatar.build(SAMPLE, out, preset("balanced"))
+    config = preset("balanced")
+    config = preset("balanced", render=dataclasses.replace(config.render, level="all"))
+    result = avatar.build(SAMPLE, out, config)
     return result, out
 
 

@@ -192,3 +192,32 @@ def test_iou_one_empty_is_zero_and_symmetric():
     assert silhouette_iou(x, y) == silhouette_iou(y, x)
     assert 0.0 <= silhouette_iou(x, y) <= 1.0
     assert isinstance(silhouette_iou(x, y), float)
+
+
+def test_the_rasterised_silhouette_matches_the_render(tmp_path):
+    """The "check" render level's silhouette (numpy/OpenCV, no OpenGL) against pyrender's
+    front view through the same camera: the same pixels but for the outline."""
+    import trimesh
+
+    from avatar.body.rig import Skeleton
+    from avatar.geometry.camera import Camera
+    from avatar.records import AvatarMesh
+    from avatar.render import camera_view, get_renderer
+    from avatar.stages.verify import silhouette, silhouette_iou
+
+    sphere = trimesh.creation.icosphere(3, radius=0.4)
+    v = np.asarray(sphere.vertices, np.float32) + [0.1, 0.9, 0.0]
+    f = np.asarray(sphere.faces, np.int64)
+    cam = Camera(scale=200.0, cx=160.0, cy=260.0, width=320, height=300)
+    mesh = AvatarMesh(vertices=v, faces=f, uv=np.zeros((1, 2), np.float32),
+                      face_uv=np.zeros_like(f), texture=np.zeros((4, 4, 3), np.uint8),
+                      skeleton=Skeleton(names=("root",), parents=np.array([-1]),
+                                        transforms=np.eye(4)[None]),
+                      joints=np.zeros((len(v), 4), np.uint16),
+                      weights=np.tile([1.0, 0, 0, 0], (len(v), 1)).astype(np.float32))
+    fast = silhouette(mesh, cam)
+    view, xmag, ymag = camera_view(cam)
+    _, reference, _ = get_renderer().render(v, f, view=view, xmag=xmag, ymag=ymag,
+                                            size=(cam.width, cam.height))
+    assert fast.shape == reference.shape == (300, 320)
+    assert silhouette_iou(fast, reference) > 0.98

@@ -34,6 +34,8 @@ MEDIAPIPE_FOR_KEYPOINT: dict[str, int | None] = {
 }
 
 PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+#: Names of :attr:`BodyModel.limb_groups` values.
+LIMB_GROUPS = ("head", "torso", "arm.L", "arm.R", "leg.L", "leg.R")
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,22 @@ class BodyModel:
         self.vertex_bone = self.skin_indices[np.arange(len(used)), weights.argmax(axis=1)]
         self.load_seconds = time.perf_counter() - start
         log.info("body model ready in %.1f s", self.load_seconds)
+
+    @functools.cached_property
+    def limb_groups(self) -> np.ndarray:
+        """(V,) int8 the limb each vertex belongs to, by its main bone: :data:`LIMB_GROUPS`
+        index (0: head and neck, which no gap separates)."""
+        def group(name: str) -> int:
+            side = 1 if name.endswith(".L") else 2 if name.endswith(".R") else 0
+            if name.startswith(("upperarm", "lowerarm", "wrist", "finger", "metacarpal")):
+                return 1 + side  # arm.L 2, arm.R 3
+            if name.startswith(("upperleg", "lowerleg", "foot", "toe")):
+                return 3 + side  # leg.L 4, leg.R 5
+            if name.startswith(("spine", "pelvis", "clavicle", "shoulder", "root")):
+                return 1
+            return 0
+        table = np.array([group(n) for n in self.bone_labels], np.int8)
+        return table[self.vertex_bone]
 
     @property
     def num_bones(self) -> int:

@@ -43,7 +43,6 @@ from __future__ import annotations
 import functools
 import json
 import logging
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +50,7 @@ import numpy as np
 import torch
 
 from avatar.errors import DependencyError
+from avatar.geometry.rotations import rotvec_to_matrix
 from avatar.registry import models_dir
 
 log = logging.getLogger(__name__)
@@ -345,7 +345,7 @@ class FaceModel:
             for i in range(2):
                 pivots_weights.append((eyes[:, i], joints[:, 1 + i], self.eye_weights[i]))
         for rotvec, pivot, weights in pivots_weights:
-            r = _rotation_matrices_numpy(rotvec)
+            r = rotvec_to_matrix(rotvec)
             rel = v - pivot[:, None]
             moved = np.einsum("bij,bvj->bvi", r, rel) - rel
             v = v + weights[None, :, None] * moved
@@ -375,7 +375,7 @@ class FaceModel:
             ew = self._tensor("eye_weights", ref)
             moves += [(eyes[:, i], joints[:, 1 + i], ew[i]) for i in range(2)]
         for rotvec, pivot, weights in moves:
-            r = rotation_matrices(rotvec)
+            r = rotvec_to_matrix(rotvec)
             rel = v - pivot[:, None]
             v = v + weights[None, :, None] * (torch.einsum("bij,bvj->bvi", r, rel) - rel)
         return torch.cat((v, joints), dim=1)
@@ -414,43 +414,6 @@ def head_to_world(bone_transforms, rest_bone_transforms, head: int):
     shift = np.tile(np.eye(4), (len(rest), 1, 1))
     shift[:, :3, 3] = rest[:, :3, 3]
     return posed @ np.linalg.inv(rest) @ shift
-
-
-def rotation_matrices(rotvec: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, differentiable everywhere (also at zero).
-
-    Args:
-        rotvec: (B, 3) rotation vectors, radians.
-
-    Returns:
-        (B, 3, 3) rotation matrices, same dtype and device.
-    """
-    theta2 = (rotvec * rotvec).sum(dim=-1, keepdim=True)[..., None]  # (B, 1, 1)
-    small = theta2 < 1e-8
-    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = torch.sqrt(safe2)
-    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
-    c = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / safe2)
-    x, y, z = rotvec.unbind(-1)
-    zero = torch.zeros_like(x)
-    k = torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), dim=-1).reshape(*x.shape, 3, 3)
-    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
-    return eye + a * k + c * (k @ k)
-
-
-def _rotation_matrices_numpy(rotvec: np.ndarray) -> np.ndarray:
-    """(B, 3) rotation vectors -> (B, 3, 3); the numpy twin of :func:`rotation_matrices`."""
-    rotvec = np.asarray(rotvec, np.float64)
-    out = np.empty((len(rotvec), 3, 3))
-    for i, r in enumerate(rotvec):
-        theta = math.sqrt(float(r @ r))
-        if theta < 1e-12:
-            out[i] = np.eye(3)
-            continue
-        x, y, z = r / theta
-        k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-        out[i] = np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
-    return out.astype(np.float32)
 
 
 @functools.lru_cache(maxsize=1)

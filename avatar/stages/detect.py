@@ -45,6 +45,16 @@ FACE_MESH_FOR_POSE = {0: 1, 1: 362, 2: 473, 3: 263, 4: 133, 5: 468, 6: 33, 7: 45
                       9: 291, 10: 61}
 
 
+#: The pose landmark each landmark becomes in a mirror image (left <-> right).
+MIRROR = np.arange(len(POSE_LANDMARKS))
+for _left, _right in ((1, 4), (2, 5), (3, 6), (7, 8), (9, 10), (11, 12), (13, 14), (15, 16),
+                      (17, 18), (19, 20), (21, 22), (23, 24), (25, 26), (27, 28), (29, 30),
+                      (31, 32)):
+    MIRROR[_left], MIRROR[_right] = _right, _left
+#: Face-mesh landmarks at the centres of the person's left and right eyes (iris centres).
+FACE_MESH_EYES = (473, 468)
+
+
 @dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
 class Face:
     """A detected face.
@@ -457,6 +467,20 @@ def face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
                   face=face, source="face")
 
 
+def left_right_swapped(kp: np.ndarray, vis: np.ndarray, face: Face | None, min_vis: float
+                        ) -> bool:
+    """Whether the pose model took a person facing the camera for one seen from the back (or
+    the other way round): its eye landmarks lie on the face mesh's eyes, but each on the other
+    one. The face mesh only finds faces that face the camera and never confuses the eyes."""
+    if face is None or face.landmarks is None or min(vis[2], vis[5]) < min_vis:
+        return False
+    mesh_left, mesh_right = face.landmarks[list(FACE_MESH_EYES), :2]
+    pose_left, pose_right = kp[2], kp[5]
+    kept = np.linalg.norm(pose_left - mesh_left) + np.linalg.norm(pose_right - mesh_right)
+    swapped = np.linalg.norm(pose_left - mesh_right) + np.linalg.norm(pose_right - mesh_left)
+    return bool(swapped < 0.5 * kept)
+
+
 def _make_person(kp, vis, mask, faces, min_vis, world=None) -> Person:
     h, w = mask.shape
     seen = vis >= min_vis
@@ -472,5 +496,8 @@ def _make_person(kp, vis, mask, faces, min_vis, world=None) -> Person:
     area = float(max(box[2] - box[0], 1) * max(box[3] - box[1], 1))
     prominence = area * float(np.mean(vis[list(_TORSO)]) + 0.1)
     face = next((f for f in faces if _face_explained(f, kp, vis)), None)
+    if left_right_swapped(kp, vis, face, min_vis):
+        kp, vis = kp[MIRROR], vis[MIRROR]
+        world = None if world is None else world[MIRROR]
     return Person(keypoints=kp, visibility=vis, mask=mask, box=box.astype(np.float32),
                   prominence=prominence, face=face, world_landmarks=world)

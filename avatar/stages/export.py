@@ -249,6 +249,13 @@ def write_files(out_dir: Path, files: dict[str, bytes], force: bool = False) -> 
             raise OutputNotWritableError(f"cannot create {target.parent} ({exc.strerror}): "
                                          "choose a writable output folder with -o") from exc
         written[rel] = write_bytes_atomic(target, data, force=True)
+    # A folder of the outputs (the renders) holds this build's files only: a rebuild with
+    # fewer renders must not leave an earlier build's beside them.
+    for folder in {Path(rel).parent for rel in files if Path(rel).parent != Path(".")}:
+        keep = {Path(rel).name for rel in files if Path(rel).parent == folder}
+        for stale in (out_dir / folder).iterdir():
+            if stale.is_file() and stale.name not in keep and not stale.name.endswith(".part"):
+                stale.unlink()
     return written
 
 

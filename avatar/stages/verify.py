@@ -1,9 +1,9 @@
 """The verify stage: the avatar checked and seen as a user sees it.
 
-Mesh invariants (:func:`avatar.geometry.mesh.mesh_checks`: closed, edge-manifold, finite),
-pyrender renders of the textured and shaded avatar (front through the photo's camera, side,
-back; with a face, the head from the front, at 3/4 and in profile) and the silhouette
-agreement of the front render with the person's mask.
+Mesh invariants (:func:`avatar.geometry.mesh.mesh_checks`: closed, edge-manifold, finite) and
+the silhouette agreement of the avatar seen through the photo's camera with the person's mask;
+at render level "all" also pyrender renders of the textured and shaded avatar (front through the
+photo's camera, side, back; with a face, the head from the front, at 3/4 and in profile).
 """
 
 from __future__ import annotations
@@ -59,6 +59,11 @@ def verify(mesh: AvatarMesh, camera, rgb: np.ndarray, mask: np.ndarray, placed_f
         raise MeshError(f"the avatar mesh failed its checks ({checks}); nothing was written")
     if not config.enabled:
         return Verification(checks=checks)
+    if config.level == "check":
+        front_mask = silhouette(mesh, camera)
+        tint = np.broadcast_to(np.array([60, 190, 255], np.uint8), rgb.shape)
+        return Verification(checks=checks, renders={"overlay": _overlay(rgb, tint, front_mask)},
+                            silhouette_iou=silhouette_iou(front_mask, mask))
     renders, front_mask = _renders(mesh, camera, rgb, config.size)
     if placed_face is not None:
         renders.update(_face_renders(mesh, placed_face, config.size))
@@ -72,6 +77,15 @@ def _overlay(rgb: np.ndarray, colour: np.ndarray, mask: np.ndarray) -> np.ndarra
     edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
     out[edge] = (255, 64, 32)
     return out.astype(np.uint8)
+
+
+def silhouette(mesh: AvatarMesh, camera) -> np.ndarray:
+    """(H, W) bool: the pixels the avatar covers through the build's camera (rasterised by
+    :func:`avatar.geometry.raster.face_id_buffer`, no OpenGL)."""
+    from avatar.geometry.raster import face_id_buffer
+
+    tri = camera.project(mesh.vertices)[mesh.faces]
+    return face_id_buffer(tri, camera.width, camera.height) >= 0
 
 
 def _renders(mesh: AvatarMesh, camera, rgb, size: int):

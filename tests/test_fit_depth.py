@@ -1,0 +1,165 @@
+"""The fit's depth cues: limb directions (MediaPipe's world landmarks, the limb-direction
+network), the face's orientation, the detector's left/right check, and their absence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avatar.body.lift import (LIMB_LANDMARKS, limb_directions, mediapipe_directions,
+                              network_input)
+from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT
+from avatar.config import FitConfig
+from avatar.fitting.body import WORLD_LIMBS, fit_body
+from avatar.geometry.camera import Camera
+from avatar.stages.detect import MIRROR, Face, left_right_swapped
+from synthetic import known_body  # tests/synthetic.py
+
+CAMERA = Camera(260.0, 256.0, 300.0, 512, 512)
+#: the left arm swung back (away from the camera): in a frontal photo only its foreshortening
+#: shows it, and a fit from 2D alone puts it in front of the body (its mirror image in depth)
+REACHING = ({"gender": 0.2}, {"upperarm01.L": [1.0, 0.3, 0.0], "lowerarm01.L": [-0.3, 0, 0]})
+FAST = FitConfig(iterations_camera=25, iterations_full=60, iterations_offsets=0)
+
+
+def _true_directions(data, labels) -> np.ndarray:
+    kp = {name: data["keypoints_3d_world"][i] for i, name in enumerate(labels)}
+    out = []
+    for a, b in WORLD_LIMBS:
+        d = kp[b] - kp[a]
+        out.append(d / np.linalg.norm(d))
+    return np.array(out, np.float32)
+
+
+@pytest.fixture(scope="module")
+def reaching(body_model):
+    import torch
+
+    from avatar.body.model import PHENOTYPES
+
+    data = known_body(body_model, *REACHING, CAMERA)
+    phen = torch.tensor([[REACHING[0].get(n, 0.5) for n in PHENOTYPES]], dtype=torch.float32)
+    with torch.no_grad():
+        out = body_model(phen, body_model.pose_from_rotvecs(REACHING[1]))
+    data["keypoints_3d_world"] = out.keypoints[0].numpy()
+    return data
+
+
+def test_limb_landmarks_match_the_fit_limbs():
+    for (a, b), (i, j) in zip(WORLD_LIMBS, LIMB_LANDMARKS):
+        assert (MEDIAPIPE_FOR_KEYPOINT[a], MEDIAPIPE_FOR_KEYPOINT[b]) == (i, j)
+
+
+def test_mediapipe_directions_are_unit_vectors_and_depth_scaled():
+    rng = np.random.default_rng(0)
+    world = rng.normal(size=(33, 3))
+    d = mediapipe_directions(world)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-6)
+    flat = mediapipe_directions(world, depth_scale=0.0)
+    np.testing.assert_allclose(flat[:, 2], 0.0, atol=1e-7)
+    i, j = LIMB_LANDMARKS[0]
+    e = world[j] - world[i]
+    np.testing.assert_allclose(d[0], e / np.linalg.norm(e), atol=1e-6)
+
+
+def test_network_input_is_invariant_to_where_and_how_large_the_person_is():
+    rng = np.random.default_rng(1)
+    kp = rng.uniform(100, 300, (1, 33, 2))
+    vis = np.ones((1, 33))
+    world = rng.normal(size=(1, 33, 3))
+    a = network_input(kp, vis, world)
+    b = network_input(kp * 2.5 + 40.0, vis, world)
+    assert a.shape == (1, 33 * 2 + 33 + 33 * 3 + 14 * 3) and a.dtype == np.float32
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    hidden = vis.copy()
+    hidden[0, 5] = 0.0
+    assert not network_input(kp, hidden, world)[0, 10:12].any()  # landmark 5 zeroed
+
+
+def test_limb_directions_without_world_landmarks_say_so():
+    kp, vis = np.zeros((33, 2)), np.ones(33)
+    assert limb_directions(kp, vis, None) == (None, "none")
+    world = np.full((33, 3), np.nan)
+    assert limb_directions(kp, vis, world) == (None, "none")
+    d, source = limb_directions(kp, vis, np.random.default_rng(2).normal(size=(33, 3)),
+                                network=None)
+    assert source == "mediapipe" and d.shape == (14, 3)
+
+
+def test_the_installed_network_runs_and_gives_unit_directions():
+    from avatar.body.lift import lift_available
+
+    if not lift_available():
+        pytest.skip("no limb-direction network installed")
+    rng = np.random.default_rng(3)
+    d, source = limb_directions(rng.uniform(0, 500, (33, 2)), np.ones(33),
+                                rng.normal(scale=0.3, size=(33, 3)))
+    assert source == "network"
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
+
+
+def test_onnx_matches_torch():
+    import torch
+
+    from avatar.body.lift import load_limb_lift, lift_available
+    from avatar.models.lift import LiftConfig, LimbLift
+    from avatar.registry import checked_file
+
+    if not lift_available():
+        pytest.skip("no limb-direction network installed")
+    path, entry = checked_file("limb_lift", "limb_lift", "torch")
+    ckpt = torch.load(path)
+    net = LimbLift(LiftConfig(**ckpt["config"]))
+    net.load_state_dict(ckpt["state"])
+    net.eval()
+    rng = np.random.default_rng(4)
+    x = network_input(rng.uniform(0, 500, (5, 33, 2)), rng.uniform(0, 1, (5, 33)),
+                      rng.normal(scale=0.3, size=(5, 33, 3)))
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(load_limb_lift()(x), ref, atol=1e-5)
+
+
+def test_directions_put_a_limb_on_the_right_side_in_depth(body_model, reaching):
+    """2D keypoints alone put the arm swung back in front of the body; its true direction
+    puts it behind, where it is."""
+    labels = body_model.keypoint_labels
+    args = (reaching["keypoints"], reaching["visibility"], reaching["mask"], FAST)
+    truth = reaching["keypoints_3d_world"]
+    wrist, shoulder = labels.index("left_wrist"), labels.index("left_shoulder")
+    assert truth[wrist, 2] - truth[shoulder, 2] < -0.10  # behind the shoulder
+    bare = fit_body(body_model, *args).keypoints_3d
+    assert bare[wrist, 2] - bare[shoulder, 2] > 0.05  # the wrong side, from 2D alone
+    fit = fit_body(body_model, *args, limb_directions=_true_directions(reaching, labels))
+    assert "world_landmarks" in fit.cues
+    kp = fit.keypoints_3d
+    assert kp[wrist, 2] - kp[shoulder, 2] < -0.10
+    assert fit.keypoint_error()["median_px"] < 6.0  # the 2D fit is kept
+
+
+def test_a_missing_or_broken_cue_is_left_out_never_an_error(body_model, reaching):
+    args = (reaching["keypoints"], reaching["visibility"], reaching["mask"], FAST)
+    bare = fit_body(body_model, *args)
+    assert bare.cues == ("keypoints", "silhouette")
+    broken = fit_body(body_model, *args, limb_directions=np.full((14, 3), np.nan),
+                      face_landmarks=np.full((478, 3), np.nan))
+    assert broken.cues == ("keypoints", "silhouette") and np.isfinite(broken.vertices).all()
+
+
+def _face(left_eye, right_eye) -> Face:
+    lm = np.zeros((478, 3), np.float32)
+    lm[473, :2], lm[468, :2] = left_eye, right_eye
+    return Face(box=np.array([0, 0, 10, 10], np.float32), score=1.0, landmarks=lm)
+
+
+def test_left_right_swaps_are_found_through_the_face_mesh():
+    kp = np.zeros((33, 2), np.float32)
+    vis = np.ones(33, np.float32)
+    kp[2], kp[5] = (110, 50), (90, 50)  # the pose's left eye on the image right: facing us
+    assert not left_right_swapped(kp, vis, _face((110, 50), (90, 50)), 0.5)
+    assert left_right_swapped(kp, vis, _face((90, 50), (110, 50)), 0.5)
+    assert not left_right_swapped(kp, vis, None, 0.5)  # no face mesh: nothing to check
+    hidden = vis.copy()
+    hidden[2] = 0.0
+    assert not left_right_swapped(kp, hidden, _face((90, 50), (110, 50)), 0.5)
+    assert (MIRROR[MIRROR] == np.arange(33)).all() and MIRROR[11] == 12 and MIRROR[0] == 0
