@@ -42,8 +42,21 @@ NoW pools the distances of all scans before taking the median, mean and std; so 
 summary (from per-head histograms of 0.02 mm bins; means and std exactly), beside the mean of
 the per-head medians.
 
+NoW's own layout (``--now DIR``: ``imagepathsvalidation.txt``, the photos under
+``NoW_Dataset/final_release_version/iphone_pictures/``, ``scans/<subject>/*.obj`` in mm and
+the 7 scan landmarks ``scans_lmks_onlypp/<subject>/*.pp``, MeshLab picked points;
+:mod:`avatar.eval.now`), or any folder of head scans, landmarks and photos laid out the same
+way, is scored the NoW way: every photo built, the scan (all its vertices, ``--scan-points 0``)
+cropped to NoW's sphere from its landmarks (``--now-crop now``; ``sphere``: this script's
+``--crop-radius`` round the landmarks' mean), the landmark similarity, rigid ICP and
+scan-to-mesh in mm, pooled over all photos, with a table per NoW challenge. A photo whose
+files are missing, or whose build fails, is a failed row; the exit status is then 10.
+``--save-now DIR`` writes synthetic heads in that layout (PNG photos, scans and landmarks in
+mm), so that ``--now DIR`` can be checked against the synthetic evaluation.
+
     python scripts/evaluate_faces.py 100 --out benchmarks/faces [--preset balanced]
     python scripts/evaluate_faces.py 20 --save-data heads/   # then: evaluate_faces.py heads/
+    python scripts/evaluate_faces.py --now NoW_Evaluation/dataset --out now_eval
 """
 
 from __future__ import annotations
@@ -100,20 +113,22 @@ def _run_record(args, argv, config, todo) -> dict:
 
 
 def _scan_points(vertices: np.ndarray, n: int, seed: int) -> np.ndarray:
-    """``n`` of the scan's vertices (all when it has fewer), seeded."""
-    if len(vertices) <= n:
+    """``n`` of the scan's vertices (all when it has fewer, or ``n`` <= 0), seeded."""
+    if n <= 0 or len(vertices) <= n:
         return vertices
     rng = np.random.default_rng([int(seed), 0x5CA9])
     return vertices[np.sort(rng.choice(len(vertices), n, replace=False))]
 
 
-def score(pred_v, pred_f, pred_landmarks, scan_points, gt_landmarks, radius: float) -> dict:
-    """NoW face error of one prediction, with a histogram of its distances for pooling."""
+def score(pred_v, pred_f, pred_landmarks, scan_points, gt_landmarks, radius: float,
+          centre=None) -> dict:
+    """NoW face error of one prediction, with a histogram of its distances for pooling
+    (the crop sphere of ``radius`` metres round ``centre``, default the landmarks' mean)."""
     from avatar.eval.metrics import now_face_error
 
     # now_face_error uses the scan as points; one valid face satisfies its mesh check.
     res = now_face_error(pred_v, pred_f, scan_points, np.array([[0, 1, 2]]), pred_landmarks,
-                         gt_landmarks, crop_radius=radius)
+                         gt_landmarks, crop_radius=radius, crop_centre=centre)
     d = res["distances_mm"]
     hist = np.bincount(np.minimum((d / BIN_MM).astype(np.int64), int(MAX_MM / BIN_MM)),
                        minlength=int(MAX_MM / BIN_MM) + 1)
@@ -360,6 +375,100 @@ def evaluate_folder(data: Path, hid: str, config, methods, args) -> dict:
     return result
 
 
+def save_now(root: Path, hid: str, files: dict, expression: str) -> str:
+    """Write one synthetic head in NoW's layout (photo as PNG, scan and landmarks in mm);
+    returns its image-list line."""
+    import cv2
+
+    from avatar.eval.now import PICTURES, write_pp
+
+    subject = f"synthetic_{hid}"
+    challenge = "multiview_neutral" if expression == "neutral" else "multiview_expressions"
+    line = f"{subject}/{challenge}/{hid}.png"
+    image = root / PICTURES / line
+    image.parent.mkdir(parents=True, exist_ok=True)
+    tmp = image.with_name(image.stem + ".part.png")
+    cv2.imwrite(str(tmp), files["image"][..., ::-1])
+    os.replace(tmp, image)
+    v, f = files["scan"]
+    scan = root / "scans" / subject / f"{subject}.obj"
+    scan.parent.mkdir(parents=True, exist_ok=True)
+    text = "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in (1000.0 * v).tolist())
+    text += "".join(f"f {a} {b} {c}\n" for a, b, c in (np.asarray(f) + 1).tolist())
+    tmp = scan.with_name(scan.name + ".part")
+    tmp.write_text(text)
+    os.replace(tmp, scan)
+    write_pp(root / "scans_lmks_onlypp" / subject / f"{subject}_picked_points.pp",
+             1000.0 * files["landmarks"], mesh_name=scan.name)
+    return line
+
+
+def evaluate_now(item, config, methods, args) -> dict:
+    """One photo of a NoW-layout folder (:class:`avatar.eval.now.NowItem`): the photo-based
+    methods, scored against the subject's scan the NoW way (or with ``--now-crop sphere``)."""
+    from avatar.errors import InputError
+    from avatar.eval.metrics import now_mask
+    from avatar.eval.now import NowError, load_now_scan, read_landmarks
+    from avatar.eval.scans import ScanError
+    from avatar.stages.io import load_image
+    from avatar.synth.heads import body_landmark_vertices
+
+    t0 = time.perf_counter()
+    result = {"id": item.file_id, "key": item.key, "subject": item.subject,
+              "challenge": item.challenge, "image": str(item.image), "methods": {}}
+    try:
+        gt_lm = read_landmarks(item.landmarks, args.now_unit)
+        scan_v, _, dropped = load_now_scan(item.scan, args.now_unit)
+    except (NowError, ScanError) as exc:
+        result["error"] = f"{type(exc).__name__}: {exc}"
+        result["methods"] = {m: {"error": result["error"]} for m in methods}
+        result["seconds"] = time.perf_counter() - t0
+        return result
+    try:
+        rgb = load_image(item.image).rgb
+    except InputError as exc:
+        result["error"] = f"{type(exc).__name__}: {exc}"
+        result["methods"] = {m: {"error": result["error"]} for m in methods}
+        result["seconds"] = time.perf_counter() - t0
+        return result
+    if args.now_crop == "now":
+        centre, radius = now_mask(gt_lm)
+    else:
+        centre, radius = None, args.crop_radius
+    points = _scan_points(scan_v, args.scan_points,
+                          int(hashlib.sha256(item.key.encode()).hexdigest()[:8], 16))
+    result.update(scan_dropped={k: v for k, v in dropped.items() if v},
+                  crop={"mode": args.now_crop, "radius_m": float(radius),
+                        "centre_m": None if centre is None else [float(x) for x in centre]})
+    lm_body = body_landmark_vertices()
+    import itertools
+
+    for name, pv, pf, lm, info in itertools.chain(
+            _predictions(rgb, config, methods, lm_body),
+            _face_predictions(rgb, config, methods, lm_body)):
+        if pv is not None:
+            t = time.perf_counter()
+            try:
+                info.update(score(pv, pf, lm, points, gt_lm, radius, centre),
+                            score_seconds=time.perf_counter() - t)
+            except ValueError as exc:
+                info["error"] = f"{type(exc).__name__}: {exc}"
+        result["methods"][name] = info
+    result["seconds"] = time.perf_counter() - t0
+    return result
+
+
+def _now_done(path: Path, options: dict) -> bool:
+    """Whether a ``--now`` photo's JSON holds a result a rerun would repeat: made with the
+    same options, and not failed for a missing or unreadable file (which the user may have
+    put right since; a build failure is kept, as it would fail again)."""
+    try:
+        res = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError):  # half-written or not this script's: redo the photo
+        res = {}
+    return bool(res) and res.get("options") == options and "error" not in res
+
+
 def _pooled(rows: list[dict]) -> dict:
     """NoW's statistics over all distances of all heads (median from the histograms)."""
     n = sum(r["n_points"] for r in rows)
@@ -394,12 +503,13 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
                          "error": m.get("error")})
     keys = ["id", "method", "expression", "strength", "camera", "median_mm", "mean_mm", "std_mm",
             "n_points", "scale", "seconds", "error"]
-    with open(out / "results.csv", "w", newline="") as fh:
+    with open(out / "results.csv.part", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys)
         writer.writeheader()
         for r in rows:
             writer.writerow({k: round(r[k], 4) if isinstance(r[k], float) else r[k]
                              for k in keys})
+    os.replace(out / "results.csv.part", out / "results.csv")
     table = {}
     order = [m for m in METHODS if any(m in r["methods"] for r in results)]
     for name in order:
@@ -445,6 +555,20 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
         for name in order:
             by = table[name]["per_head_median_by_strength"]
             lines.append(f"| {name} | " + " | ".join(fmt(by.get(s)) for s in strengths) + " |")
+    challenges = sorted({r["challenge"] for r in results if r.get("challenge")})
+    if challenges:
+        lines += ["", "Per NoW challenge (median / mean / std mm, pooled over the challenge's "
+                  "photos):", "", "| method | " + " | ".join(challenges) + " |",
+                  "|---|" + "---|" * len(challenges)]
+        for name in order:
+            cells = []
+            for ch in challenges:
+                good = [r["methods"][name] for r in results if r.get("challenge") == ch
+                        and "median_mm" in r["methods"].get(name, {})]
+                pooled = _pooled(good)
+                cells.append("-" if not good else f"{fmt(pooled['median_mm'])} / "
+                             f"{fmt(pooled['mean_mm'])} / {fmt(pooled['std_mm'])} ({len(good)})")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     failures = [(r["id"], name, m["error"]) for r in results for name, m in r["methods"].items()
                 if "error" in m]
     lines += ["", "Methods: `avatar`: `avatar.build` on the photo (the face fused into the body); "
@@ -481,7 +605,8 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
                   f"{ {k: v[:12] for k, v in run['weights'].items()} or 'none'}, modified "
                   f"files {', '.join(run['modified_files']) or 'none'}."
                   + (f" Note: {run['note']}." if run.get("note") else "")]
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    (out / "report.md.part").write_text("\n".join(lines) + "\n")
+    os.replace(out / "report.md.part", out / "report.md")
     _plot(results, table, order, out / "report.png")
     return table
 
@@ -522,13 +647,26 @@ def _plot(results, table, order, path: Path) -> None:
     axes[2].set_title("by expression strength")
     axes[2].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    tmp = path.with_name(path.stem + ".part.png")
+    fig.savefig(tmp, dpi=100)
     plt.close(fig)
+    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("data", help="N synthetic heads, or a NoW-like folder")
+    parser.add_argument("data", nargs="?", default=None,
+                        help="N synthetic heads, or a NoW-like folder (omit with --now)")
+    parser.add_argument("--now", type=Path, default=None,
+                        help="NoW's validation layout (imagepathsvalidation.txt, scans/, "
+                        "scans_lmks_onlypp/, NoW_Dataset/final_release_version/iphone_pictures/)")
+    parser.add_argument("--now-list", type=Path, default=None,
+                        help="the image list (default NOW/imagepathsvalidation.txt)")
+    parser.add_argument("--now-unit", type=float, default=0.001,
+                        help="metres per unit of the scans and landmarks (NoW: mm, 0.001)")
+    parser.add_argument("--now-crop", choices=("now", "sphere"), default=None,
+                        help="the scan's crop: NoW's sphere from its landmarks, or "
+                        "--crop-radius round their mean (default: now with --now, else sphere)")
     parser.add_argument("--seed", type=int, default=900000, help="first synthetic seed")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--preset", default="balanced")
@@ -541,10 +679,19 @@ def main(argv=None) -> int:
     parser.add_argument("--crop", type=float, default=None,
                         help="image side in face sizes; default: drawn per head in [1.2, 1.8]")
     parser.add_argument("--crop-radius", type=float, default=0.095, help="metres")
-    parser.add_argument("--scan-points", type=int, default=10_000)
+    parser.add_argument("--scan-points", type=int, default=None,
+                        help="scan vertices measured from (default 10,000; with --now all: 0)")
     parser.add_argument("--save-data", type=Path, default=None,
                         help="also write the synthetic heads in the NoW-like layout here")
+    parser.add_argument("--save-now", type=Path, default=None,
+                        help="also write the synthetic heads in NoW's own layout here")
     args = parser.parse_args(argv)
+    if (args.data is None) == (args.now is None):
+        parser.error("give either DATA_OR_COUNT or --now DIR")
+    if args.scan_points is None:
+        args.scan_points = 0 if args.now is not None else 10_000
+    if args.now_crop is None:
+        args.now_crop = "now" if args.now is not None else "sphere"
     import torch
 
     from avatar.batch import config_sha256
@@ -555,8 +702,33 @@ def main(argv=None) -> int:
     unknown = set(methods) - set(METHODS)
     if unknown:
         parser.error(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
-    synthetic = args.data.isdigit()
-    if synthetic:
+    synthetic = args.data is not None and args.data.isdigit()
+    items = {}
+    if args.now is not None:
+        from avatar.eval.now import NowError, now_items
+
+        try:
+            listed = now_items(args.now, args.now_list)
+        except NowError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        ids = []
+        for k, it in enumerate(listed):
+            hid = it.file_id or f"line_{k + 1:05d}"
+            ids.append(hid)
+            items[hid] = it
+        out = args.out or (args.now / "evaluation")
+        dropped = [m for m in methods if m in REFERENCES]
+        methods = [m for m in methods if m not in REFERENCES]
+        if dropped:
+            print(f"note: {', '.join(dropped)} need the synthetic truth (the head's "
+                  "parameters), which a NoW folder has not: left out", file=sys.stderr)
+        if not methods:
+            print(f"error: no photo-based method left to score on {args.now} (give "
+                  f"--methods from {', '.join(m for m in METHODS if m not in REFERENCES)})",
+                  file=sys.stderr)
+            return 2
+    elif synthetic:
         ids = [str(args.seed + k) for k in range(int(args.data))]
         out = args.out or Path("faces_evaluation")
     else:
@@ -567,7 +739,14 @@ def main(argv=None) -> int:
     (out / "heads").mkdir(parents=True, exist_ok=True)
     config = preset(args.preset, render=dataclasses.replace(preset(args.preset).render,
                                                             enabled=False))
-    todo = [h for h in ids if not (out / "heads" / f"{h}.json").exists()]
+    now_options = None
+    if args.now is not None:
+        now_options = {"methods": methods, "now_crop": args.now_crop,
+                       "crop_radius": args.crop_radius, "scan_points": args.scan_points,
+                       "now_unit": args.now_unit, "preset": args.preset}
+        todo = [h for h in ids if not _now_done(out / "heads" / f"{h}.json", now_options)]
+    else:
+        todo = [h for h in ids if not (out / "heads" / f"{h}.json").exists()]
     print(f"{len(ids)} heads, {len(ids) - len(todo)} already done, {len(todo)} to go",
           flush=True)
     if todo:
@@ -579,11 +758,23 @@ def main(argv=None) -> int:
 
         model = load_head_model()
     start = time.perf_counter()
+    now_lines = []
     for k, hid in enumerate(todo, 1):
-        if synthetic:
+        if args.now is not None:
+            it = items[hid]
+            if isinstance(it, Exception):
+                res = {"id": hid, "key": it.key, "error": f"{type(it).__name__}: {it}",
+                       "seconds": 0.0,
+                       "methods": {m: {"error": f"{type(it).__name__}: {it}"} for m in methods}}
+            else:
+                res = evaluate_now(it, config, methods, args)
+            res["options"] = now_options
+        elif synthetic:
             res, files = evaluate_synthetic(int(hid), config, methods, args, model)
             if args.save_data is not None:
                 save_head(args.save_data, hid, files)
+            if args.save_now is not None:
+                now_lines.append(save_now(args.save_now, hid, files, res["expression"]))
         else:
             res = evaluate_folder(data, hid, config, methods, args)
         target = out / "heads" / f"{hid}.json"
@@ -598,9 +789,28 @@ def main(argv=None) -> int:
               flush=True)
     if args.save_data is not None and synthetic:
         (args.save_data / "all.txt").write_text("\n".join(ids) + "\n")
+    if args.save_now is not None and synthetic and now_lines:
+        listing = args.save_now / "imagepathsvalidation.txt"
+        old = listing.read_text().splitlines() if listing.is_file() else []
+        tmp = listing.with_name(listing.name + ".part")
+        tmp.write_text("".join(f"{x}\n" for x in dict.fromkeys(old + now_lines)))
+        os.replace(tmp, listing)
+    if args.now is not None:
+        data_text = f"NoW layout `{args.now}` ({len(ids)} photos)"
+        scan_text = (f"{'all' if args.scan_points <= 0 else args.scan_points} vertices of the "
+                     "scan, cropped to " + ("NoW's sphere from its landmarks"
+                                            if args.now_crop == "now" else
+                                            f"{args.crop_radius * 100:.1f} cm round the "
+                                            "landmarks' mean"))
+    else:
+        data_text = (f"{len(ids)} synthetic heads (avatar.synth.heads), seeds {ids[0]}..{ids[-1]}"
+                     if synthetic else f"`{args.data}`")
+        scan_text = (f"{'all' if args.scan_points <= 0 else args.scan_points} vertices of the "
+                     "skin (no hair, no cavities), cropped to "
+                     + ("NoW's sphere from its landmarks" if args.now_crop == "now" else
+                        f"{args.crop_radius * 100:.1f} cm round the landmarks"))
     provenance = {
-        "data": f"{len(ids)} synthetic heads (avatar.synth.heads), seeds {ids[0]}..{ids[-1]}"
-        if synthetic else f"`{args.data}`",
+        "data": data_text,
         "preset": args.preset, "git": git_revision(), "date": time.strftime("%Y-%m-%d"),
         "config_sha256": config_sha256(config), "python": platform.python_version(),
         "runs": [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
@@ -608,16 +818,21 @@ def main(argv=None) -> int:
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
         "command": "python scripts/evaluate_faces.py " + " ".join(
             sys.argv[1:] if argv is None else argv),
-        "scan": f"{args.scan_points} vertices of the skin (no hair, no cavities), cropped to "
-                f"{args.crop_radius * 100:.1f} cm round the landmarks",
+        "scan": scan_text,
         "levels": args.levels, "size": args.size, "camera": args.camera or "drawn",
         "crop": args.crop or "drawn in [1.2, 1.8]", "crop_radius_m": args.crop_radius,
-        "scan_points": args.scan_points, "seed": args.seed,
+        "scan_points": args.scan_points, "seed": args.seed, "now_crop": args.now_crop,
     }
     table = summarise(out, ids, provenance)
-    (out / "summary.json").write_text(json.dumps({"provenance": provenance, "table": table},
-                                                 indent=2))
+    tmp = out / "summary.json.part"
+    tmp.write_text(json.dumps({"provenance": provenance, "table": table}, indent=2))
+    os.replace(tmp, out / "summary.json")
     print((out / "report.md").read_text())
+    if args.now is not None:
+        results = [json.loads((out / "heads" / f"{h}.json").read_text()) for h in ids
+                   if (out / "heads" / f"{h}.json").exists()]
+        failed = any("error" in m for r in results for m in r["methods"].values())
+        return 10 if failed or len(results) < len(ids) else 0
     return 0
 
 

@@ -20,7 +20,15 @@ Protocols
   exact and reproducible and needs no OpenGL context.
 * **NoW** face error: crop the scan to a sphere, align the prediction by landmark similarity
   (Umeyama, with scale), refine by rigid ICP, then scan-to-mesh distances in millimetres
-  (:func:`now_face_error`).
+  (:func:`now_face_error`); NoW's own crop sphere from the scan's landmarks is
+  :func:`now_mask`.
+* **Stray surface**: the share of 10,000 area samples of the prediction farther than 5 cm
+  from the GT surface after rigid ICP (:func:`stray_surface`).
+* **Creases**: the share of a mesh's edge length whose dihedral angle exceeds 60 degrees,
+  vertices at the same position merged first (:func:`crease_share`).
+* **Normal error per view**: :func:`view_breakdown` of the per-view errors (the sides, 90 +
+  270, summed apart); :func:`normal_error_fixed` is the ICON error with ICON's fixed cameras
+  (the calib's NDC square) instead of the GT's bounding box.
 
 Distances are exact point-to-triangle distances (libigl's AABB tree), never vertex-nearest.
 Frames follow :mod:`avatar.geometry.frames`: world metres, +Y up, the body facing +Z.
@@ -40,7 +48,8 @@ from avatar.geometry.raster import pixel_raster
 __all__ = [
     "sample_surface", "closest_points", "point_to_surface", "p2s", "chamfer", "icon_units",
     "fscore", "evaluate_shapes", "umeyama", "rigid_icp", "camera_from_bounds", "normal_map",
-    "normal_consistency", "now_face_error",
+    "normal_consistency", "now_face_error", "stray_surface", "crease_share",
+    "normal_error_fixed", "view_breakdown", "now_mask",
 ]
 
 
@@ -556,13 +565,27 @@ def normal_consistency(pred_v, pred_f, gt_v, gt_f, size=512, views=(0, 90, 180, 
     Symmetric in (pred, gt) only when both meshes have the same bounding box, because the
     cameras come from the GT's.
     """
-    from avatar.render import look_from
-
     pred_v, pred_f = as_mesh(pred_v, pred_f, "predicted mesh")
     gt_v, gt_f = as_mesh(gt_v, gt_f, "ground-truth mesh")
     w, h = _check_size(size)
     if frame not in ("world", "camera"):
         raise ValueError(f"frame must be 'world' or 'camera', got {frame!r}")
+    yaws = _check_yaws(views)
+    centre, mag = camera_from_bounds(gt_v, margin)
+    xmag = ymag = mag
+    if w != h:  # keep square pixels: widen the shorter side
+        xmag, ymag = (mag * w / h, mag) if w > h else (mag, mag * h / w)
+    per_view = _normal_views(pred_v, pred_f, gt_v, gt_f, centre, xmag, ymag, 1.0 + 2.0 * mag,
+                             yaws, w, h, frame)
+    return float(per_view.sum()), per_view
+
+
+def _check_yaws(views) -> np.ndarray:
+    """(N,) float64 yaw angles in degrees from a non-empty sequence of finite numbers.
+
+    Raises:
+        ValueError: not numbers, empty or not finite.
+    """
     try:
         yaws = np.asarray(views, np.float64).reshape(-1)
     except (TypeError, ValueError):
@@ -570,18 +593,25 @@ def normal_consistency(pred_v, pred_f, gt_v, gt_f, size=512, views=(0, 90, 180, 
             from None
     if len(yaws) == 0 or not np.isfinite(yaws).all():
         raise ValueError(f"views must be a non-empty sequence of finite angles, got {views!r}")
-    centre, mag = camera_from_bounds(gt_v, margin)
-    xmag = ymag = mag
-    if w != h:  # keep square pixels: widen the shorter side
-        xmag, ymag = (mag * w / h, mag) if w > h else (mag, mag * h / w)
-    pred_n, gt_n = vertex_normals(pred_v, pred_f).astype(np.float64), vertex_normals(gt_v, gt_f).astype(np.float64)
+    return yaws
+
+
+def _normal_views(pred_v, pred_f, gt_v, gt_f, centre, xmag, ymag, distance, yaws, w, h, frame
+                  ) -> np.ndarray:
+    """(len(yaws),) per-view normal error: both meshes' normal maps (w x h) from the
+    orthographic cameras looking at ``centre`` from each yaw at ``distance``, half sizes
+    ``xmag`` / ``ymag``; the squared colour difference summed over RGB, averaged over pixels."""
+    from avatar.render import look_from
+
+    pred_n = vertex_normals(pred_v, pred_f).astype(np.float64)
+    gt_n = vertex_normals(gt_v, gt_f).astype(np.float64)
     per_view = np.empty(len(yaws))
     for i, yaw in enumerate(yaws):
-        pose = look_from(centre, float(yaw), distance=1.0 + 2.0 * mag)
+        pose = look_from(centre, float(yaw), distance=distance)
         a, _ = _normal_map(pred_v, pred_f, pred_n, w, h, pose, xmag, ymag, frame)
         b, _ = _normal_map(gt_v, gt_f, gt_n, w, h, pose, xmag, ymag, frame)
         per_view[i] = float(((a - b) ** 2).sum(axis=2).mean())
-    return float(per_view.sum()), per_view
+    return per_view
 
 
 # --------------------------------------------------------------------------------------------
@@ -666,3 +696,204 @@ def now_face_error(pred_v, pred_f, gt_v, gt_f, pred_landmarks, gt_landmarks,
     return {"median_mm": float(np.median(d_mm)), "mean_mm": float(d_mm.mean()),
             "std_mm": float(d_mm.std()), "distances_mm": d_mm, "n_points": int(len(scan)),
             "scale": float(s), "rotation": R_final, "translation": t_final}
+
+
+# --------------------------------------------------------------------------------------------
+# measures of the avatar's surface itself: stray surface, creases, normal error per view
+# --------------------------------------------------------------------------------------------
+
+def stray_surface(pred_v, pred_f, gt_v, gt_f, n: int = 10_000, threshold: float = 0.05,
+                  seed=0, icp_iterations: int = 30) -> dict:
+    """Share of the predicted surface lying far from the ground truth after rigid alignment.
+
+    ``n`` area-uniform samples of the prediction (:func:`sample_surface`) are aligned to the
+    GT surface by rigid ICP (:func:`rigid_icp`: rotation and translation, no scale); the
+    measure is the fraction of the aligned samples farther than ``threshold`` from the GT
+    surface (exact point-to-triangle distances): surface the avatar has where the person has
+    none (floating sheets, webbing between the legs, a skirt where there are trousers).
+
+    Parameters
+    ----------
+    pred_v : (V, 3) array_like of float
+        Predicted mesh, same unit and frame as the GT. pred_f : (F, 3) array_like of int.
+    gt_v : (V', 3) array_like of float
+        Ground truth. gt_f : (F', 3) array_like of int.
+    n : int
+        Samples on the prediction (10,000).
+    threshold : float
+        Distance beyond which a sample is stray, in the meshes' unit (0.05 = 5 cm in metres).
+    seed : int
+        Seed of the samples.
+    icp_iterations : int
+        ICP iterations (>= 1).
+
+    Returns
+    -------
+    dict
+        ``share`` : float in [0, 1]; ``n`` : int; ``threshold`` : float;
+        ``mean_distance`` : float, mean aligned sample distance (mesh unit);
+        ``rotation`` (3, 3), ``translation`` (3,): the alignment ``x -> R x + t``.
+    """
+    pred_v, pred_f = as_mesh(pred_v, pred_f, "predicted mesh")
+    gt_v, gt_f = as_mesh(gt_v, gt_f, "ground-truth mesh")
+    n = _check_count(n)
+    threshold = _check_positive(threshold, "threshold")
+    pts, _ = sample_surface(pred_v, pred_f, n, seed)
+    gt = MeshTree(gt_v, gt_f)
+    R, t = _icp(pts, gt, _check_count(icp_iterations, "icp_iterations"))
+    d = gt.closest(pts @ R.T + t)[0]
+    return {"share": float((d > threshold).mean()), "n": n, "threshold": threshold,
+            "mean_distance": float(d.mean()), "rotation": R, "translation": t}
+
+
+def crease_share(vertices, faces, angle_degrees: float = 60.0) -> dict:
+    """Share of a mesh's edge length along sharp creases.
+
+    Vertices at exactly the same position are merged first (a mesh split at UV seams, as
+    glTF stores it, becomes one surface again). Over the edges shared by exactly two faces,
+    the dihedral angle is the angle between the two faces' unit normals (0 on a flat
+    surface, 180 degrees on a knife-edge fold); the measure is the summed length of the
+    edges whose angle exceeds ``angle_degrees`` over the summed length of all such edges.
+    Boundary edges, non-manifold edges and edges of zero-area faces have no dihedral angle
+    and are counted apart.
+
+    Parameters
+    ----------
+    vertices : (V, 3) array_like of float
+        Any unit (the share has none). faces : (F, 3) array_like of int.
+    angle_degrees : float
+        Threshold in (0, 180).
+
+    Returns
+    -------
+    dict
+        ``share`` : float in [0, 1]; ``crease_length``, ``total_length`` : float (mesh unit);
+        ``edges`` (interior edges measured), ``crease_edges``, ``boundary_edges``,
+        ``non_manifold_edges``, ``merged_vertices`` : int.
+    """
+    v, f = as_mesh(vertices, faces)
+    angle = _check_positive(angle_degrees, "angle_degrees")
+    if angle >= 180.0:
+        raise ValueError(f"angle_degrees must be below 180, got {angle_degrees!r}")
+    uniq, inverse = np.unique(v, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    f = inverse[f]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    f = f[keep]
+    v = uniq
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    norm = np.linalg.norm(cross, axis=1)
+    ok_face = norm > 0
+    normal = cross / np.where(ok_face, norm, 1.0)[:, None]
+    a = np.concatenate((f[:, 0], f[:, 1], f[:, 2]))
+    b = np.concatenate((f[:, 1], f[:, 2], f[:, 0]))
+    face = np.tile(np.arange(len(f)), 3)
+    key = np.minimum(a, b) * np.int64(len(v)) + np.maximum(a, b)
+    order = np.argsort(key, kind="stable")
+    _, start, count = np.unique(key[order], return_index=True, return_counts=True)
+    two = start[count == 2]
+    fa, fb = face[order[two]], face[order[two + 1]]
+    ea, eb = a[order[two]], b[order[two]]
+    valid = ok_face[fa] & ok_face[fb]
+    cos = np.clip(np.einsum("ij,ij->i", normal[fa[valid]], normal[fb[valid]]), -1.0, 1.0)
+    length = np.linalg.norm(v[ea[valid]] - v[eb[valid]], axis=1)
+    sharp = cos < np.cos(np.radians(angle))
+    total = float(length.sum())
+    crease = float(length[sharp].sum())
+    return {"share": crease / total if total > 0 else 0.0, "crease_length": crease,
+            "total_length": total, "edges": int(valid.sum()), "crease_edges": int(sharp.sum()),
+            "boundary_edges": int((count == 1).sum()), "non_manifold_edges": int((count > 2).sum()),
+            "merged_vertices": int(len(vertices) - len(uniq))}
+
+
+def normal_error_fixed(pred_v, pred_f, gt_v, gt_f, centre=(0.0, 0.0, 0.0), mag: float = 1.0,
+                       size=512, views=(0, 90, 180, 270), frame: str = "world"
+                       ) -> tuple[float, np.ndarray]:
+    """The ICON normal error with fixed cameras, as ICON's ``Evaluator`` renders it.
+
+    Like :func:`normal_consistency`, but every view looks at ``centre`` with half size ``mag``
+    instead of framing the GT's bounding box. In ICON's normalised device coordinates (the
+    calib's projection, :mod:`avatar.eval.icon_layout`) the cameras are ``centre = 0``,
+    ``mag = 1``: the square [-1, 1]^2 at 512 x 512, from +Z, +X, -Z and -X.
+
+    Parameters
+    ----------
+    pred_v, pred_f, gt_v, gt_f :
+        Meshes in the same frame (+Y up); any unit, ``centre`` and ``mag`` in it.
+    centre : (3,) array_like of float
+        The point every camera looks at.
+    mag : float
+        Half the square view's side.
+    size, views, frame :
+        As :func:`normal_consistency`.
+
+    Returns
+    -------
+    total : float
+        Sum over the views of the per-view error.
+    per_view : (len(views),) ndarray
+        Per view: squared colour difference summed over RGB, averaged over all pixels.
+    """
+    pred_v, pred_f = as_mesh(pred_v, pred_f, "predicted mesh")
+    gt_v, gt_f = as_mesh(gt_v, gt_f, "ground-truth mesh")
+    w, h = _check_size(size)
+    if w != h:
+        raise ValueError(f"normal_error_fixed needs a square image, got {size!r}")
+    mag = _check_positive(mag, "mag")
+    c = np.asarray(centre, np.float64)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"centre must be a finite (3,) point, got {centre!r}")
+    if frame not in ("world", "camera"):
+        raise ValueError(f"frame must be 'world' or 'camera', got {frame!r}")
+    yaws = _check_yaws(views)
+    span = float(max(np.abs(pred_v - c).max(), np.abs(gt_v - c).max(), mag))
+    per_view = _normal_views(pred_v, pred_f, gt_v, gt_f, c, mag, mag, 1.0 + 2.0 * span, yaws,
+                             w, h, frame)
+    return float(per_view.sum()), per_view
+
+
+def view_breakdown(per_view, views=(0, 90, 180, 270)) -> dict:
+    """Per-view normal errors by yaw, with the sides (90 + 270) and front + back (0 + 180)
+    summed apart: ``{"by_view": {"0": e0, ...}, "side": e90 + e270, "front_back": e0 +
+    e180, "total": sum}`` (a sum is None when one of its views was not rendered)."""
+    e = np.asarray(per_view, np.float64).reshape(-1)
+    yaws = [float(x) % 360.0 for x in np.asarray(views, np.float64).reshape(-1)]
+    if len(e) != len(yaws):
+        raise ValueError(f"{len(e)} errors for {len(yaws)} views")
+    by = {f"{y:g}": float(x) for y, x in zip(yaws, e)}
+
+    def pair(p, q):
+        return by[f"{p:g}"] + by[f"{q:g}"] if f"{p:g}" in by and f"{q:g}" in by else None
+
+    return {"by_view": by, "side": pair(90.0, 270.0), "front_back": pair(0.0, 180.0),
+            "total": float(e.sum())}
+
+
+def now_mask(landmarks) -> tuple[np.ndarray, float]:
+    """NoW's face crop: the sphere its evaluation keeps of a scan, from the scan's 7 landmarks.
+
+    With the landmarks in NoW's order (right eye outer, right eye inner, left eye inner, left
+    eye outer, nose bottom, right and left mouth corner): the centre is the nose bottom moved
+    30% of the way to the midpoint of the inner eye corners; the radius is 1.4 times the mean
+    of the outer-eye-corner distance and the nose length (that midpoint to the nose bottom).
+
+    Parameters
+    ----------
+    landmarks : (7, 3) array_like of float
+        The scan's landmarks, any unit.
+
+    Returns
+    -------
+    centre : (3,) ndarray; radius : float (the landmarks' unit).
+    """
+    lm = as_points(landmarks, "landmarks", min_count=7)
+    if len(lm) != 7:
+        raise ValueError(f"NoW's crop needs its 7 landmarks, got {len(lm)}")
+    nose_bottom = lm[4]
+    bridge = 0.5 * (lm[1] + lm[2])
+    centre = nose_bottom + 0.3 * (bridge - nose_bottom)
+    radius = 1.4 * 0.5 * (float(np.linalg.norm(lm[0] - lm[3]))
+                          + float(np.linalg.norm(bridge - nose_bottom)))
+    if not radius > 0:
+        raise ValueError("the landmarks coincide: NoW's crop radius is 0")
+    return centre, radius
