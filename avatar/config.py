@@ -90,7 +90,6 @@ class BodyNetConfig:
     octree: bool = True  #: False: evaluate the dense grid (the reference procedure)
     skip_outside_mask: bool = True  #: points outside the (dilated) silhouette are outside, unqueried
     mask_margin_px: int = 3  #: the silhouette grown by this many crop pixels before that test
-    limb_gaps: bool = True  #: keep the surface from bridging two limbs (stages.bodynet.LimbGaps)
     garment_reach: bool = True  #: nothing farther out than garments reach (GARMENT_REACH_M)
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads

@@ -213,7 +213,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     from avatar.body.rig import Skeleton
     from avatar.stages.fit import body_surface, fit_person, translate_fit
     from avatar.stages.io import load_photo
-    from avatar.stages.plan import plan_build
+    from avatar.stages.plan import fit_config, plan_build
     from avatar.stages.texture import textured_mesh
     from avatar.stages.verify import verify
 
@@ -233,7 +233,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     with clock("plan"):
         plan = plan_build(person, detections.image_size, config)
     with clock("body_fit"):
-        fit = fit_person(model, person, config.fit)
+        fit = fit_person(model, person, fit_config(plan, config.fit))
 
     face = face_model = None
     if plan.runs("face"):
@@ -329,7 +329,8 @@ def _report(name, config, photo, detections, person, plan, fit, clothed, face, f
         "fit": {"phenotypes": fit.phenotypes, "pose": fit.pose, "facing": fit.facing,
                 "camera": {"model": "orthographic", "scale_px_per_m": fit.camera.scale,
                            "cx": fit.camera.cx, "cy": fit.camera.cy},
-                "losses": fit.losses, "iterations": fit.iterations},
+                "losses": fit.losses, "iterations": fit.iterations, "cues": list(fit.cues),
+                "seconds": {k: round(v, 4) for k, v in fit.stage_seconds.items()}},
         "body_network": None if clothed is None else dict(
             clothed.report(), network=config.body_network.network,
             sha256=_network_sha(config.body_network.network)),

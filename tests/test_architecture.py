@@ -117,3 +117,17 @@ def test_importing_the_cli_and_the_pipeline_is_cheap():
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "", f"imported at start-up: {out}"
+
+
+def test_mediapipe_drawing_helpers_load_only_when_used():
+    """The detector does not pay for matplotlib (mediapipe's drawing helpers import it), and
+    code that draws with mediapipe still finds them."""
+    code = ("import sys\n"
+            "from avatar.stages.detect import _import_mediapipe\n"
+            "solutions = _import_mediapipe()\n"
+            "assert 'matplotlib.pyplot' not in sys.modules, 'matplotlib imported'\n"
+            "import mediapipe as mp\n"
+            "assert mp.solutions.drawing_utils.DrawingSpec(thickness=2).thickness == 2\n"
+            "assert mp.solutions.drawing_styles.get_default_pose_landmarks_style()\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -150,7 +150,12 @@ def test_the_face_is_fused_into_the_body(built):
     moved = np.abs(jaw).max(axis=1) > 0
     # Only the face moves; the chin goes down.
     assert 0 < moved.mean() < 0.3 and jaw[:, 1].min() < -0.003
-    assert glb["positions"][moved, 1].min() > 1.2  # above the shoulders of a standing adult
+    from avatar.body.model import load_body_model
+
+    labels = load_body_model().keypoint_labels
+    shoulders = result.fit.keypoints_3d[[labels.index("left_shoulder"),
+                                         labels.index("right_shoulder")], 1]
+    assert glb["positions"][moved, 1].min() > shoulders.max()  # above the fitted shoulders
     for name in ("face_front", "face_34", "face_profile", "face_jaw_open"):
         assert (out / "ryota_renders" / f"{name}.png").is_file()
 

@@ -1,11 +1,11 @@
-"""The body network's surface rules: limbs kept apart, nothing beyond a garment's reach."""
+"""The body network's surface rule: nothing beyond a garment's reach."""
 
 from __future__ import annotations
 
 import numpy as np
 import trimesh
 
-from avatar.stages.bodynet import GARMENT_REACH_M, GarmentReach, LimbGaps
+from avatar.stages.bodynet import GARMENT_REACH_M, GarmentReach
 
 
 def _torso_and_arm():
@@ -19,22 +19,6 @@ def _torso_and_arm():
     groups = np.concatenate((np.ones(len(torso.vertices), np.int8),
                              np.full(len(arm.vertices), 2, np.int8)))
     return v, f, groups
-
-
-def test_a_point_between_two_limbs_is_outside():
-    v, f, g = _torso_and_arm()
-    gaps = LimbGaps(v, f, g)
-    between = np.array([[0.18, 0.0, 0.0]])  # in the 6 cm gap
-    assert gaps(between).all()
-
-
-def test_points_beside_one_limb_only_are_kept():
-    v, f, g = _torso_and_arm()
-    gaps = LimbGaps(v, f, g)
-    outside_arm = np.array([[0.33, 0.0, 0.0]])  # beyond the arm, away from the torso
-    in_front = np.array([[0.0, 0.0, 0.14]])  # in front of the torso
-    far = np.array([[0.18, 0.0, 0.5]])  # beyond reach of both
-    assert not gaps(np.concatenate((outside_arm, in_front, far))).any()
 
 
 def test_garment_reach_is_the_nearest_limbs():

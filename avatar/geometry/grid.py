@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from avatar.errors import MeshError
-from avatar.geometry.mesh import signed_volume
+from avatar.geometry.mesh import signed_volume, unique_rows
 
 #: ``evaluate(indices (N, 3) int64 grid points) -> (N,) float values (> 0 inside)``.
 GridFunction = Callable[[np.ndarray], np.ndarray]
@@ -156,7 +156,7 @@ def drop_duplicate_faces(faces: np.ndarray) -> np.ndarray:
     """Remove every face whose three vertices another face also uses (quadric decimation
     occasionally folds a pocket flat into two coincident faces; removing both closes it)."""
     key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = unique_rows(key, return_inverse=True, return_counts=True)
     return faces[counts[inverse.ravel()] == 1]
 
 
@@ -165,8 +165,7 @@ def collapse_short_edges(vertices, faces, min_length=1e-5, passes=5):
     micrometre edges, which loaders that weld vertices by rounded position would fuse)."""
     v, f = np.array(vertices, np.float64), np.asarray(faces, np.int64)
     for _ in range(passes):
-        e = np.unique(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1),
-                      axis=0)
+        e = unique_rows(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1))
         short = e[np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) < min_length]
         if not len(short):
             break

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from avatar.geometry.mesh import unique_rows
+
 
 def subdivide(faces: np.ndarray, n_vertices: int, levels: int):
     """Midpoint subdivision (each triangle -> 4), as a linear operator on the vertices.
@@ -32,7 +34,7 @@ def subdivide(faces: np.ndarray, n_vertices: int, levels: int):
     for _ in range(levels):
         n = op.shape[0]
         e = np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]))
-        key, inverse = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True)
+        key, inverse = unique_rows(np.sort(e, axis=1), return_inverse=True)
         mid = n + inverse.reshape(3, -1).T  # (F, 3) midpoints of edges 01, 12, 20
         rows = np.concatenate((np.arange(n), np.repeat(n + np.arange(len(key)), 2)))
         cols = np.concatenate((np.arange(n), key.ravel()))

@@ -174,75 +174,11 @@ class BodyField:
         return sdf + outside.astype(np.float32), normal
 
 
-#: Limb pairs (:data:`avatar.body.model.LIMB_GROUPS` indices) kept apart: each arm from the
-#: torso and from the leg beside it. The legs are not: what joins them (a skirt, a dress) is
-#: meant to, and where the photo shows a gap between them the silhouette keeps it open.
-LIMB_PAIRS = ((2, 1), (3, 1), (2, 4), (3, 5))
-
-
 #: How far (metres) clothing, hair and shoes may reach out from each limb group of the naked
 #: body (:data:`avatar.body.model.LIMB_GROUPS` order: head, torso, arm.L, arm.R, leg.L, leg.R):
 #: hair and hoods, coats, sleeves, skirts and dresses. Anything the network puts farther out
 #: is outside: the fins and slabs a single photo cannot support.
 GARMENT_REACH_M = (0.16, 0.16, 0.08, 0.08, 0.30, 0.30)
-
-
-class LimbGaps:
-    """Where the clothed surface must not bridge two limbs of the fitted body.
-
-    A point outside the naked body lies *between* two limbs when the nearest points of both
-    are within ``reach`` and in opposite directions from it (an armpit, the space between an
-    arm hanging by the side and the hip, a hand on the hip): such points are outside, so the
-    surface keeps a gap there and each limb can be re-posed without pulling a web of surface
-    from the other. Points above the seam between two limbs (the top of the shoulder, where
-    both nearest points lie on the same side) are not touched.
-
-    Args:
-        vertices: (V, 3) world metres, the fitted naked body; faces: (F, 3).
-        groups: (V,) limb group per vertex (:attr:`avatar.body.model.BodyModel.limb_groups`).
-        reach: metres; limbs farther than this from a point do not count.
-        opposite: the cosine below which the two directions count as opposite.
-    """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, groups: np.ndarray,
-                 reach: float = 0.10, opposite: float = -0.6):
-        from scipy.spatial import cKDTree
-
-        v = np.asarray(vertices, np.float64)
-        f = np.asarray(faces, np.int64)
-        g = np.asarray(groups)
-        # Dense samples of each limb's surface (~5 mm apart): vertices and face points.
-        tri = v[f]
-        bary = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4]], np.float64)
-        bary /= bary.sum(axis=1, keepdims=True)
-        pts = np.concatenate([v] + [tri.transpose(0, 2, 1) @ b for b in bary])
-        labels = np.concatenate([g] + [g[f[:, 0]]] * len(bary))
-        self.trees = {k: cKDTree(pts[labels == k]) for k in set(int(x) for x in np.unique(g))
-                      if (labels == k).sum() > 10}
-        self.points = {k: pts[labels == k] for k in self.trees}
-        self.reach, self.opposite = float(reach), float(opposite)
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world metres (outside the naked body) -> (N,) bool, between two limbs."""
-        p = np.asarray(points, np.float64)
-        out = np.zeros(len(p), bool)
-        near = {}
-        for k, tree in self.trees.items():
-            d, i = tree.query(p, distance_upper_bound=self.reach)
-            near[k] = (d, np.minimum(i, len(self.points[k]) - 1))
-        for a, b in LIMB_PAIRS:
-            if a not in near or b not in near:
-                continue
-            (da, ia), (db, ib) = near[a], near[b]
-            both = np.isfinite(da) & np.isfinite(db)
-            if not both.any():
-                continue
-            to_a = self.points[a][ia[both]] - p[both]
-            to_b = self.points[b][ib[both]] - p[both]
-            cos = (to_a * to_b).sum(axis=1) / np.maximum(
-                np.linalg.norm(to_a, axis=1) * np.linalg.norm(to_b, axis=1), 1e-9)
-            out[np.flatnonzero(both)[cos < self.opposite]] = True
-        return out
 
 
 class GarmentReach:
@@ -261,7 +197,12 @@ class GarmentReach:
 
 def body_point_features(field: BodyField, points_world: np.ndarray) -> np.ndarray:
     """(N, 4) float32: clipped signed distance / :data:`SDF_RANGE_M`, then the body normal."""
-    sdf, normal = field.query(points_world)
+    return body_features(*field.query(points_world))
+
+
+def body_features(sdf: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """(N,) signed distance (metres), (N, 3) normal -> the network's (N, 4) float32 body
+    features (:func:`body_point_features` of points already queried)."""
     return np.concatenate((np.clip(sdf / SDF_RANGE_M, -1, 1)[:, None], normal),
                           axis=1).astype(np.float32)
 
@@ -407,9 +348,8 @@ class BodySurface:
         vertices: (V, 3) float64 world metres; faces: (F, 3) int64 (one watertight,
             edge-manifold component, outward normals).
         queries: network evaluations; grid_points: points of the equivalent dense grid;
-        carved: queried points set outside because they lie between two limbs;
         beyond_reach: queried points set outside because no garment reaches that far;
-            levels: evaluations per octree level.
+        levels: evaluations per octree level.
         resolution: grid cells across the crop of the grid meshed (half the configured one
             when decimation could not keep the full-resolution surface clean); voxel_m: its
             spacing, metres.
@@ -421,7 +361,6 @@ class BodySurface:
     faces: np.ndarray
     queries: int
     grid_points: int
-    carved: int
     beyond_reach: int
     levels: tuple
     resolution: int
@@ -430,7 +369,7 @@ class BodySurface:
     seconds: dict = field(default_factory=dict)
 
     def report(self) -> dict:
-        return {"queries": self.queries, "carved": self.carved,
+        return {"queries": self.queries,
                 "beyond_reach": self.beyond_reach, "grid_points": self.grid_points,
                 "query_fraction": self.queries / max(self.grid_points, 1),
                 "levels": list(self.levels), "resolution": self.resolution,
@@ -458,8 +397,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         blend: None, or a field blended into the network's occupancy: called with (N, 3)
             world points, returns (weight (N,) in [0, 1], logit (N,)); the grid takes
             ``(1 - weight) * network + weight * logit`` (e.g. :class:`avatar.stages.fuse.FaceField`).
-        limb_groups: (V,) the fitted body's limb per vertex, or None: with it, the surface is
-            kept from bridging two limbs (:class:`LimbGaps`, ``config.limb_gaps``).
+        limb_groups: (V,) the fitted body's limb per vertex, or None: with it, no surface
+            reaches farther from the body than clothing can (:class:`GarmentReach`,
+            ``config.garment_reach``).
 
     Returns:
         :class:`BodySurface`.
@@ -479,9 +419,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     seconds["encode"] = time.perf_counter() - t
     t = time.perf_counter()
     field_ = BodyField(body_vertices, body_faces)
-    gaps = reach = None
-    if limb_groups is not None and config.limb_gaps:
-        gaps = LimbGaps(body_vertices, body_faces, limb_groups)
+    reach = None
     if limb_groups is not None and config.garment_reach:
         reach = GarmentReach(body_vertices, limb_groups)
     seconds["body_field"] = time.perf_counter() - t
@@ -522,22 +460,16 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             ask = ask & in_crop & crop_mask[px[:, 1], px[:, 0]]
         if ask.any():
             qa = q[ask].astype(np.float32)
-            body = body_point_features(field_, norm.to_world(qa)) if use_body else None
+            wa = norm.to_world(qa)
+            sdf, normal = field_.query(wa)
+            body = body_features(sdf, normal) if use_body else None
             logits = network.query(feats, qa, body)
             if reach is not None:
-                wa = norm.to_world(qa)
-                sdf, _ = field_.query(wa)
-                far = sdf > reach(wa)
+                far = np.zeros(len(qa), bool)
+                out_of = np.flatnonzero(sdf > min(GARMENT_REACH_M))  # the only ones that can be
+                far[out_of] = sdf[out_of] > reach(wa[out_of])
                 logits = np.where(far, np.minimum(logits, OUTSIDE_LOGIT), logits)
-                counter[2] += int(far.sum())
-            if gaps is not None:
-                wa = norm.to_world(qa)
-                sdf, _ = field_.query(wa)
-                between = np.zeros(len(qa), bool)
-                outside = np.flatnonzero(sdf > 0)
-                between[outside] = gaps(wa[outside])
-                logits = np.where(between, np.minimum(logits, OUTSIDE_LOGIT), logits)
-                counter[1] += int(between.sum())
+                counter[1] += int(far.sum())
             out[ask] = logits
         counter[0] += int(ask.sum())
         if blend is not None:
@@ -545,7 +477,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             out = (1.0 - w) * out + w * other
         return out
 
-    counter = [0, 0, 0]
+    counter = [0, 0]
     if config.octree:
         grid = octree_grid(evaluate, cells, levels, band=int(config.band))
     else:
@@ -560,8 +492,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                                "component; nothing was written")
     voxel = step * norm.metres_per_unit
     # Queries of the final grid count once: the octree asks each point at most once.
-    return BodySurface(vertices=v, faces=faces, queries=counter[0], carved=counter[1],
-                       beyond_reach=counter[2],
+    return BodySurface(vertices=v, faces=faces, queries=counter[0], beyond_reach=counter[1],
                        grid_points=grid.points,
                        levels=grid.levels, resolution=int(round(2.0 / step)),
                        voxel_m=float(voxel),
@@ -644,7 +575,7 @@ def clothed_surface(network, rgb: np.ndarray, mask: np.ndarray, fit, faces: np.n
         faces: (F, 3) the body model's faces (of ``fit.body_vertices``).
         config: :class:`~avatar.config.BodyNetConfig`.
         blend: a field blended into the grid (:func:`avatar.stages.fuse.face_field`), or None.
-        limb_groups: (V,) the body model's limb per vertex (:class:`LimbGaps`), or None.
+        limb_groups: (V,) the body model's limb per vertex (:class:`GarmentReach`), or None.
 
     Raises:
         BodyNetworkError: no surface, or not one clean component.
@@ -680,49 +611,16 @@ def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model) -> Surfa
 # Carrying the fitted body's skin weights, UVs and parts to the new surface
 
 
-def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-             normals: np.ndarray | None = None):
-    """The body point each surface point covers: (face index (N,), barycentric (N, 3) clipped
-    to the face).
-
-    Without ``normals`` it is the closest point. With the surface's outward unit ``normals``
-    (N, 3), each point is first pushed inwards by its distance to the body: a point of the
-    clothing over the hip, with an arm hanging nearer to it than the hip is, then lands on the
-    hip, not on the arm (the closest point would give the hip's surface the arm's skin weights,
-    and re-posing the arm would tear it off the hip)."""
+def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """The closest body point of each surface point: (face index (N,), barycentric (N, 3)
+    clipped to the face)."""
     from avatar.geometry.barycentric import barycentric
     from avatar.geometry.closest import closest_points
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     _, face, closest = closest_points(points, v, f)
-    if normals is not None:
-        face, closest = _covered(np.asarray(points, np.float64), np.asarray(normals, np.float64),
-                                 v, f, face, closest)
     return face, barycentric(closest, v[f[face]])
-
-
-def _covered(points, normals, v, f, face, closest, k: int = 24, behind: float = 0.3):
-    """For each surface point, the nearest of ``k`` dense body samples that lies *behind* it
-    (in the half-space its outward normal turns away from: ``(c - p) . n < -behind |c - p|``);
-    where no sample does, the closest point is kept."""
-    from scipy.spatial import cKDTree
-
-    tri = v[f]
-    weights = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4]], np.float64)
-    weights /= weights.sum(axis=1, keepdims=True)
-    samples = np.concatenate([tri.transpose(0, 2, 1) @ w for w in weights])
-    sample_face = np.tile(np.arange(len(f)), len(weights))
-    _, idx = cKDTree(samples).query(points, k=k)
-    d = samples[idx] - points[:, None]
-    along = np.einsum("nkd,nd->nk", d, normals)
-    ok = along < -behind * np.linalg.norm(d, axis=2)
-    first = np.argmax(ok, axis=1)
-    found = ok[np.arange(len(points)), first]
-    pick = idx[np.arange(len(points)), first]
-    face = np.where(found, sample_face[pick], face)
-    closest = np.where(found[:, None], samples[pick], closest)
-    return face, closest
 
 
 def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
@@ -754,10 +652,7 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
     rows = np.repeat(np.arange(nb), skin_indices.shape[1])
     np.add.at(dense, (rows, skin_indices.ravel().astype(np.int64)),
               skin_weights.ravel().astype(np.float32))
-    from avatar.geometry.mesh import vertex_normals
-
-    face, bary = _closest(vertices, body_vertices, body_faces,
-                          vertex_normals(np.asarray(vertices, np.float64), np.asarray(faces)))
+    face, bary = _closest(vertices, body_vertices, body_faces)
     corners = np.asarray(body_faces)[face]
     w = np.einsum("nc,ncj->nj", bary.astype(np.float32), dense[corners])
     if smooth_iterations > 0:

@@ -18,6 +18,7 @@ import logging
 import os
 import sys
 import time
+import types
 from dataclasses import dataclass, field
 
 import cv2
@@ -163,12 +164,68 @@ def native_stderr_silenced():
         os.close(saved)
 
 
+#: mediapipe modules its ``solutions`` package imports and the toolkit never uses: its drawing
+#: helpers, which import matplotlib.pyplot (~1 s of a build's start-up on 2 cores).
+UNUSED_MEDIAPIPE_MODULES = ("drawing_utils", "drawing_styles")
+
+
+class _DeferredModule(types.ModuleType):
+    """A module whose code runs at the first access to one of its (non-dunder) attributes.
+
+    The import system reads only dunders (``__spec__``, ``__path__``) of a module found in
+    ``sys.modules``, so importing it does not run it; using it does, exactly once.
+    """
+
+    def __getattr__(self, attr: str):  # called only for attributes not yet defined
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        spec = self.__spec__
+        self.__class__ = types.ModuleType
+        spec.loader.exec_module(self)
+        return getattr(self, attr)
+
+
+def _defer_unused_mediapipe_modules() -> dict:
+    """Register :data:`UNUSED_MEDIAPIPE_MODULES` as deferred modules before mediapipe loads.
+
+    Each runs (and imports matplotlib) at the first use of one of its attributes
+    (:class:`_DeferredModule`), so code that draws with ``mediapipe.solutions.drawing_utils``
+    works as before. Returns {short name: module}; empty when mediapipe is already imported or
+    not installed (nothing is changed then).
+    """
+    import importlib.util
+    from pathlib import Path
+
+    if "mediapipe" in sys.modules:
+        return {}
+    spec = importlib.util.find_spec("mediapipe")  # a top-level package: nothing is imported
+    if spec is None or not spec.submodule_search_locations:
+        return {}
+    folder = Path(list(spec.submodule_search_locations)[0]) / "python" / "solutions"
+    deferred = {}
+    for short in UNUSED_MEDIAPIPE_MODULES:
+        path = folder / f"{short}.py"
+        name = f"mediapipe.python.solutions.{short}"
+        if not path.is_file() or name in sys.modules:
+            continue
+        module_spec = importlib.util.spec_from_file_location(name, path)
+        module = _DeferredModule(name)
+        module.__spec__, module.__loader__ = module_spec, module_spec.loader
+        module.__file__, module.__package__ = str(path), module_spec.parent
+        sys.modules[name] = module
+        deferred[short] = module
+    return deferred
+
+
 def _import_mediapipe():
     os.environ.setdefault("GLOG_minloglevel", "2")
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     try:
+        deferred = _defer_unused_mediapipe_modules()
         import mediapipe as mp
         solutions = mp.solutions
+        for short, module in deferred.items():  # as the import would have bound them
+            setattr(solutions, short, module)
     except (ImportError, AttributeError) as exc:
         raise DependencyError(
             f"mediapipe 0.10.21 with its bundled models is needed ({exc}): run `make setup`, or "

@@ -57,6 +57,22 @@ class ScenePlan:
                 "stages": [{"name": s.name, "run": s.run, "reason": s.reason} for s in self.stages]}
 
 
+#: The body fit of a face close-up: the photo shows the head and shoulders, which settle in a
+#: few steps; the rest of the body follows the priors whatever the number of steps.
+CLOSEUP_FIT = {"iterations_full": 40, "iterations_offsets": 30}
+
+
+def fit_config(plan: "ScenePlan", config):
+    """The :class:`~avatar.config.FitConfig` the plan's framing calls for: ``config`` itself,
+    or for a face close-up at most :data:`CLOSEUP_FIT`'s steps."""
+    import dataclasses
+
+    if plan.framing != "face_closeup":
+        return config
+    return dataclasses.replace(config, **{k: min(getattr(config, k), v)
+                                          for k, v in CLOSEUP_FIT.items()})
+
+
 def _seen(person: Person, names, threshold: float) -> bool:
     return all(person.visibility[_IDX[n]] >= threshold for n in names)
 
@@ -103,7 +119,8 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
     stages.append(Stage("body_fit", True,
                         {"full_body": "the whole body is visible",
                          "upper_body": "legs out of frame or hidden: they follow the pose prior",
-                         "face_closeup": "head and shoulders only: the body follows the priors"}[framing]))
+                         "face_closeup": "head and shoulders only: the body follows the priors; "
+                                         f"{CLOSEUP_FIT['iterations_full']} fit steps"}[framing]))
     if framing == "face_closeup":
         stages.append(Stage("body_network", False, "face close-up: no body to reconstruct"))
     elif framing == "upper_body":
