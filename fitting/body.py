@@ -324,11 +324,17 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     root = torch.tensor([[0.0, 0.0, yaw]], requires_grad=True)  # yaw about the vertical axis
     joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
 
-    def forward(phen_raw, root, joints_raw):
+    silhouette = _Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
+    vsub = np.sort(rng.choice(model.num_vertices, size=min(config.vertex_samples,
+                                                          model.num_vertices), replace=False))
+    # The steps see only the keypoints and these vertices (BodyModel.sampled, ~2x cheaper).
+    sampled = model.sampled(vsub)
+
+    def forward(phen_raw, root, joints_raw, body=sampled):
         rot = rotvec_to_matrix(torch.cat((root, limits * torch.tanh(joints_raw / limits))))
         pose = model.identity_pose().clone()
         pose[0, [0] + bones, :3, :3] = rot
-        return model(torch.sigmoid(phen_raw), pose)
+        return body(torch.sigmoid(phen_raw), pose)
 
     a2w = torch.from_numpy(ANNY_TO_WORLD.astype(np.float32))
 
@@ -360,10 +366,6 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     def camera(cam_raw):
         return torch.exp(cam_raw[0]), cam_raw[1] * max(h, w), cam_raw[2] * max(h, w)
 
-    silhouette = _Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
-    vsub = torch.from_numpy(np.sort(rng.choice(model.num_vertices,
-                                               size=min(config.vertex_samples, model.num_vertices),
-                                               replace=False)))
     losses: dict = {}
 
     def objective(full: bool, world_scale: float = 1.0):
@@ -378,7 +380,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         terms = {"keypoints": config.w_keypoints * (t_weight * gmof(res, 0.05)).sum()
                  / t_weight.sum() * 100.0}
         if full:
-            v = out.vertices[0, vsub]
+            v = out.vertices[0]
             vuv = torch.stack((s * v[:, 0] + cx, -s * v[:, 1] + cy), dim=1)
             outside, cover = silhouette(vuv)
             terms["silhouette"] = config.w_silhouette * (outside + cover) * 100.0
@@ -440,7 +442,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         stage_seconds[stage] = time.perf_counter() - t_stage
 
     with torch.no_grad():
-        out = forward(phen_raw, root, joints_raw)
+        out = forward(phen_raw, root, joints_raw, body=model)
         s, cx, cy = (float(x) for x in camera(cam_raw))
         vertices = out.vertices[0].numpy()
         kp3 = out.keypoints[0].numpy()

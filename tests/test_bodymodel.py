@@ -52,3 +52,18 @@ def test_exported_skinning_reproduces_the_model_pose(body_model):
 
 def test_phenotype_order():
     assert PHENOTYPES == ("gender", "age", "muscle", "weight", "height", "proportions")
+
+
+def test_sampled_body_is_the_full_forward_at_its_vertices(body_model):
+    import torch
+
+    vertices = np.sort(np.random.default_rng(0).choice(body_model.num_vertices, 500, replace=False))
+    sampled = body_model.sampled(vertices)
+    phenotypes = torch.tensor([[0.2, 0.7, 0.4, 0.6, 0.3, 0.55]])
+    pose = body_model.pose_from_rotvecs({"upperarm01.L": [0.3, 0.2, 0.5],
+                                         "lowerleg01.R": [0.6, 0.0, 0.0], "spine02": [0.1, 0.2, 0]})
+    full, part = body_model(phenotypes, pose), sampled(phenotypes, pose)
+    np.testing.assert_allclose(part.vertices[0].numpy(), full.vertices[0, vertices].numpy(),
+                               atol=1e-6)
+    np.testing.assert_allclose(part.keypoints.numpy(), full.keypoints.numpy(), atol=5e-5)
+    np.testing.assert_array_equal(part.bone_transforms.numpy(), full.bone_transforms.numpy())

@@ -55,8 +55,9 @@ def test_truncated_person_constrains_nothing_out_of_frame(body_model):
     camera = Camera(700.0, 256.0, 474.0, 512, 512)  # head to hips in frame, legs below it
     data = known_body(body_model, {}, {}, camera)
     assert data["visibility"][25:].sum() == 0  # knees, ankles, feet out of frame
-    # The balanced preset's 100 steps: with half the body out of frame, 60 do not always settle.
-    config = dataclasses.replace(FAST, iterations_full=100)
+    # With half the body out of frame the fit settles slowly (the keypoint error after 60-170
+    # steps ranges over 2-15 px with the step count); 200 steps settle it.
+    config = dataclasses.replace(FAST, iterations_full=200)
     fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], config)
     assert np.isfinite(fit.vertices).all()
     assert fit.keypoint_error()["median_px"] < 8.0

@@ -8,6 +8,7 @@ watertight, edge-manifold component. Everything returned here is in the **world*
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 import os
@@ -173,6 +174,99 @@ class BodyModel:
         )
 
     __call__ = forward
+
+    @functools.cached_property
+    def keypoint_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each keypoint k per bone j, before skinning: ``sum_v r_kv w_vj rest_v`` split into
+        its template (K, J, 3) and blend-shape (C, K, J, 3) parts, and ``sum_v r_kv w_vj``
+        (K, J); ``r`` the keypoint regressor, ``w`` the skin weights (anny frame, float32).
+        Made once (~0.2 s), as sparse products."""
+        import scipy.sparse
+
+        a = self.anny
+        r = self.keypoint_regressor.regression_weights.double().numpy()  # (K, V)
+        w = a.dense_vertex_bone_weights.double().numpy()  # (V, J)
+        k_count, j_count = r.shape[0], w.shape[1]
+        kk, vv = np.nonzero(r)
+        rows, cols, vals = [], [], []
+        for j in range(j_count):
+            on = w[vv, j] != 0
+            rows.append(kk[on] * j_count + j)
+            cols.append(vv[on])
+            vals.append(r[kk[on], vv[on]] * w[vv[on], j])
+        mix = scipy.sparse.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(k_count * j_count, r.shape[1]))
+        template = a.template_vertices.double().numpy()  # (V, 3)
+        blend = a.blendshapes.double().numpy()  # (C, V, 3)
+        c_count = blend.shape[0]
+        kp_template = (mix @ template).reshape(k_count, j_count, 3)
+        kp_blend = np.stack([(mix @ blend[:, :, d].T).T for d in range(3)], axis=-1)
+        kp_mass = np.asarray(mix.sum(axis=1)).reshape(k_count, j_count)
+        return (torch.from_numpy(kp_template.astype(np.float32)),
+                torch.from_numpy(kp_blend.reshape(c_count, k_count, j_count, 3).astype(np.float32)),
+                torch.from_numpy(kp_mass.astype(np.float32)))
+
+    def sampled(self, vertices: np.ndarray) -> "SampledBody":
+        """The body evaluated at ``vertices`` (S,) (indices of :attr:`num_vertices`) and at its
+        keypoints only: :class:`SampledBody`, for the fit's steps."""
+        return SampledBody(self, vertices)
+
+
+class SampledBody:
+    """The body model at a few of its vertices and at its keypoints: the fit's forward pass.
+
+    A fit step needs the keypoints and a few thousand vertices, not all ~14k skinned. The
+    keypoints are a fixed linear blend of the posed vertices, and linear blend skinning is
+    linear in the rest vertices, which are linear in the blend-shape coefficients; so each
+    keypoint is precomputed, per bone, as ``sum_v r_kv w_vj [rest_v; 1]`` (template and
+    blend shapes, once), and a step skins only those K x J rows and the S sampled vertices.
+    The result equals :meth:`BodyModel.forward` up to float rounding (tested); a step of the
+    fit (forward and backward, one thread, 2,500 vertices) takes ~22 ms instead of ~30.
+
+    Args:
+        model: the :class:`BodyModel`. vertices: (S,) int, indices into its vertices.
+    """
+
+    def __init__(self, model: BodyModel, vertices: np.ndarray):
+        a = model.anny
+        self.model = model
+        full = model.vertex_index[torch.as_tensor(np.asarray(vertices, np.int64))]
+        self.template = a.template_vertices[full].contiguous()  # (S, 3) anny frame
+        self.blendshapes = a.blendshapes[:, full].contiguous()  # (C, S, 3)
+        self.weights = a.dense_vertex_bone_weights[full].contiguous()  # (S, J)
+        # Anny computes the rest vertices through get_rest_vertices: a shallow copy of the
+        # model (its tensors shared) whose rest vertices are the sampled ones.
+        self.anny = copy.copy(a)
+        self.anny.get_rest_vertices = self._rest_vertices
+        self.kp_template, self.kp_blend, self.kp_mass = model.keypoint_tables
+
+    def _rest_vertices(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """(B, C) blend-shape coefficients -> (B, S, 3) rest vertices (anny frame)."""
+        from anny.skinning.skinning import apply_linear_blendshape
+
+        return apply_linear_blendshape(self.template, self.blendshapes, coeffs)
+
+    def __call__(self, phenotypes: torch.Tensor, pose: torch.Tensor) -> BodyOutput:
+        """Like :meth:`BodyModel.forward`, ``vertices`` (B, S, 3) being the sampled ones."""
+        from anny.skinning.skinning import dense_linear_blend_skinning
+
+        a = self.anny
+        pose, phen, local, facial = a.get_tensor_inputs(
+            pose, {name: phenotypes[:, i] for i, name in enumerate(PHENOTYPES)}, None, None)
+        coeffs = a._get_phenotype_blendshape_coefficients(phen, local, facial)
+        rest = a.get_rest_model(coeffs)  # its rest_vertices: the sampled ones (see __init__)
+        transforms, bone_poses = a.get_bone_transforms(pose, rest["rest_bone_poses"])
+        vertices = dense_linear_blend_skinning(rest["rest_vertices"], self.weights, transforms)
+        points = self.kp_template[None] + torch.einsum("bc,ckjd->bkjd", coeffs, self.kp_blend)
+        keypoints = (torch.einsum("bjde,bkje->bkd", transforms[:, :, :3, :3], points)
+                     + torch.einsum("kj,bjd->bkd", self.kp_mass, transforms[:, :, :3, 3]))
+        return BodyOutput(
+            vertices=anny_to_world_points(vertices),
+            bone_transforms=anny_to_world_transforms(bone_poses),
+            rest_bone_transforms=anny_to_world_transforms(rest["rest_bone_poses"]),
+            keypoints=anny_to_world_points(keypoints),
+        )
 
 
 @functools.lru_cache(maxsize=1)

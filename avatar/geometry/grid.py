@@ -75,6 +75,36 @@ def _upsample(values: np.ndarray) -> np.ndarray:
     return out
 
 
+def dilate_cube(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """(X, Y, Z) bool -> the same dilated by a 3x3x3 cube ``iterations`` times (as
+    ``scipy.ndimage.binary_dilation(mask, np.ones((3, 3, 3)), iterations)``, border outside):
+    three 1-D dilations per iteration, as the cube is separable."""
+    out = np.asarray(mask, bool).copy()
+    for _ in range(int(iterations)):
+        for axis in range(3):
+            grown = out.copy()
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+            grown[tuple(lo)] |= out[tuple(hi)]
+            grown[tuple(hi)] |= out[tuple(lo)]
+            out = grown
+    return out
+
+
+def cell_points(cells: np.ndarray) -> np.ndarray:
+    """(a, b, c) bool cells of a grid -> (2a+1, 2b+1, 2c+1) bool: every point of the grid
+    twice as fine that lies on a marked cell (its corners, edge, face and centre points)."""
+    cells = np.asarray(cells, bool)
+    a, b, c = cells.shape
+    out = np.zeros((2 * a + 1, 2 * b + 1, 2 * c + 1), bool)
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                out[i:i + 2 * a:2, j:j + 2 * b:2, k:k + 2 * c:2] |= cells
+    return out
+
+
 def octree_grid(evaluate: GridFunction, coarse_cells: tuple[int, int, int], levels: int,
                 band: int = 1) -> GridEvaluation:
     """Coarse-to-fine evaluation of a grid of ``coarse_cells * 2**levels`` cells.
@@ -96,15 +126,12 @@ def octree_grid(evaluate: GridFunction, coarse_cells: tuple[int, int, int], leve
     Returns:
         :class:`GridEvaluation` of the final grid.
     """
-    from scipy import ndimage
-
     t0 = time.perf_counter()
     stride = 2 ** int(levels)
     shape = tuple(int(c) + 1 for c in coarse_cells)
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
     values = np.asarray(evaluate(idx * stride), np.float32).reshape(shape)
     counts = [int(values.size)]
-    cube = np.ones((3, 3, 3), bool)
     while stride > 1:
         inside = values > 0
         corners = [inside[i:i + inside.shape[0] - 1, j:j + inside.shape[1] - 1,
@@ -114,13 +141,11 @@ def octree_grid(evaluate: GridFunction, coarse_cells: tuple[int, int, int], leve
         all_in = np.logical_and.reduce(corners)
         mixed = any_in & ~all_in
         if band > 0 and mixed.any():
-            mixed = ndimage.binary_dilation(mixed, structure=cube, iterations=band)
+            mixed = dilate_cube(mixed, band)
         fine = _upsample(values)
         half = stride // 2
         if mixed.any():
-            centres = np.zeros(fine.shape, bool)
-            centres[1::2, 1::2, 1::2] = mixed
-            refine = ndimage.binary_dilation(centres, structure=cube)
+            refine = cell_points(mixed)
             refine[::2, ::2, ::2] = False  # known points
             new = np.argwhere(refine)
             fine[refine] = np.asarray(evaluate(new * half), np.float32)
