@@ -7,6 +7,7 @@ front / side / back renders (textured and shaded), one row per photo, with the s
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -33,8 +34,10 @@ def main() -> int:
     from avatar.stages.io import load_image
 
     rows, summary = [], {}
+    base = preset(args.preset)
+    config = dataclasses.replace(base, render=dataclasses.replace(base.render, level="all"))
     for photo in args.photos:
-        result = avatar.build(photo, None, preset(args.preset))
+        result = avatar.build(photo, None, config)
         r = result.report
         rgb = load_image(photo).rgb
         tiles = [rgb] + [result.renders[k] for k in ("overlay", "front", "side", "back",

@@ -611,16 +611,23 @@ def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model) -> Surfa
 # Carrying the fitted body's skin weights, UVs and parts to the new surface
 
 
-def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+             with_distance: bool = False):
     """The closest body point of each surface point: (face index (N,), barycentric (N, 3)
-    clipped to the face)."""
+    clipped to the face), and with ``with_distance`` its distance (N,) too."""
     from avatar.geometry.barycentric import barycentric
     from avatar.geometry.closest import closest_points
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    _, face, closest = closest_points(points, v, f)
-    return face, barycentric(closest, v[f[face]])
+    distance, face, closest = closest_points(points, v, f)
+    bary = barycentric(closest, v[f[face]])
+    return (face, bary, distance) if with_distance else (face, bary)
+
+
+#: Skin weights of surface points nearer the fitted body than the first distance (metres) are
+#: the body's own; from there to the second they are progressively smoothed over the surface.
+SKIN_PINNED_M = (0.05, 0.12)
 
 
 def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
@@ -630,9 +637,12 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
     """Skin weights of a new surface from the fitted body's.
 
     Each vertex takes the barycentric blend of the weights at its closest body point; the
-    weights are then smoothed over the new surface (uniform Laplacian, ``smooth_iterations``
-    Jacobi steps at 0.5) so garments far from the body (skirts, hair) bend smoothly, and cut to
-    the ``k`` largest, renormalised.
+    weights of vertices farther from the body than :data:`SKIN_PINNED_M` are then smoothed
+    over the new surface (uniform Laplacian, ``smooth_iterations`` Jacobi steps at 0.5) so
+    garments far from the body (skirts, hair) bend smoothly, and cut to the ``k`` largest,
+    renormalised. Vertices near the body keep the body's weights: smoothed there, an arm's
+    weights spread onto the torso beside it and re-posing the arm pulls a web from the torso
+    (ryota, arm raised 90 degrees: 1.8% of edges stretched over 2x smoothed, 0.56% pinned).
 
     Args:
         vertices: (V, 3) world metres, faces: (F, 3): the new surface.
@@ -652,10 +662,13 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
     rows = np.repeat(np.arange(nb), skin_indices.shape[1])
     np.add.at(dense, (rows, skin_indices.ravel().astype(np.int64)),
               skin_weights.ravel().astype(np.float32))
-    face, bary = _closest(vertices, body_vertices, body_faces)
+    face, bary, distance = _closest(vertices, body_vertices, body_faces, with_distance=True)
     corners = np.asarray(body_faces)[face]
     w = np.einsum("nc,ncj->nj", bary.astype(np.float32), dense[corners])
     if smooth_iterations > 0:
+        near, far = SKIN_PINNED_M
+        free = np.clip((distance - near) / (far - near), 0.0, 1.0).astype(np.float32)[:, None]
+        pinned = (1.0 - free) * w
         n = len(vertices)
         e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
         e = np.concatenate((e, e[:, ::-1]))
@@ -666,7 +679,7 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
         inv = scipy.sparse.diags(1.0 / np.maximum(deg, 1)).astype(np.float32)
         avg = inv @ adj
         for _ in range(smooth_iterations):
-            w = 0.5 * w + 0.5 * (avg @ w)
+            w = pinned + free * (0.5 * w + 0.5 * (avg @ w))
     order = np.argsort(-w, axis=1)[:, :k]
     top = np.take_along_axis(w, order, axis=1)
     return top_k_weights(order, top, k)
