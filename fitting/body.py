@@ -474,7 +474,9 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
 
 
 def _uniform_laplacian(faces: np.ndarray, n: int):
-    """(n, n) sparse torch uniform graph Laplacian ``I - D^-1 A`` of the mesh edges."""
+    """The uniform graph Laplacian ``I - D^-1 A`` of the mesh edges, as a function of (n,) or
+    (n, 1) torch values (a gather and an ``index_add``: ~10x cheaper, with its gradient, than
+    torch's sparse product)."""
     import scipy.sparse
 
     e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
@@ -483,9 +485,16 @@ def _uniform_laplacian(faces: np.ndarray, n: int):
     adj.data[:] = 1.0
     deg = np.asarray(adj.sum(axis=1)).ravel()
     lap = (scipy.sparse.eye(n) - scipy.sparse.diags(1.0 / np.maximum(deg, 1)) @ adj).tocoo()
-    idx = torch.from_numpy(np.vstack((lap.row, lap.col)).astype(np.int64))
-    return torch.sparse_coo_tensor(idx, torch.from_numpy(lap.data.astype(np.float32)), (n, n),
-                                   check_invariants=False).coalesce()
+    rows = torch.from_numpy(lap.row.astype(np.int64))
+    cols = torch.from_numpy(lap.col.astype(np.int64))
+    vals = torch.from_numpy(lap.data.astype(np.float32))
+
+    def apply(x: torch.Tensor) -> torch.Tensor:
+        flat = x.reshape(n, -1)
+        out = torch.zeros_like(flat).index_add(0, rows, vals[:, None] * flat[cols])
+        return out.reshape(x.shape)
+
+    return apply
 
 
 def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhouette: _Silhouette,
@@ -523,7 +532,7 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhoue
         v = base[rim] + off[rim, None] * normals[rim]
         uv = torch.stack((camera.scale * v[:, 0] + camera.cx, -camera.scale * v[:, 1] + camera.cy), 1)
         outside, cover = silhouette(uv)
-        smooth = torch.sparse.mm(lap, off[:, None]).pow(2).mean() / 0.002 ** 2
+        smooth = lap(off).pow(2).mean() / 0.002 ** 2
         loss = config.w_offset_silhouette * (outside + cover) * 100.0 + config.w_offset_smooth * smooth \
             + config.w_offset_size * (off / 0.01).pow(2).mean()
         if not torch.isfinite(loss):

@@ -111,8 +111,39 @@ def test_stress_random_bodies_never_produce_non_finite_values(body_model):
             with pytest.raises(FitError):
                 fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
             continue
-        fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
+        fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST,
+                       **_random_cues(rng, trial))
         assert np.isfinite(fit.vertices).all(), trial
+
+
+def _random_cues(rng, trial: int) -> dict:
+    """The fit's optional cues as detection gives them, good and broken: limb directions
+    (14, 3) (unit, NaN or Inf rows, all missing) and face landmarks (478, 3)."""
+    kind = trial % 4
+    directions = rng.normal(size=(14, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    face = rng.uniform(0, 512, (478, 3)).astype(np.float32)
+    if kind == 1:
+        directions[rng.random(14) < 0.4] = np.nan
+        face[:] = np.nan
+    elif kind == 2:
+        directions[rng.random(14) < 0.4] = np.inf
+        face[rng.random(478) < 0.5] = -np.inf
+    return {} if kind == 3 else {"limb_directions": directions.astype(np.float32),
+                                 "face_landmarks": face}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("root", [[0, 0, np.pi], [np.pi / 2, 0, 0], [-np.pi / 2, 0, 0],
+                                  [np.pi, 0, 0]], ids=["back", "lying", "lying-face-down",
+                                                       "upside-down"])
+def test_back_views_and_people_lying_or_upside_down_fit_to_finite_bodies(body_model, root):
+    data = known_body(body_model, {}, {"root": root}, CAMERA)
+    rng = np.random.default_rng(1)
+    for trial in range(4):
+        fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST,
+                       **_random_cues(rng, trial))
+        assert np.isfinite(fit.vertices).all() and np.isfinite(fit.bone_transforms).all()
 
 
 @pytest.mark.parametrize("yaw,facing", [(np.pi / 2, "right"), (-np.pi / 2, "left")])

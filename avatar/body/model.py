@@ -209,8 +209,15 @@ class BodyModel:
 
     def sampled(self, vertices: np.ndarray) -> "SampledBody":
         """The body evaluated at ``vertices`` (S,) (indices of :attr:`num_vertices`) and at its
-        keypoints only: :class:`SampledBody`, for the fit's steps."""
-        return SampledBody(self, vertices)
+        keypoints only: :class:`SampledBody`, for the fit's steps (the last few are kept:
+        every fit of one configuration samples the same vertices)."""
+        key = np.asarray(vertices, np.int64).tobytes()
+        cache = self.__dict__.setdefault("_sampled", {})
+        if key not in cache:
+            if len(cache) >= 4:
+                cache.pop(next(iter(cache)))
+            cache[key] = SampledBody(self, vertices)
+        return cache[key]
 
 
 class SampledBody:
@@ -239,7 +246,8 @@ class SampledBody:
         # model (its tensors shared) whose rest vertices are the sampled ones.
         self.anny = copy.copy(a)
         self.anny.get_rest_vertices = self._rest_vertices
-        self.kp_template, self.kp_blend, self.kp_mass = model.keypoint_tables
+        self.kp_template, kp_blend, self.kp_mass = model.keypoint_tables
+        self.kp_blend = kp_blend.reshape(len(kp_blend), -1)  # (C, K * J * 3)
 
     def _rest_vertices(self, coeffs: torch.Tensor) -> torch.Tensor:
         """(B, C) blend-shape coefficients -> (B, S, 3) rest vertices (anny frame)."""
@@ -258,7 +266,8 @@ class SampledBody:
         rest = a.get_rest_model(coeffs)  # its rest_vertices: the sampled ones (see __init__)
         transforms, bone_poses = a.get_bone_transforms(pose, rest["rest_bone_poses"])
         vertices = dense_linear_blend_skinning(rest["rest_vertices"], self.weights, transforms)
-        points = self.kp_template[None] + torch.einsum("bc,ckjd->bkjd", coeffs, self.kp_blend)
+        points = self.kp_template[None] + (coeffs @ self.kp_blend).reshape(
+            -1, *self.kp_template.shape)  # a plain product: einsum would copy the table
         keypoints = (torch.einsum("bjde,bkje->bkd", transforms[:, :, :3, :3], points)
                      + torch.einsum("kj,bjd->bkd", self.kp_mass, transforms[:, :, :3, 3]))
         return BodyOutput(
