@@ -159,15 +159,34 @@ def to_render_frame(points: np.ndarray, fit, camera: dict) -> np.ndarray:
     return np.stack((x, y, k * points[:, 2]), axis=1)
 
 
+def _camera_frame(points: np.ndarray, camera: dict) -> np.ndarray:
+    """Render-world points (N, 3) in a perspective render's camera frame (x right, y up,
+    +z towards the viewer, as the fit's world)."""
+    view = np.asarray(camera["view"], np.float64)
+    return points @ view[:3, :3].T + view[:3, 3]
+
+
 def score(record: dict, fit) -> dict:
+    """The fitted body against the truth. Orthographic renders: through the pixels (see
+    :func:`to_render_frame`). Perspective renders, where no pixel mapping is exact: the fitted
+    body in the truth's camera frame by the best similarity of its vertices (so the vertex
+    error is after a similarity there, a lower bound of the orthographic one)."""
     from avatar.eval.metrics import evaluate_shapes
 
     cam = record["render_camera"]
     tv = record["body_vertices"].astype(np.float64)
-    fv = to_render_frame(fit.body_vertices.astype(np.float64), fit, cam)
-    verr = np.linalg.norm((fv - fv.mean(axis=0)) - (tv - tv.mean(axis=0)), axis=1)
     tk = record["keypoints_3d"].astype(np.float64)
-    fk = to_render_frame(fit.keypoints_3d.astype(np.float64), fit, cam)
+    if cam.get("kind") == "persp":
+        tv, tk = _camera_frame(tv, cam), _camera_frame(tk, cam)
+        from avatar.eval.metrics import umeyama
+
+        s, r, t = umeyama(fit.body_vertices.astype(np.float64), tv, with_scale=True)
+        fv = s * fit.body_vertices.astype(np.float64) @ r.T + t
+        fk = s * fit.keypoints_3d.astype(np.float64) @ r.T + t
+    else:
+        fv = to_render_frame(fit.body_vertices.astype(np.float64), fit, cam)
+        fk = to_render_frame(fit.keypoints_3d.astype(np.float64), fit, cam)
+    verr = np.linalg.norm((fv - fv.mean(axis=0)) - (tv - tv.mean(axis=0)), axis=1)
     pa = np.linalg.norm(_procrustes(fk, tk) - tk, axis=1)
     from avatar.body.model import load_body_model
 
