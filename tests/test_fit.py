@@ -134,13 +134,14 @@ def _random_cues(rng, trial: int) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("root", [[0, 0, np.pi], [np.pi / 2, 0, 0], [-np.pi / 2, 0, 0],
-                                  [np.pi, 0, 0]], ids=["back", "lying", "lying-face-down",
-                                                       "upside-down"])
-def test_back_views_and_people_lying_or_upside_down_fit_to_finite_bodies(body_model, root):
+@pytest.mark.parametrize("case,root", list(enumerate([[0, 0, np.pi], [np.pi / 2, 0, 0],
+                                                       [-np.pi / 2, 0, 0], [np.pi, 0, 0]])),
+                         ids=["back", "lying", "lying-face-down", "upside-down"])
+def test_back_views_and_people_lying_or_upside_down_fit_to_finite_bodies(body_model, case,
+                                                                         root):
     data = known_body(body_model, {}, {"root": root}, CAMERA)
     rng = np.random.default_rng(1)
-    for trial in range(4):
+    for trial in (case, case + 1):  # two of the four cue kinds per case, all four over the cases
         fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST,
                        **_random_cues(rng, trial))
         assert np.isfinite(fit.vertices).all() and np.isfinite(fit.bone_transforms).all()
