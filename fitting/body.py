@@ -327,7 +327,8 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     silhouette = _Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
     vsub = np.sort(rng.choice(model.num_vertices, size=min(config.vertex_samples,
                                                           model.num_vertices), replace=False))
-    # The steps see only the keypoints and these vertices (BodyModel.sampled, ~2x cheaper).
+    # The steps see only the keypoints and these vertices (BodyModel.sampled: ~22 ms a
+    # step instead of ~30, forward and backward).
     sampled = model.sampled(vsub)
 
     def forward(phen_raw, root, joints_raw, body=sampled):
