@@ -130,12 +130,38 @@ class FaceConfig:
     blend_width: float = 0.025  #: metres over which the fused face blends into the body
 
 
+BACK_FILLS = ("completed", "projected", "mean")
+
+
 @dataclass(frozen=True)
 class TextureConfig:
     """UV texture baking."""
 
     size: int = 1024  #: texture side (pixels)
-    back_fill: str = "projected"  #: unseen texels: "projected" (front colour through the body) or "mean"
+    #: what texels the photo does not show well take: "completed" (each body region's colours
+    #: seen in the photo, banded along the region, its left/right twin or its neighbour where
+    #: it is unseen, neutral clothing and shoes where nothing of it is seen; blended by how
+    #: well each texel is seen), "projected" (the front colour through the body) or "mean"
+    #: (each part's mean colour)
+    back_fill: str = "completed"
+    #: with ``completed``: the photo's weight rises from 0 to 1 as the surface normal's
+    #: component toward the camera goes from the first value to the second (grazing surface
+    #: takes the completion, not a streak) ...
+    facing: tuple[float, float] = (0.2, 0.5)
+    #: ... and from the silhouette's edge to this share of the person's height inside it
+    edge_fraction: float = 0.012
+
+    def __post_init__(self):
+        if self.back_fill not in BACK_FILLS:
+            raise ConfigError(f"unknown texture back_fill {self.back_fill!r}: choose one of "
+                              f"{', '.join(BACK_FILLS)}")
+        lo, hi = self.facing
+        if not -1.0 <= lo < hi <= 1.0:
+            raise ConfigError(f"texture facing {self.facing!r}: give two normal components "
+                              "-1 <= low < high <= 1")
+        if not 0.0 < self.edge_fraction < 0.5:
+            raise ConfigError(f"texture edge_fraction {self.edge_fraction!r}: give a share of "
+                              "the person's height in (0, 0.5)")
 
 
 @dataclass(frozen=True)

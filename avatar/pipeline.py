@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 
 from avatar.config import BuildConfig, DetectConfig, PRESETS
 from avatar.errors import OutputExistsError, OutputNotWritableError
-from avatar.records import AvatarMesh
+from avatar.records import AvatarMesh, Surface
 from avatar.system import peak_rss_mb
 
 if TYPE_CHECKING:  # the stages import torch, MediaPipe and the models: only when a build runs
@@ -61,6 +61,8 @@ class BuildResult:
         mask: (H, W) bool, the person mask used (at the processed image's size).
         face: the :class:`~avatar.stages.face.FaceStage` (fit, placed head) or None (no face stage).
         plan: the :class:`~avatar.stages.plan.ScenePlan` the build followed.
+        surface: the :class:`~avatar.records.Surface` the texture was baked on (world frame).
+        rgb: (H, W, 3) uint8, the processed photo the texture was baked from.
     """
 
     mesh: AvatarMesh
@@ -72,6 +74,8 @@ class BuildResult:
     mask: np.ndarray | None = None
     face: "FaceStage | None" = None
     plan: "ScenePlan | None" = None
+    surface: Surface | None = None
+    rgb: np.ndarray | None = None
 
 
 def safe_name(stem: str) -> str:
@@ -279,7 +283,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                             transforms=fit.bone_transforms)
         mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton, fit.camera,
-                                      head_part=model.bone("head"), config=config.texture)
+                                      config=config.texture)
     with clock("verify"):
         verification = verify(mesh, fit.camera, photo.rgb, person.mask,
                               None if face is None else face.placed, config.render)
@@ -299,7 +303,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
 
         outputs = {k: str(v) for k, v in write_files(Path(out_dir), files, force=force).items()}
     return BuildResult(mesh=mesh, report=report, renders=verification.renders, outputs=outputs,
-                       files=files, fit=fit, mask=person.mask, face=face, plan=plan)
+                       files=files, fit=fit, mask=person.mask, face=face, plan=plan,
+                       surface=surface, rgb=photo.rgb)
 
 
 def _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion, field,
@@ -335,7 +340,11 @@ def _report(name, config, photo, detections, person, plan, fit, clothed, face, f
             clothed.report(), network=config.body_network.network,
             sha256=_network_sha(config.body_network.network)),
         "face": face_report,
-        "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction},
+        "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction,
+                    "back_fill": config.texture.back_fill,
+                    "completed": {k: v["source"] for k, v in texture.regions.items()
+                                  if v["source"] != "photo"},
+                    "seconds": texture.seconds},
         "mesh": verification.checks,
         "skeleton": {"joints": joints, "influences": 4},
         "verify": {"silhouette_iou": verification.silhouette_iou,

@@ -50,7 +50,8 @@ class Renderer:
         self._r.delete()
 
     def render(self, vertices, faces, *, size: tuple[int, int], uv=None, texture=None,
-               colors=None, view: np.ndarray, xmag: float, ymag: float, flat: bool = True):
+               colors=None, view: np.ndarray, xmag: float, ymag: float, flat: bool = True,
+               encode: bool = True):
         """Render a mesh with an orthographic camera.
 
         Args:
@@ -61,15 +62,19 @@ class Renderer:
             view: (4, 4) camera -> world pose (the camera looks down its -Z).
             xmag, ymag: half the view's width and height in metres.
             flat: unlit colours (texture as is); False: shaded with a headlight.
+            encode: re-encode the framebuffer with :func:`linear_to_srgb` (right for lit
+                renders, whose shader works in linear light); False: the framebuffer as is,
+                which for a flat render is the texture's or the vertex colours' stored sRGB
+                values (pyrender's flat shader neither decodes nor lights them).
 
         Returns:
             colour (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32 (0: background).
         """
         return self.render_views(vertices, faces, [(view, xmag, ymag, size)], uv=uv,
-                                 texture=texture, colors=colors, flat=flat)[0]
+                                 texture=texture, colors=colors, flat=flat, encode=encode)[0]
 
     def render_views(self, vertices, faces, views, *, uv=None, texture=None, colors=None,
-                     flat: bool = True):
+                     flat: bool = True, encode: bool = True):
         """Render one mesh from several cameras, uploading it once.
 
         Args:
@@ -84,8 +89,13 @@ class Renderer:
         from PIL import Image
 
         if texture is not None:
+            # An explicit material: trimesh's default one carries a diffuse factor of 0.4,
+            # which pyrender multiplies into the texture (every render 40% as bright).
+            material = trimesh.visual.material.PBRMaterial(
+                baseColorTexture=Image.fromarray(texture), baseColorFactor=[255, 255, 255, 255],
+                metallicFactor=0.0, roughnessFactor=1.0)
             visual = trimesh.visual.TextureVisuals(
-                uv=np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1), image=Image.fromarray(texture))
+                uv=np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1), material=material)
         elif colors is not None:
             visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
         else:
@@ -110,7 +120,9 @@ class Renderer:
             scene.set_pose(light_node, view)
             self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
             colour, depth = self._r.render(scene, flags=flags)
-            out.append((linear_to_srgb(colour[..., :3]), depth > 0, depth))
+            rgb = colour[..., :3]
+            out.append((linear_to_srgb(rgb) if encode else np.ascontiguousarray(rgb),
+                        depth > 0, depth))
         return out
 
 

@@ -77,6 +77,7 @@ log = logging.getLogger(__name__)
 
 METRICS = ("chamfer_icon", "p2s_icon", "normal", "normal_side", "fscore", "chamfer_icon_icp",
            "p2s_icon_icp", "stray_5cm", "creases_60")
+COLOUR_METRICS = ("colour_l1_front", "colour_l1_unseen", "ssim_front", "ssim_unseen")
 ICON_METRICS = ("chamfer_ndc100", "p2s_ndc100", "normal_ndc", "normal_ndc_side",
                 "chamfer_ndc100_icp", "p2s_ndc100_icp")
 ORDER = ("avatar", "network-no-body", "fit+offsets", "fitted-body", "gt-body", "gt-mc")
@@ -280,7 +281,7 @@ def evaluate_view(scan, angle: float, config, builder, baseline, body_faces,
     """One view of one subject: the render (made or read), the build, every method's scores."""
     from avatar.errors import RenderError
     from avatar.eval.icon_layout import LayoutError, read_calib, read_render, view_files
-    from avatar.eval.thuman import render_scan, view_from_pixels
+    from avatar.eval.thuman import render_scan, rotation_y, view_from_pixels
 
     out: dict = {}
     try:
@@ -320,10 +321,57 @@ def evaluate_view(scan, angle: float, config, builder, baseline, body_faces,
                                           seed=int(angle)), seconds=secs)
         except ValueError as exc:  # a degenerate prediction: the metrics name the problem
             out[method] = {"error": _error(exc), "stage": "score"}
+    if "error" not in out.get("avatar", {}):
+        def to_view(vertices):
+            pv = view_from_pixels(vertices, camera, size, tuple(detection["offset"]), px, depth,
+                                  processed_size=processed)
+            return frame.to_eval(pv) @ rotation_y(angle).T
+
+        for method, scores in _colour(built, config, to_view, scan, angle, opts, sid).items():
+            out.setdefault(method, {}).update(scores)
     verify = built.report.get("verify") or {}
     out["avatar"]["silhouette_iou"] = verify.get("silhouette_iou")
     out["avatar"]["body_network"] = built.report.get("body_network")
     out["avatar"]["detection"] = detection
+    return out
+
+
+def _colour(built, config, to_view, scan, angle: float, opts: Options, sid: str) -> dict:
+    """Colour from four sides (:mod:`avatar.eval.colour`) of the build's texture and of each
+    of ``opts.texture_fills`` re-baked on the same surface: method -> scores (the sheets
+    written to ``opts.sheets``). ``to_view`` maps build-frame vertices into the view frame."""
+    from avatar.eval.colour import colour_views, sheet
+    from avatar.eval.thuman import rotation_y
+
+    if getattr(built.mesh, "texture", None) is None:  # an injected builder's untextured mesh
+        return {}
+    meshes = {"avatar": built.mesh}
+    if getattr(built, "surface", None) is not None and built.rgb is not None:
+        from avatar.stages.texture import textured_mesh
+
+        for fill in opts.texture_fills:
+            if fill != config.texture.back_fill:
+                meshes[f"avatar[fill={fill}]"], _ = textured_mesh(
+                    built.rgb, built.mask, built.surface, built.mesh.skeleton, built.fit.camera,
+                    config=dataclasses.replace(config.texture, back_fill=fill))
+    gt = scan.vertices @ rotation_y(angle).T
+    out = {}
+    for method, mesh in meshes.items():
+        source, uv, faces = mesh.split_by_uv()
+        res = colour_views(to_view(np.asarray(mesh.vertices, np.float64))[source], faces, uv,
+                           mesh.texture, gt, scan.faces, scan.colours,
+                           images=opts.sheets is not None)
+        if opts.sheets is not None:
+            import cv2
+
+            name = method.replace("[", "_").replace("]", "").replace("=", "-")
+            ok, png = cv2.imencode(".png", cv2.cvtColor(sheet(res.pop("images")),
+                                                        cv2.COLOR_RGB2BGR))
+            if ok:
+                _write_bytes(Path(opts.sheets) / f"{sid}_{angle:g}_{name}.png", png.tobytes())
+        out[method] = {"colour_l1_front": res["front"]["l1"], "ssim_front": res["front"]["ssim"],
+                       "colour_l1_unseen": res["unseen"]["l1"],
+                       "ssim_unseen": res["unseen"]["ssim"], "colour_by_view": res["by_view"]}
     return out
 
 
@@ -402,6 +450,13 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def _write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".part")
     tmp.write_text(text)
@@ -448,7 +503,7 @@ def _worker(args):
 # --------------------------------------------------------------------------------------------
 
 def _rows(results: list[dict]) -> list[dict]:
-    keys = (*METRICS, *ICON_METRICS)
+    keys = (*METRICS, *ICON_METRICS, *COLOUR_METRICS)
     rows = []
     for res in results:
         sid = res["id"]
@@ -478,10 +533,11 @@ def _table(rows: list[dict]) -> dict:
     out = {}
     for name, t in table.items():
         rs = t["rows"]
-        good = [r for r in rs if r.get("chamfer_icon") is not None]
+        good = [r for r in rs if r.get("chamfer_icon") is not None
+                or r.get("colour_l1_front") is not None]
         out[name] = {"n": len(good), "failed": sum(1 for r in rs if r.get("error")),
                      "skipped": sum(1 for r in rs if r.get("skipped"))}
-        for k in (*METRICS, *ICON_METRICS, "seconds"):
+        for k in (*METRICS, *ICON_METRICS, *COLOUR_METRICS, "seconds"):
             vals = [r[k] for r in good if r.get(k) is not None]
             out[name][k] = float(np.mean(vals)) if vals else None
     return out
@@ -502,8 +558,8 @@ def summarise(out: Path, ids, provenance: dict) -> tuple[dict, dict]:
         if path.exists():
             results.append(json.loads(path.read_text()))
     rows = _rows(results)
-    fields = ["id", "view", "method", *METRICS, *ICON_METRICS, "seconds", "detection",
-              "skipped", "error"]
+    fields = ["id", "view", "method", *METRICS, *ICON_METRICS, *COLOUR_METRICS, "seconds",
+              "detection", "skipped", "error"]
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     writer.writeheader()
@@ -551,7 +607,8 @@ def summarise(out: Path, ids, provenance: dict) -> tuple[dict, dict]:
              "", "| method | n | failed | Chamfer | P2S | Normal | Normal side | F@1cm | "
              "Chamfer (ICP) | P2S (ICP) | Stray >5cm | Creases >60° | s / build |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name in order:
+    for name in [m for m in order if table[m]["chamfer_icon"] is not None
+                 or table[m]["colour_l1_front"] is None]:
         t = table[name]
         lines.append(f"| {name} | {t['n']} | {t['failed']}"
                      + (f" (+{t['skipped']} skipped)" if t["skipped"] else "")
@@ -575,6 +632,23 @@ def summarise(out: Path, ids, provenance: dict) -> tuple[dict, dict]:
                          f"{_fmt(t['p2s_ndc100'])} | {_fmt(t['normal_ndc'], 4)} | "
                          f"{_fmt(t['normal_ndc_side'], 4)} | {_fmt(t['chamfer_ndc100_icp'])} | "
                          f"{_fmt(t['p2s_ndc100_icp'])} |")
+    colour = [m for m in order if table[m]["colour_l1_front"] is not None]
+    if colour:
+        colour_views = _view_colours(results)
+        lines += ["", "Colour (`avatar.eval.colour`): the textured avatar and the scan's colours "
+                  "rendered unlit from the photo's side (0°) and from 90°, 180° and 270° "
+                  "(`unseen`: their mean); L1 in sRGB over 0..1 on the pixels both cover, SSIM "
+                  "over their union. `avatar[fill=...]`: the same build's surface re-baked with "
+                  "another texture fill.", "",
+                  "| method | n | L1 front | L1 unseen | SSIM front | SSIM unseen | L1 0° | "
+                  "L1 90° | L1 180° | L1 270° |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for name in colour:
+            t, v = table[name], colour_views.get(name, {})
+            lines.append(f"| {name} | {t['n']} | {_fmt(t['colour_l1_front'], 4)} | "
+                         f"{_fmt(t['colour_l1_unseen'], 4)} | {_fmt(t['ssim_front'], 4)} | "
+                         f"{_fmt(t['ssim_unseen'], 4)} | "
+                         + " | ".join(_fmt(v.get(y), 4) for y in ("0", "90", "180", "270"))
+                         + " |")
     per_view = _view_normals(results)
     if per_view:
         views = sorted({v for m in per_view.values() for v in m}, key=float)
@@ -608,7 +682,7 @@ def summarise(out: Path, ids, provenance: dict) -> tuple[dict, dict]:
               "Provenance: " + json.dumps({k: provenance[k] for k in (
                   "config_sha256", "weights", "python", "machine", "options")})]
     _write_text(out / "report.md", "\n".join(lines) + "\n")
-    _plot(table, order, out / "report.png")
+    _plot(table, [m for m in order if table[m]["chamfer_icon"] is not None], out / "report.png")
     return table, counts
 
 
@@ -621,6 +695,17 @@ def _view_normals(results) -> dict:
                 if pv:
                     for yaw, e in zip(("0", "90", "180", "270"), pv):
                         acc.setdefault(name, {}).setdefault(yaw, []).append(e)
+    return {n: {v: float(np.mean(x)) for v, x in d.items()} for n, d in acc.items()}
+
+
+def _view_colours(results) -> dict:
+    acc: dict = {}
+    for res in results:
+        for methods in res.get("views", {}).values():
+            for name, m in methods.items():
+                for yaw, c in (m.get("colour_by_view") or {}).items():
+                    if c.get("l1") is not None:
+                        acc.setdefault(name, {}).setdefault(yaw, []).append(c["l1"])
     return {n: {v: float(np.mean(x)) for v, x in d.items()} for n, d in acc.items()}
 
 
@@ -764,6 +849,12 @@ def main(argv=None, builder=None) -> int:
     parser.add_argument("--mc-resolution", type=int, default=256)
     parser.add_argument("--no-references", action="store_true",
                         help="skip gt-mc and gt-body")
+    parser.add_argument("--texture-fills", default="",
+                        help="texture fills to re-bake and score for colour beside the build's "
+                        "own, comma-separated (completed, projected, mean)")
+    parser.add_argument("--sheets", action="store_true",
+                        help="write each view's colour sheet (avatar above scan, 0/90/180/270) "
+                        "to OUT/sheets")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -796,10 +887,19 @@ def main(argv=None, builder=None) -> int:
     from avatar.batch import config_sha256
     from avatar.config import preset
 
+    from avatar.config import BACK_FILLS
+
+    fills = tuple(x.strip() for x in args.texture_fills.split(",") if x.strip())
+    unknown = [x for x in fills if x not in BACK_FILLS]
+    if unknown:
+        print(f"error: unknown --texture-fills {', '.join(unknown)}: choose from "
+              f"{', '.join(BACK_FILLS)}", file=sys.stderr)
+        return EXIT_USAGE
+    out = args.out or (args.data / "evaluation")
     opts = Options(views=views, mc_resolution=args.mc_resolution,
                    renders=str(args.renders.resolve()) if args.renders else None,
-                   loader_scale=args.loader_scale, references=not args.no_references)
-    out = args.out or (args.data / "evaluation")
+                   loader_scale=args.loader_scale, references=not args.no_references,
+                   texture_fills=fills, sheets=str(out / "sheets") if args.sheets else None)
     (out / "subjects").mkdir(parents=True, exist_ok=True)
     config = preset(args.preset, render=dataclasses.replace(preset(args.preset).render,
                                                             enabled=False))

@@ -276,8 +276,16 @@ class EvalOptions:
     renders: str | None = None
     loader_scale: float = 100.0
     references: bool = True
+    #: texture fills (:attr:`avatar.config.TextureConfig.back_fill`) re-baked on each build's
+    #: surface and scored for colour beside the build's own (methods ``avatar[fill=...]``)
+    texture_fills: tuple = ()
+    #: a folder for each view's colour sheet (avatar above scan, yaws 0/90/180/270); not part
+    #: of :meth:`key` (it changes no number)
+    sheets: str | None = None
 
     def key(self) -> str:
-        """A short hash of the options."""
-        return hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True,
+        """A short hash of the options that change a subject's numbers."""
+        fields = dataclasses.asdict(self)
+        fields.pop("sheets")
+        return hashlib.sha256(json.dumps(fields, sort_keys=True,
                                          default=str).encode()).hexdigest()[:16]

@@ -1,10 +1,25 @@
-"""Texture: the photo projected onto the visible surface, the unseen side filled, baked to UVs.
+"""Texture: the photo projected onto the visible surface, the rest completed, baked to UVs.
 
-Seen texels take the photo's colour where the fitted camera sees them (front-facing, nearest
-surface, inside the person's mask). Unseen texels take, in order: the photo colour at their
-projection when it falls on the person (the front colour seen through the body, a plausible
-back for clothes), else the mean colour of their body part. The back of the head takes the
-mean colour of the top of the head (hair or scalp), not the face.
+Every texel gets a weight for how well the photo shows it (:func:`seen_weight`): visible from
+the fitted camera (the nearest surface, inside the person's mask), facing it (the weight falls
+off towards grazing angles, where one pixel smears over a long strip of surface) and away from
+the silhouette's edge (where pixels mix the person with the background). Its colour is the
+photo's blended with a completion by that weight, so that what the photo shows is kept and
+what it shows badly or not at all never takes a streak or the front seen through the body.
+
+The completion (``back_fill="completed"``, :func:`completion_colours`) works per body region
+(:func:`texture_regions`: head, neck, torso, hips, and each side's upper arm, forearm, hand,
+thigh, shin, foot). A region's well-seen colours are averaged (trimmed) in bands along the
+region's long axis, so a shirt over trousers or a sleeve ending at the elbow carries round to
+the back; a region the photo does not show takes its left/right twin's bands, else its
+neighbour's (a forearm its upper arm's, a shin its thigh's), else neutral clothing (trousers,
+shoes, a plain top) or the skin tone of the face (hands, neck): never a naked body that the
+photo did not show. The head's unseen texels take the colour of the crown (hair or scalp).
+:attr:`Texture.regions` says which regions were seen and where the others' colours came from.
+
+``back_fill="projected"`` (the photo colour at the projection of every texel on the person,
+the front seen through the body) and ``"mean"`` (each part's mean) are the earlier rules, kept
+to compare against.
 """
 
 from __future__ import annotations
@@ -29,7 +44,10 @@ class Texture:
         image: (S, S, 3) uint8 RGB, row 0 at the top (glTF convention).
         uv: (T, 2) float32 texture coordinates, glTF convention (origin top-left, v down).
         face_uv: (F, 3) int64 indices into ``uv`` per face corner.
-        seen_fraction: fraction of the surface's texels that the photo shows.
+        seen_fraction: fraction of the surface's texels that the photo shows well (weight
+            >= 0.5 with ``completed``).
+        regions: region name -> {``seen``, ``source``} (:func:`completion_colours`); empty
+            for the earlier fills.
         seconds: wall time.
     """
 
@@ -37,6 +55,7 @@ class Texture:
     uv: np.ndarray
     face_uv: np.ndarray
     seen_fraction: float
+    regions: dict
     seconds: float
 
 
@@ -101,9 +120,243 @@ def _cached_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
     return _LAYOUTS[key]
 
 
+#: Texture regions by bone-label prefix (the body model's bones, e.g. ``upperarm02.L``).
+_REGION_KINDS = (("head", "head"), ("neck", "neck"), ("spine", "torso"), ("clavicle", "torso"),
+                 ("shoulder", "torso"), ("pelvis", "hips"), ("upperarm", "upperarm"),
+                 ("lowerarm", "lowerarm"), ("wrist", "hand"), ("finger", "hand"),
+                 ("metacarpal", "hand"), ("upperleg", "upperleg"), ("lowerleg", "lowerleg"),
+                 ("foot", "foot"), ("toe", "foot"))
+#: Where an unseen region's colours come from after its left/right twin, in order.
+_NEIGHBOURS = {"upperarm": ("torso",), "lowerarm": ("upperarm", "torso"), "hand": (),
+               "upperleg": ("hips",), "lowerleg": ("upperleg", "hips"), "foot": (),
+               "hips": ("upperleg", "lowerleg"), "torso": (), "neck": (), "other": ("torso",)}
+#: sRGB colours of what nothing in the photo shows: neutral clothing, shoes, a mid skin tone.
+DEFAULT_COLOURS = {"torso": (112, 112, 116), "upperarm": (112, 112, 116),
+                   "lowerarm": (112, 112, 116), "hips": (62, 66, 78), "upperleg": (62, 66, 78),
+                   "lowerleg": (62, 66, 78), "foot": (38, 38, 42), "head": (58, 44, 36),
+                   "skin": (196, 150, 128), "other": (112, 112, 116)}
+#: Regions whose default is the skin tone (from the face when it is seen).
+_SKIN_KINDS = ("hand", "neck")
+_BANDS = 12  #: bands along each region's long axis
+_MIN_SEEN = 0.02  #: a region counts as seen when this share of its texels is well seen
+
+
+def texture_regions(part_labels) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Group body parts into texture regions.
+
+    Args:
+        part_labels: the label of each part (the body model's bone labels).
+
+    Returns:
+        (region of each part (P,) int64, region names): a region is a kind (head, neck,
+        torso, hips, upperarm, lowerarm, hand, upperleg, lowerleg, foot, other) with the side
+        (``.L``/``.R``) for the limbs.
+    """
+    names: list[str] = []
+    region = np.zeros(len(part_labels), np.int64)
+    for i, label in enumerate(part_labels):
+        kind = next((k for prefix, k in _REGION_KINDS if str(label).startswith(prefix)), "other")
+        side = str(label).rsplit(".", 1)[-1] if "." in str(label) else ""
+        name = f"{kind}.{side}" if side in ("L", "R") and kind not in (
+            "head", "neck", "torso", "hips", "other") else kind
+        if name not in names:
+            names.append(name)
+        region[i] = names.index(name)
+    return region, tuple(names)
+
+
+def _smoothstep(x, lo: float, hi: float) -> np.ndarray:
+    t = np.clip((np.asarray(x, np.float32) - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def seen_weight(visible: np.ndarray, normal_z: np.ndarray, edge_px: np.ndarray,
+                edge_scale_px: float, facing: tuple[float, float] = (0.2, 0.5)) -> np.ndarray:
+    """How well the photo shows each texel, in [0, 1] (N,) float32.
+
+    Args:
+        visible: (N,) bool, the texel is the nearest surface at its pixel, inside the mask.
+        normal_z: (N,) the surface normal's component toward the camera (1: facing it).
+        edge_px: (N,) distance of the texel's pixel to the nearest background pixel.
+        edge_scale_px: the distance from the silhouette's edge at which the weight is full.
+
+    The weight is 0 below ``normal_z`` = ``facing[0]`` (the surface turns away), full from
+    ``facing[1]`` (0.5: 60 degrees from the view direction), and rises from the edge to
+    ``edge_scale_px`` inside.
+    """
+    facing = _smoothstep(normal_z, facing[0], facing[1])
+    inside = _smoothstep(edge_px, 0.25 * edge_scale_px, edge_scale_px)
+    return np.where(visible, facing * inside, 0.0).astype(np.float32)
+
+
+def _trimmed_means(keys: np.ndarray, colours: np.ndarray, n: int):
+    """Per-key mean colour of ``colours`` (N, 3) over ``keys`` (N,) in [0, n), recomputed
+    without the samples farther from the first mean than 1.5 x the key's mean distance (a
+    logo on a shirt does not tint its band much). Returns (means (n, 3), counts (n,))."""
+    counts = np.bincount(keys, minlength=n).astype(np.float64)
+    sums = np.stack([np.bincount(keys, colours[:, c], minlength=n) for c in range(3)], axis=1)
+    first = sums / np.maximum(counts, 1)[:, None]
+    dist = np.abs(colours - first[keys]).sum(axis=1)
+    mean_dist = np.bincount(keys, dist, minlength=n) / np.maximum(counts, 1)
+    keep = dist <= 1.5 * mean_dist[keys] + 1e-6
+    counts = np.bincount(keys[keep], minlength=n).astype(np.float64)
+    sums = np.stack([np.bincount(keys[keep], colours[keep, c], minlength=n) for c in range(3)],
+                    axis=1)
+    return sums / np.maximum(counts, 1)[:, None], counts
+
+
+def _band_profile(means: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(B, 3) band colours smoothed along the bands (weights by count), empty bands taking
+    the nearest band that has samples. ``counts`` (B,) > 0 somewhere."""
+    kernel = np.array([1.0, 2.0, 3.0, 2.0, 1.0]) / 9.0
+    num = np.stack([np.convolve(means[:, c] * counts, kernel, "same") for c in range(3)], 1)
+    den = np.convolve(counts, kernel, "same")
+    filled = den > 0
+    profile = num / np.maximum(den, 1e-9)[:, None]
+    idx = np.flatnonzero(filled)
+    nearest = idx[np.abs(np.arange(len(den))[:, None] - idx[None, :]).argmin(axis=1)]
+    return profile[nearest]
+
+
+def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) -> np.ndarray:
+    """Each texel's position along its region's long axis, 0..1 (N,) float32.
+
+    The axis is the region's principal direction, pointing away from the torso for the limbs
+    and downward for the torso, hips, neck and head; 0 is the region's near end."""
+    t = np.zeros(len(points), np.float32)
+    torso = names.index("torso") if "torso" in names else None
+    torso_centre = points[region == torso].mean(axis=0) if torso is not None and (
+        region == torso).any() else points.mean(axis=0)
+    for r in range(n_regions):
+        sel = np.flatnonzero(region == r)
+        if len(sel) < 3:
+            continue
+        p = points[sel]
+        sub = p[:: max(1, len(p) // 4000)]
+        centre = sub.mean(axis=0)
+        _, _, vt = np.linalg.svd(sub - centre, full_matrices=False)
+        axis = vt[0]
+        kind = names[r].split(".")[0]
+        if kind in ("torso", "hips", "neck", "head", "other"):
+            if axis[1] > 0:
+                axis = -axis
+        elif np.dot(centre - torso_centre, axis) < 0:
+            axis = -axis
+        s = (p - centre) @ axis
+        lo, hi = float(s.min()), float(s.max())
+        t[sel] = (s - lo) / max(hi - lo, 1e-9)
+    return t
+
+
+def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: np.ndarray,
+                       weight: np.ndarray, in_frame: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, dict]:
+    """The completion of every texel from the well-seen ones.
+
+    Args:
+        points: (N, 3) texel positions (world metres, +Y up).
+        region: (N,) int64 region index into ``names`` (:func:`texture_regions`).
+        colours: (N, 3) float32 the photo's colours (read only where ``weight`` > 0).
+        weight: (N,) float32 :func:`seen_weight`.
+        in_frame: (N,) bool, the texel projects inside the photo (None: all do). An unseen
+            region mostly outside the photo (legs below an upper-body frame) takes neutral
+            clothing (or the skin tone for hands and neck), not its neighbours' colours.
+
+    Returns:
+        (completion (N, 3) float32 sRGB 0..255, regions: name -> {``seen``: the share of its
+        texels well seen, ``source``: ``photo``, ``twin <name>``, ``neighbour <name>``,
+        ``crown`` (the head), ``face skin`` or ``default``}).
+    """
+    n_regions = len(names)
+    t = _region_axes(points, region, names, n_regions)
+    band = np.minimum((t * _BANDS).astype(np.int64), _BANDS - 1)
+    good = weight >= 0.5
+    keys = region * _BANDS + band
+    means, counts = _trimmed_means(keys[good], colours[good], n_regions * _BANDS)
+    means, counts = means.reshape(n_regions, _BANDS, 3), counts.reshape(n_regions, _BANDS)
+    size = np.bincount(region, minlength=n_regions)
+    seen_share = np.bincount(region[good], minlength=n_regions) / np.maximum(size, 1)
+    is_seen = (seen_share >= _MIN_SEEN) & (counts.sum(axis=1) > 0)
+    profiles = {r: _band_profile(means[r], counts[r]) for r in np.flatnonzero(is_seen)}
+    framed = (np.ones(n_regions) if in_frame is None else
+              np.bincount(region[in_frame], minlength=n_regions) / np.maximum(size, 1))
+
+    head = names.index("head") if "head" in names else None
+    skin, skin_source = np.array(DEFAULT_COLOURS["skin"], np.float32), "default"
+    if head is not None and is_seen[head]:
+        # The face: the lower two thirds of the head's seen texels (below the hairline).
+        sel = good & (region == head)
+        y = points[sel, 1]
+        face = sel.copy()
+        face[sel] = y <= y.min() + 0.66 * np.ptp(y)
+        if face.any():
+            skin, skin_source = np.median(colours[face], axis=0), "face skin"
+
+    out = np.zeros((len(points), 3), np.float32)
+    info = {}
+    for r, name in enumerate(names):
+        sel = region == r
+        if not sel.any():
+            continue
+        kind, _, side = name.partition(".")
+        if kind == "head":
+            source, colour = _crown(points, colours, good, sel, t)
+            out[sel] = colour
+            info[name] = {"seen": float(seen_share[r]), "source": source}
+            continue
+        chain = [] if not is_seen[r] and framed[r] < 0.5 else [
+            names.index(c) for c in _sources(name) if c in names and is_seen[names.index(c)]]
+        if chain:
+            src = chain[0]
+            # (a seen region is its own first source)
+            out[sel] = profiles[src][band[sel]]
+            source = ("photo" if src == r else
+                      f"twin {names[src]}" if names[src].split(".")[0] == kind else
+                      f"neighbour {names[src]}")
+        elif kind in _SKIN_KINDS:
+            out[sel], source = skin, skin_source
+        else:
+            out[sel], source = DEFAULT_COLOURS.get(kind, DEFAULT_COLOURS["other"]), "default"
+            if framed[r] < 0.5:
+                source = "default (outside the photo)"
+        info[name] = {"seen": float(seen_share[r]), "source": source}
+    return out, info
+
+
+def _sources(name: str) -> list[str]:
+    """The regions an unseen region takes its colours from, in order: itself (when seen), its
+    left/right twin, then its neighbours (same side first)."""
+    kind, _, side = name.partition(".")
+    out = [name]
+    if side:
+        out.append(f"{kind}.{'R' if side == 'L' else 'L'}")
+    for k in _NEIGHBOURS.get(kind, ()):
+        if k in ("torso", "hips", "neck", "head", "other"):
+            out.append(k)
+        elif side:
+            out += [f"{k}.{side}", f"{k}.{'R' if side == 'L' else 'L'}"]
+        else:
+            out += [f"{k}.L", f"{k}.R"]
+    return out
+
+
+def _crown(points, colours, good, sel, t) -> tuple[str, np.ndarray]:
+    """The head's completion: the mean colour of the top 30% of its well-seen texels (hair
+    or scalp), else a neutral hair colour. Returns (source, (3,) colour)."""
+    seen = good & sel
+    if not seen.any():
+        return "default", np.array(DEFAULT_COLOURS["head"], np.float32)
+    y = points[:, 1]
+    top = y[sel].max() - 0.3 * np.ptp(y[sel])
+    crown = seen & (y >= top)
+    if not crown.any():
+        return "default", np.array(DEFAULT_COLOURS["head"], np.float32)
+    return "crown", colours[crown].mean(axis=0)
+
+
 def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                  uv: np.ndarray, face_uv: np.ndarray, face_part: np.ndarray, camera,
-                 head_part: int | None = None, config: TextureConfig = TextureConfig()) -> Texture:
+                 part_labels=None, config: TextureConfig = TextureConfig()) -> Texture:
     """Bake the photo into a UV texture.
 
     Args:
@@ -113,9 +366,10 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         faces: (F, 3) int64.
         uv: (T, 2) float texture coordinates with v up (OpenGL, as Anny ships them).
         face_uv: (F, 3) int64 into ``uv``.
-        face_part: (F,) int body-part label per face (for region means).
+        face_part: (F,) int body-part label per face (for region statistics).
         camera: the fit's orthographic camera (``project``, ``scale``, ``width``, ``height``).
-        head_part: the part label of the head, whose unseen back takes the crown's colour.
+        part_labels: the label of each part (the body model's bone labels), grouping parts
+            into :func:`texture_regions`; None: every part its own region, no head rule.
         config: :class:`~avatar.config.TextureConfig`.
 
     Returns:
@@ -139,12 +393,42 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     in_frame = (proj[:, 0] >= 0) & (proj[:, 0] < w) & (proj[:, 1] >= 0) & (proj[:, 1] < h)
     on_person = in_frame & mask[vi, ui]
     tol = 0.01  # metres: texels within 1 cm of the nearest surface count as visible
-    seen = on_person & (normal_z > 0.15) & (points[:, 2] >= depth[vi, ui] - tol)
+    visible = on_person & (points[:, 2] >= depth[vi, ui] - tol)
 
     colours = np.zeros((len(texel), 3), np.float32)
     colours[on_person] = _sample(rgb, proj[on_person, 0], proj[on_person, 1])
-    # Region means of the seen colours, per body part (global mean as the last resort).
-    parts = face_part[face]
+    labels = part_labels if part_labels is not None else [str(i) for i in range(
+        int(face_part.max()) + 1)]
+    if config.back_fill == "completed":
+        region_of_part, names = texture_regions(labels)
+        edge = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+        rows = np.flatnonzero(mask.any(axis=1))
+        person_px = float(rows[-1] - rows[0] + 1) if len(rows) else float(h)
+        weight = seen_weight(visible, normal_z, edge[vi, ui],
+                             max(1.0, config.edge_fraction * person_px), config.facing)
+        fill, regions = completion_colours(points, region_of_part[face_part[face]], names,
+                                           colours, weight, in_frame)
+        colours = weight[:, None] * colours + (1.0 - weight[:, None]) * fill
+        seen_fraction = float((weight >= 0.5).mean())
+    else:
+        seen = visible & (normal_z > 0.15)
+        head_part = list(labels).index("head") if "head" in list(labels) else None
+        colours = _earlier_fill(colours, seen, on_person, points, face_part[face], face_part,
+                                head_part, config.back_fill)
+        seen_fraction, regions = float(seen.mean()), {}
+
+    image = np.zeros((size * size, 3), np.float32)
+    image[texel] = colours
+    image = np.clip(image[layout.gutter_source], 0, 255).astype(np.uint8).reshape(size, size, 3)
+    gl_uv = np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1).astype(np.float32)
+    return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=seen_fraction,
+                   regions=regions, seconds=time.perf_counter() - start)
+
+
+def _earlier_fill(colours, seen, on_person, points, parts, face_part, head_part, back_fill):
+    """The earlier rules for unseen texels (``projected``: the photo colour through the body
+    where the projection falls on the person, else the part's mean; ``mean``: the part's
+    mean); the back of the head takes the crown's mean colour."""
     global_mean = colours[seen].mean(axis=0) if seen.any() else np.full(3, 128.0, np.float32)
     n_parts = int(face_part.max()) + 1
     sums = np.zeros((n_parts, 3))
@@ -152,11 +436,10 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     counts = np.bincount(parts[seen], minlength=n_parts)[:, None]
     part_mean = np.where(counts > 0, sums / np.maximum(counts, 1), global_mean)
     unseen = ~seen
-    fill = part_mean[parts]
     use_projection = unseen & on_person
-    if config.back_fill == "mean":
+    if back_fill == "mean":
         use_projection[:] = False
-    colours[unseen & ~use_projection] = fill[unseen & ~use_projection]
+    colours[unseen & ~use_projection] = part_mean[parts][unseen & ~use_projection]
     if head_part is not None:
         head = parts == head_part
         if (head & seen).any():
@@ -164,20 +447,12 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             top = y[head].max() - 0.3 * np.ptp(y[head])
             crown = head & seen & (y >= top)
             crown_colour = colours[crown].mean(axis=0) if crown.any() else part_mean[head_part]
-            back_head = head & unseen
-            colours[back_head] = crown_colour
-
-    image = np.zeros((size * size, 3), np.float32)
-    image[texel] = colours
-    image = np.clip(image[layout.gutter_source], 0, 255).astype(np.uint8).reshape(size, size, 3)
-    gl_uv = np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1).astype(np.float32)
-    return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=float(seen.mean()),
-                   seconds=time.perf_counter() - start)
+            colours[head & unseen] = crown_colour
+    return colours
 
 
 def textured_mesh(rgb: np.ndarray, mask: np.ndarray, surface: Surface, skeleton: Skeleton,
-                  camera, head_part: int | None = None,
-                  config: TextureConfig = TextureConfig()) -> tuple[AvatarMesh, Texture]:
+                  camera, config: TextureConfig = TextureConfig()) -> tuple[AvatarMesh, Texture]:
     """The texture stage: the photo baked into the surface's UV layout (:func:`bake_texture`),
     and the avatar mesh as exported (UVs in glTF's convention, v down).
 
@@ -185,8 +460,8 @@ def textured_mesh(rgb: np.ndarray, mask: np.ndarray, surface: Surface, skeleton:
         (:class:`~avatar.records.AvatarMesh`, :class:`Texture`).
     """
     texture = bake_texture(rgb, mask, surface.vertices, surface.faces, surface.uv,
-                           surface.face_uv, surface.face_part, camera, head_part=head_part,
-                           config=config)
+                           surface.face_uv, surface.face_part, camera,
+                           part_labels=skeleton.names, config=config)
     mesh = AvatarMesh(vertices=surface.vertices, faces=surface.faces, uv=texture.uv,
                       face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
                       joints=surface.joints, weights=surface.weights,

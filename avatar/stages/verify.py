@@ -107,7 +107,7 @@ def _renders(mesh: AvatarMesh, camera, rgb, size: int):
         verts, faces, [(view, xmag, ymag, (camera.width, camera.height)),
                        (look_from(centre, 90), half, half, square),
                        (look_from(centre, 180), half, half, square)],
-        uv=uv, texture=mesh.texture)
+        uv=uv, texture=mesh.texture, encode=False)
     shaded_front, shaded_side = r.render_views(
         mesh.vertices, mesh.faces, [(look_from(centre, 0), half, half, square),
                                     (look_from(centre, 90), half, half, square)], flat=False)
@@ -131,7 +131,7 @@ def _face_renders(mesh: AvatarMesh, placed, size: int) -> dict:
     out = {}
     for label, (img, _, _) in zip(("face_front", "face_34", "face_profile"),
                                   r.render_views(mesh.vertices[source], faces, views, uv=uv,
-                                                 texture=mesh.texture)):
+                                                 texture=mesh.texture, encode=False)):
         out[label] = img
     if "jawOpen" in mesh.morph_names:
         opened = mesh.vertices + mesh.morph_deltas[list(mesh.morph_names).index("jawOpen")]

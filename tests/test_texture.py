@@ -1,0 +1,219 @@
+"""Tests of the texture stage (avatar.stages.texture) and the colour evaluation
+(avatar.eval.colour): what the photo shows is kept, the back is never the front seen through
+the body, unseen regions take their twin's, their neighbour's or neutral colours, renders
+return stored colours, and the colour measure's analytic cases."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+
+from avatar.config import TextureConfig
+from avatar.errors import ConfigError
+from avatar.geometry.camera import Camera
+from avatar.stages.texture import (DEFAULT_COLOURS, bake_texture, completion_colours,
+                                   seen_weight, texture_regions)
+
+GREEN, RED = np.array([40, 170, 60]), np.array([230, 30, 30])
+
+
+def _atlas_sphere(subdivisions=3, radius=0.5):
+    """An icosphere with a per-face UV atlas (every face its own cell): (V, F, uv, face_uv)."""
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    v = np.asarray(s.vertices, np.float64) + [0.0, 1.0, 0.0]
+    f = np.asarray(s.faces, np.int64)
+    n = int(np.ceil(np.sqrt(len(f))))
+    cell = 1.0 / n
+    k = np.arange(len(f))
+    origin = np.stack(((k % n) * cell, (k // n) * cell), axis=1)
+    corners = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.9]]) * cell
+    uv = (origin[:, None, :] + corners[None]).reshape(-1, 2)
+    return v, f, uv.astype(np.float32), np.arange(3 * len(f)).reshape(-1, 3)
+
+
+def _photo(camera: Camera, v, logo: bool = True):
+    """A green person (the sphere's silhouette) with a red disc in the middle of the front."""
+    h, w = camera.height, camera.width
+    yy, xx = np.mgrid[0:h, 0:w]
+    cu, cv_ = camera.project(np.array([[0.0, 1.0, 0.0]]))[0]
+    r = 0.5 * camera.scale
+    mask = (xx + 0.5 - cu) ** 2 + (yy + 0.5 - cv_) ** 2 < r ** 2
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[mask] = GREEN
+    if logo:
+        rgb[(xx + 0.5 - cu) ** 2 + (yy + 0.5 - cv_) ** 2 < (0.35 * r) ** 2] = RED
+    return rgb, mask
+
+
+def _texel_colours(texture, v, f, uv, face_uv):
+    """Each face's texture colour at its UV centroid and the face's centroid (F, 3) x 2."""
+    size = texture.image.shape[0]
+    centre_uv = texture.uv[face_uv].mean(axis=1)  # glTF convention: v down
+    px = np.clip((centre_uv * size).astype(int), 0, size - 1)
+    return texture.image[px[:, 1], px[:, 0]].astype(int), v[f].mean(axis=1)
+
+
+@pytest.fixture(scope="module")
+def sphere_scene():
+    v, f, uv, face_uv = _atlas_sphere()
+    cam = Camera(scale=200.0, cx=160.0, cy=300.0, width=320, height=320)
+    rgb, mask = _photo(cam, v)
+    return v, f, uv, face_uv, cam, rgb, mask
+
+
+def test_back_is_not_the_front_seen_through_the_body(sphere_scene):
+    """The red logo on the front stays on the front; with ``completed`` the back takes the
+    region's own garment colour (green), where the earlier ``projected`` fill copies the
+    logo through the body onto the back."""
+    v, f, uv, face_uv, cam, rgb, mask = sphere_scene
+    part = np.zeros(len(f), np.int64)
+    labels = ("spine01",)
+    res = {}
+    for fill in ("completed", "projected"):
+        tex = bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=labels,
+                           config=TextureConfig(size=512, back_fill=fill))
+        res[fill] = _texel_colours(tex, v, f, uv, face_uv)
+    colour, centre = res["completed"]
+    front_middle = (centre[:, 2] > 0.45) & (np.hypot(centre[:, 0], centre[:, 1] - 1.0) < 0.08)
+    back = centre[:, 2] < -0.3
+    assert np.abs(colour[front_middle] - RED).max() < 40  # the logo kept where seen
+    assert np.abs(colour[back] - GREEN).max() < 40  # the back: the garment, no logo
+    old, _ = res["projected"]
+    assert (np.abs(old[back] - RED).sum(axis=1) < 60).any()  # the earlier rule mirrored it
+
+
+def test_bake_is_deterministic(sphere_scene):
+    v, f, uv, face_uv, cam, rgb, mask = sphere_scene
+    part = np.zeros(len(f), np.int64)
+    a = bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=("spine01",),
+                     config=TextureConfig(size=256))
+    b = bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=("spine01",),
+                     config=TextureConfig(size=256))
+    assert a.image.tobytes() == b.image.tobytes()
+    assert a.regions == b.regions == {"torso": {"seen": a.regions["torso"]["seen"],
+                                                "source": "photo"}}
+
+
+def test_texture_regions_group_the_body_models_bones():
+    labels = ("pelvis.L", "upperleg01.L", "lowerleg02.R", "toe1-1.R", "spine03", "clavicle.L",
+              "upperarm02.R", "lowerarm01.L", "finger3-2.L", "metacarpal1.R", "wrist.R",
+              "neck01", "head", "jaw")
+    region, names = texture_regions(labels)
+    got = [names[r] for r in region]
+    assert got == ["hips", "upperleg.L", "lowerleg.R", "foot.R", "torso", "torso", "upperarm.R",
+                   "lowerarm.L", "hand.L", "hand.R", "hand.R", "neck", "head", "other"]
+
+
+def test_seen_weight_cases():
+    vis = np.array([False, True, True, True, True, True])
+    nz = np.array([1.0, 1.0, 0.1, 0.35, 1.0, 1.0])
+    edge = np.array([50.0, 50.0, 50.0, 50.0, 0.5, 5.0])
+    w = seen_weight(vis, nz, edge, 10.0, facing=(0.2, 0.5))
+    assert w[0] == 0.0 and w[1] == 1.0  # hidden; facing the camera, well inside
+    assert w[2] == 0.0  # grazing: below facing[0]
+    assert 0.0 < w[3] < 1.0 and w[3] == pytest.approx(0.5)  # half way up the ramp
+    assert w[4] == 0.0 and 0.0 < w[5] < 1.0  # at the silhouette's edge, then rising
+    assert np.all(np.diff(seen_weight(np.ones(50, bool), np.linspace(-1, 1, 50),
+                                      np.full(50, 99.0), 10.0)) >= 0)
+
+
+def _limb(n, y0, y1, x, z_front=True):
+    y = np.linspace(y0, y1, n)
+    z = np.where(np.arange(n) % 2 == 0, 0.05, -0.05)  # alternate front and back texels
+    return np.stack((np.full(n, x), y, z), axis=1)
+
+
+def test_completion_bands_twins_neighbours_and_defaults():
+    """A seen arm whose sleeve (blue) ends half way to a bare forearm (skin): its back takes
+    blue above, skin below; the other arm, hidden, takes its twin's bands; a thigh outside
+    the photo takes neutral trousers; a hidden hand takes the face's skin."""
+    blue, skin = np.array([30, 40, 200.0]), np.array([200, 150, 120.0])
+    names = ("torso", "upperarm.L", "upperarm.R", "upperleg.L", "hand.R", "head")
+    parts = []
+    parts.append(_limb(400, 1.2, 1.5, 0.0))        # torso
+    parts.append(_limb(400, 1.45, 0.95, 0.3))      # left arm, shoulder -> hand
+    parts.append(_limb(400, 1.45, 0.95, -0.3))     # right arm, hidden
+    parts.append(_limb(400, 0.9, 0.5, 0.1))        # left thigh, outside the photo
+    parts.append(_limb(100, 0.9, 0.85, -0.3))      # right hand, hidden
+    parts.append(_limb(400, 1.55, 1.8, 0.0))       # head
+    points = np.concatenate(parts)
+    region = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    colours = np.zeros((len(points), 3), np.float32)
+    weight = np.zeros(len(points), np.float32)
+    front = points[:, 2] > 0
+    colours[region == 0] = (120, 120, 120)
+    arm = region == 1
+    colours[arm] = np.where((points[arm, 1] > 1.2)[:, None], blue, skin)
+    colours[region == 5] = skin
+    for r in (0, 1, 5):
+        weight[(region == r) & front] = 1.0
+    in_frame = region != 3
+    out, info = completion_colours(points, region, names, colours, weight, in_frame)
+    back_arm = arm & ~front
+    top = back_arm & (points[:, 1] > 1.38)
+    low = back_arm & (points[:, 1] < 1.02)
+    assert np.abs(out[top] - blue).max() < 5 and np.abs(out[low] - skin).max() < 5
+    twin = region == 2
+    assert info["upperarm.R"]["source"] == "twin upperarm.L"
+    assert np.abs(out[twin & (points[:, 1] > 1.38)] - blue).max() < 5
+    assert info["upperleg.L"]["source"] == "default (outside the photo)"
+    assert np.abs(out[region == 3] - DEFAULT_COLOURS["upperleg"]).max() < 1e-3
+    assert info["hand.R"]["source"] == "face skin"
+    assert np.abs(out[region == 4] - skin).max() < 1
+    assert info["upperarm.L"]["source"] == "photo" and info["head"]["source"] == "crown"
+
+
+def test_texture_config_rejects_unknown_fill_and_bad_ramps():
+    with pytest.raises(ConfigError, match="unknown texture back_fill 'mirror': choose one of "
+                       "completed, projected, mean"):
+        TextureConfig(back_fill="mirror")
+    with pytest.raises(ConfigError, match="texture facing"):
+        TextureConfig(facing=(0.5, 0.5))
+    with pytest.raises(ConfigError, match="edge_fraction"):
+        dataclasses.replace(TextureConfig(), edge_fraction=0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# renders and the colour measure
+# --------------------------------------------------------------------------------------------
+
+def test_flat_textured_render_returns_the_stored_colour(sphere_scene):
+    """An unlit render of a one-colour texture gives that colour (pyrender's default
+    material would scale it by 0.4; re-encoding a flat render would brighten it)."""
+    from avatar.render import get_renderer, look_from
+
+    v, f, _, _, _, _, _ = sphere_scene
+    uv = np.full((len(v), 2), 0.5, np.float32)
+    texture = np.zeros((8, 8, 3), np.uint8)
+    texture[:] = (200, 120, 40)
+    rgb, mask, _ = get_renderer().render(v, f, uv=uv, texture=texture, size=(64, 64),
+                                         view=look_from(np.array([0, 1.0, 0]), 0), xmag=0.6,
+                                         ymag=0.6, flat=True, encode=False)
+    import cv2
+
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert inner.sum() > 1000  # (the outline's pixels are antialiased against the background)
+    assert np.abs(rgb[inner].astype(int) - (200, 120, 40)).max() <= 1
+
+
+def test_compare_view_analytic_cases():
+    from avatar.eval.colour import compare_view
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    mask = np.zeros((64, 64), bool)
+    mask[10:50, 20:40] = True
+    same = compare_view(img, mask, img, mask)
+    assert same["l1"] == 0.0 and same["ssim"] == pytest.approx(1.0) and same["iou"] == 1.0
+    other = img.copy()
+    other[mask] = 255 - img[mask]
+    flipped = compare_view(other, mask, img, mask)
+    assert flipped["l1"] == pytest.approx(np.abs(other[mask].astype(float) - img[mask]).mean()
+                                          / 255.0)
+    apart = np.zeros_like(mask)
+    apart[55:60, 0:5] = True
+    disjoint = compare_view(img, apart, img, mask)
+    assert disjoint["l1"] is None and disjoint["iou"] == 0.0 and disjoint["pixels"] == 0
