@@ -147,9 +147,13 @@ class TextureConfig:
     #: with ``completed``: the photo's weight rises from 0 to 1 as the surface normal's
     #: component toward the camera goes from the first value to the second (grazing surface
     #: takes the completion, not a streak) ...
-    facing: tuple[float, float] = (0.2, 0.5)
+    facing: tuple[float, float] = (0.1, 0.3)
     #: ... and from the silhouette's edge to this share of the person's height inside it
-    edge_fraction: float = 0.012
+    edge_fraction: float = 0.004
+    #: where a texel is visible but seen badly, the photo's colour averaged over the person's
+    #: pixels with a Gaussian of this share of the person's height (0: the region's
+    #: completion instead)
+    local_blur: float = 0.01
 
     def __post_init__(self):
         if self.back_fill not in BACK_FILLS:
@@ -159,6 +163,9 @@ class TextureConfig:
         if not -1.0 <= lo < hi <= 1.0:
             raise ConfigError(f"texture facing {self.facing!r}: give two normal components "
                               "-1 <= low < high <= 1")
+        if not 0.0 <= self.local_blur < 0.5:
+            raise ConfigError(f"texture local_blur {self.local_blur!r}: give a share of the "
+                              "person's height in [0, 0.5)")
         if not 0.0 < self.edge_fraction < 0.5:
             raise ConfigError(f"texture edge_fraction {self.edge_fraction!r}: give a share of "
                               "the person's height in (0, 0.5)")

@@ -163,7 +163,7 @@ def test_completion_bands_twins_neighbours_and_defaults():
     assert np.abs(out[region == 3] - DEFAULT_COLOURS["upperleg"]).max() < 1e-3
     assert info["hand.R"]["source"] == "face skin"
     assert np.abs(out[region == 4] - skin).max() < 1
-    assert info["upperarm.L"]["source"] == "photo" and info["head"]["source"] == "crown"
+    assert info["upperarm.L"]["source"] == "photo" and info["head"]["source"] == "crown and face skin"
 
 
 def test_texture_config_rejects_unknown_fill_and_bad_ramps():
@@ -217,3 +217,23 @@ def test_compare_view_analytic_cases():
     apart[55:60, 0:5] = True
     disjoint = compare_view(img, apart, img, mask)
     assert disjoint["l1"] is None and disjoint["iou"] == 0.0 and disjoint["pixels"] == 0
+
+
+def test_arms_outside_the_photo_take_the_tops_colour_and_legs_trousers():
+    """An upper-body frame: the arms below it are sleeves of the top it shows, the legs
+    neutral trousers, the feet shoes; none of them skin."""
+    names = ("torso", "upperarm.L", "upperarm.R", "lowerleg.R", "foot.R")
+    parts = [_limb(400, 1.2, 1.5, 0.0), _limb(300, 1.45, 0.95, 0.3),
+             _limb(300, 1.45, 0.95, -0.3), _limb(300, 0.5, 0.1, -0.1),
+             _limb(100, 0.1, 0.0, -0.1)]
+    points = np.concatenate(parts)
+    region = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    colours = np.zeros((len(points), 3), np.float32)
+    colours[region == 0] = (20, 30, 90)
+    weight = ((region == 0) & (points[:, 2] > 0)).astype(np.float32)
+    out, info = completion_colours(points, region, names, colours, weight, region == 0)
+    for arm in (1, 2):
+        assert info[names[arm]]["source"] == "torso's colour (outside the photo)"
+        assert np.abs(out[region == arm] - (20, 30, 90)).max() < 1
+    assert np.abs(out[region == 3] - DEFAULT_COLOURS["lowerleg"]).max() < 1e-3
+    assert np.abs(out[region == 4] - DEFAULT_COLOURS["foot"]).max() < 1e-3

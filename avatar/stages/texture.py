@@ -6,15 +6,19 @@ off towards grazing angles, where one pixel smears over a long strip of surface)
 the silhouette's edge (where pixels mix the person with the background). Its colour is the
 photo's blended with a completion by that weight, so that what the photo shows is kept and
 what it shows badly or not at all never takes a streak or the front seen through the body.
+Where a texel is visible but seen badly (grazing, by the edge) the completion is the photo's
+colour averaged over the person's pixels round it (:func:`_masked_blur`); where it is hidden,
+the region's completion below.
 
 The completion (``back_fill="completed"``, :func:`completion_colours`) works per body region
 (:func:`texture_regions`: head, neck, torso, hips, and each side's upper arm, forearm, hand,
 thigh, shin, foot). A region's well-seen colours are averaged (trimmed) in bands along the
 region's long axis, so a shirt over trousers or a sleeve ending at the elbow carries round to
 the back; a region the photo does not show takes its left/right twin's bands, else its
-neighbour's (a forearm its upper arm's, a shin its thigh's), else neutral clothing (trousers,
-shoes, a plain top) or the skin tone of the face (hands, neck): never a naked body that the
-photo did not show. The head's unseen texels take the colour of the crown (hair or scalp).
+neighbour's (a forearm its upper arm's, a shin its thigh's); a region outside the photo takes
+neutral clothing (trousers, shoes; the top's colour for the arms) or the skin tone of the face
+(hands, neck): never a naked body that the photo did not show. The head's unseen texels take
+the crown's colour (hair or scalp) at the top and back, the face's skin on the lower front.
 :attr:`Texture.regions` says which regions were seen and where the others' colours came from.
 
 ``back_fill="projected"`` (the photo colour at the projection of every texel on the person,
@@ -137,6 +141,8 @@ DEFAULT_COLOURS = {"torso": (112, 112, 116), "upperarm": (112, 112, 116),
                    "skin": (196, 150, 128), "other": (112, 112, 116)}
 #: Regions whose default is the skin tone (from the face when it is seen).
 _SKIN_KINDS = ("hand", "neck")
+#: Regions that take the torso's colour when they are outside the photo (sleeves).
+_SLEEVE_KINDS = ("upperarm", "lowerarm")
 _BANDS = 12  #: bands along each region's long axis
 _MIN_SEEN = 0.02  #: a region counts as seen when this share of its texels is well seen
 
@@ -171,22 +177,39 @@ def _smoothstep(x, lo: float, hi: float) -> np.ndarray:
 
 
 def seen_weight(visible: np.ndarray, normal_z: np.ndarray, edge_px: np.ndarray,
-                edge_scale_px: float, facing: tuple[float, float] = (0.2, 0.5)) -> np.ndarray:
+                edge_scale_px: float, facing: tuple[float, float] = TextureConfig.facing
+                ) -> np.ndarray:
     """How well the photo shows each texel, in [0, 1] (N,) float32.
 
     Args:
-        visible: (N,) bool, the texel is the nearest surface at its pixel, inside the mask.
+        visible: (N,) bool, the texel is the nearest surface at its pixel, inside the mask;
+            or float in [0, 1], how surely it is (:func:`visibility`).
         normal_z: (N,) the surface normal's component toward the camera (1: facing it).
         edge_px: (N,) distance of the texel's pixel to the nearest background pixel.
         edge_scale_px: the distance from the silhouette's edge at which the weight is full.
 
     The weight is 0 below ``normal_z`` = ``facing[0]`` (the surface turns away), full from
-    ``facing[1]`` (0.5: 60 degrees from the view direction), and rises from the edge to
+    ``facing[1]`` (0.3: 73 degrees from the view direction), and rises from the edge to
     ``edge_scale_px`` inside.
     """
     facing = _smoothstep(normal_z, facing[0], facing[1])
     inside = _smoothstep(edge_px, 0.25 * edge_scale_px, edge_scale_px)
-    return np.where(visible, facing * inside, 0.0).astype(np.float32)
+    return (np.asarray(visible, np.float32) * facing * inside).astype(np.float32)
+
+
+#: metres behind the nearest surface at a texel's pixel: full visibility up to the first
+#: value (depth-buffer tolerance), none beyond the second (the far side of a limb or torso)
+VISIBLE_GAP_M = (0.01, 0.04)
+
+
+def visibility(on_person: np.ndarray, depth_gap: np.ndarray) -> np.ndarray:
+    """How surely each texel is what the photo shows at its pixel, in [0, 1] (N,) float32:
+    ``on_person`` (N,) bool (its pixel is inside the mask) and ``depth_gap`` (N,) metres
+    behind the nearest surface there, full to :data:`VISIBLE_GAP_M` [0], none from [1]
+    (a fold just behind a sleeve's edge keeps the photo's colour, the back of the body
+    never does)."""
+    lo, hi = VISIBLE_GAP_M
+    return np.where(on_person, 1.0 - _smoothstep(depth_gap, lo, hi), 0.0).astype(np.float32)
 
 
 def _trimmed_means(keys: np.ndarray, colours: np.ndarray, n: int):
@@ -265,7 +288,9 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
     Returns:
         (completion (N, 3) float32 sRGB 0..255, regions: name -> {``seen``: the share of its
         texels well seen, ``source``: ``photo``, ``twin <name>``, ``neighbour <name>``,
-        ``crown`` (the head), ``face skin`` or ``default``}).
+        ``crown`` or ``crown and face skin`` (the head: :func:`_hair_share`), ``face skin``,
+        ``torso's colour (outside the photo)`` (an arm below the frame: a sleeve) or
+        ``default``}).
     """
     n_regions = len(names)
     t = _region_axes(points, region, names, n_regions)
@@ -300,12 +325,18 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             continue
         kind, _, side = name.partition(".")
         if kind == "head":
-            source, colour = _crown(points, colours, good, sel, t)
-            out[sel] = colour
+            source, crown = _crown(points, colours, good, sel)
+            if skin_source == "face skin":
+                hair = _hair_share(points[sel])[:, None]
+                out[sel] = hair * crown + (1.0 - hair) * skin
+                source = f"{source} and face skin"
+            else:
+                out[sel] = crown
             info[name] = {"seen": float(seen_share[r]), "source": source}
             continue
         chain = [] if not is_seen[r] and framed[r] < 0.5 else [
             names.index(c) for c in _sources(name) if c in names and is_seen[names.index(c)]]
+        torso = names.index("torso") if "torso" in names else None
         if chain:
             src = chain[0]
             # (a seen region is its own first source)
@@ -313,6 +344,11 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             source = ("photo" if src == r else
                       f"twin {names[src]}" if names[src].split(".")[0] == kind else
                       f"neighbour {names[src]}")
+        elif kind in _SLEEVE_KINDS and torso is not None and is_seen[torso]:
+            # An arm outside the photo: a sleeve of the top the photo shows (its overall
+            # colour, not the band at the same height).
+            out[sel] = np.average(means[torso], axis=0, weights=counts[torso])
+            source = "torso's colour (outside the photo)"
         elif kind in _SKIN_KINDS:
             out[sel], source = skin, skin_source
         else:
@@ -340,7 +376,19 @@ def _sources(name: str) -> list[str]:
     return out
 
 
-def _crown(points, colours, good, sel, t) -> tuple[str, np.ndarray]:
+def _hair_share(p: np.ndarray) -> np.ndarray:
+    """How much of the crown's colour each head texel takes (the rest: the face's skin):
+    (N,) in [0, 1] from the texels' positions (N, 3): full above 80% of the head's height
+    and behind its centre (seen from the camera), none on the lower front (cheeks, jaw), so
+    the side of a face seen from the front stays skin and the back of the head is hair."""
+    y = p[:, 1]
+    height = (y - y.min()) / max(float(np.ptp(y)), 1e-9)
+    z = p[:, 2]
+    behind = (z.mean() - z) / max(0.5 * float(np.ptp(z)), 1e-9)
+    return np.maximum(_smoothstep(height, 0.55, 0.8), _smoothstep(behind, -0.1, 0.4))
+
+
+def _crown(points, colours, good, sel) -> tuple[str, np.ndarray]:
     """The head's completion: the mean colour of the top 30% of its well-seen texels (hair
     or scalp), else a neutral hair colour. Returns (source, (3,) colour)."""
     seen = good & sel
@@ -392,8 +440,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     vi = np.clip(proj[:, 1].astype(np.int64), 0, h - 1)
     in_frame = (proj[:, 0] >= 0) & (proj[:, 0] < w) & (proj[:, 1] >= 0) & (proj[:, 1] < h)
     on_person = in_frame & mask[vi, ui]
-    tol = 0.01  # metres: texels within 1 cm of the nearest surface count as visible
-    visible = on_person & (points[:, 2] >= depth[vi, ui] - tol)
+    gap = depth[vi, ui] - points[:, 2]  # metres behind the nearest surface at the pixel
+    visible = on_person & (gap <= VISIBLE_GAP_M[0])
 
     colours = np.zeros((len(texel), 3), np.float32)
     colours[on_person] = _sample(rgb, proj[on_person, 0], proj[on_person, 1])
@@ -404,10 +452,19 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         edge = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
         rows = np.flatnonzero(mask.any(axis=1))
         person_px = float(rows[-1] - rows[0] + 1) if len(rows) else float(h)
-        weight = seen_weight(visible, normal_z, edge[vi, ui],
+        vis = visibility(on_person, gap)
+        weight = seen_weight(vis, normal_z, edge[vi, ui],
                              max(1.0, config.edge_fraction * person_px), config.facing)
         fill, regions = completion_colours(points, region_of_part[face_part[face]], names,
                                            colours, weight, in_frame)
+        if config.local_blur > 0 and on_person.any():
+            # What the photo shows at a grazing angle or by the silhouette's edge: its colour
+            # averaged over the person's pixels round the texel's (no background, no
+            # one-pixel streak), where the texel is visible; the region's completion behind.
+            local = _masked_blur(rgb, mask, config.local_blur * person_px)
+            near = np.zeros((len(texel), 3), np.float32)
+            near[on_person] = _sample(local, proj[on_person, 0], proj[on_person, 1])
+            fill = vis[:, None] * near + (1.0 - vis[:, None]) * fill
         colours = weight[:, None] * colours + (1.0 - weight[:, None]) * fill
         seen_fraction = float((weight >= 0.5).mean())
     else:
@@ -423,6 +480,17 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     gl_uv = np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1).astype(np.float32)
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=seen_fraction,
                    regions=regions, seconds=time.perf_counter() - start)
+
+
+def _masked_blur(rgb: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
+    """The photo's colours averaged with a Gaussian of ``sigma_px`` over the person's pixels
+    only (normalised convolution): (H, W, 3) uint8, the background never bleeding in."""
+    m = mask.astype(np.float32)
+    sigma = max(float(sigma_px), 0.5)
+    num = cv2.GaussianBlur(rgb.astype(np.float32) * m[..., None], (0, 0), sigma)
+    den = cv2.GaussianBlur(m, (0, 0), sigma)
+    out = num / np.maximum(den, 1e-6)[..., None]
+    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 def _earlier_fill(colours, seen, on_person, points, parts, face_part, head_part, back_fill):
