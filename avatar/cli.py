@@ -38,6 +38,10 @@ def _build_options(p: argparse.ArgumentParser, html_help: str) -> None:
     p.add_argument("--no-html", action="store_true", help=html_help)
     p.add_argument("--no-face", action="store_true",
                    help="skip the face stages (the fitted body's head is kept)")
+    p.add_argument("--framing", choices=("auto", "bust", "full"), default="auto",
+                   help="auto (default): a bust (head, neck and shoulders) for portraits and "
+                   "upper-body photos, the whole body when the legs are seen; bust or full: "
+                   "always that")
 
 
 def _console_options(p: argparse.ArgumentParser, quiet_help: str, json_help: str) -> None:
@@ -133,7 +137,8 @@ def _config(args, **fields):
                                                           html=not args.no_html),
                   render=dataclasses.replace(base.render, enabled=not args.no_renders,
                                              level=args.renders),
-                  face=dataclasses.replace(base.face, enabled=not args.no_face), **fields)
+                  face=dataclasses.replace(base.face, enabled=not args.no_face),
+                  plan=dataclasses.replace(base.plan, framing=args.framing), **fields)
 
 
 def _build(args) -> int:

@@ -32,12 +32,24 @@ class DetectConfig:
     face_mesh_crop: int = 256  #: face crops are resized to this side before the 478-point mesh
 
 
+FRAMINGS = ("auto", "bust", "full")
+
+
 @dataclass(frozen=True)
 class PlanConfig:
     """Thresholds of the scene plan."""
 
     face_detail_min_px: float = 80.0  #: face height (pixels) below which no detail stage runs
     closeup_face_fraction: float = 0.25  #: face height / image height above which: a close-up
+    #: the avatar's extent: "auto" (a bust for face close-ups and upper-body photos, the whole
+    #: body when the legs are seen), "bust" (head, neck and shoulders down to what the photo
+    #: shows, always) or "full" (the whole body, always)
+    framing: str = "auto"
+
+    def __post_init__(self):
+        if self.framing not in FRAMINGS:
+            raise ConfigError(f"unknown framing {self.framing!r}: choose one of "
+                              f"{', '.join(FRAMINGS)}")
 
 
 @dataclass(frozen=True)
@@ -148,6 +160,8 @@ class TextureConfig:
     #: component toward the camera goes from the first value to the second (grazing surface
     #: takes the completion, not a streak) ...
     facing: tuple[float, float] = (0.1, 0.3)
+    #: the same ramp on the head, steeper: a face turned away streaks the most
+    head_facing: tuple[float, float] = (0.25, 0.55)
     #: ... and from the silhouette's edge to this share of the person's height inside it
     edge_fraction: float = 0.004
     #: where a texel is visible but seen badly, the photo's colour averaged over the person's
@@ -159,10 +173,11 @@ class TextureConfig:
         if self.back_fill not in BACK_FILLS:
             raise ConfigError(f"unknown texture back_fill {self.back_fill!r}: choose one of "
                               f"{', '.join(BACK_FILLS)}")
-        lo, hi = self.facing
-        if not -1.0 <= lo < hi <= 1.0:
-            raise ConfigError(f"texture facing {self.facing!r}: give two normal components "
-                              "-1 <= low < high <= 1")
+        for name in ("facing", "head_facing"):
+            lo, hi = getattr(self, name)
+            if not -1.0 <= lo < hi <= 1.0:
+                raise ConfigError(f"texture {name} {getattr(self, name)!r}: give two normal "
+                                  "components -1 <= low < high <= 1")
         if not 0.0 <= self.local_blur < 0.5:
             raise ConfigError(f"texture local_blur {self.local_blur!r}: give a share of the "
                               "person's height in [0, 0.5)")

@@ -279,6 +279,13 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                       fuse_into_network(surface, face.placed, clothed.info.voxel_m))
             surface = fusion.surface
 
+    bust = None
+    if plan.runs("bust"):
+        from avatar.stages.bust import bust_plane, cut_surface
+
+        with clock("bust"):
+            surface, bust = cut_surface(surface, bust_plane(fit, model, fit.camera))
+
     with clock("texture"):
         skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                             transforms=fit.bone_transforms)
@@ -290,6 +297,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
 
     report = _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion,
                      field, texture, verification, len(skeleton.names))
+    report["bust"] = None if bust is None else bust.report()
     with clock("export"):
         files = encode_outputs(mesh, verification.renders, report, name, config)
     report["timings_s"] = dict(clock.timings, total=clock.total())

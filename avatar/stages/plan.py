@@ -121,8 +121,21 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
                          "upper_body": "legs out of frame or hidden: they follow the pose prior",
                          "face_closeup": "head and shoulders only: the body follows the priors; "
                                          f"{CLOSEUP_FIT['iterations_full']} fit steps"}[framing]))
+    bust = config.framing == "bust" or (config.framing == "auto"
+                                         and framing in ("face_closeup", "upper_body"))
+    if bust:
+        stages.append(Stage("bust", True, "--framing bust" if config.framing == "bust" else
+                            f"{framing.replace('_', ' ')}: the avatar is the head, neck and "
+                            "shoulders down to what the photo shows (--framing full for the "
+                            "whole body)"))
+    else:
+        stages.append(Stage("bust", False, "--framing full" if config.framing == "full" else
+                            "the whole body is visible"))
     if framing == "face_closeup":
         stages.append(Stage("body_network", False, "face close-up: no body to reconstruct"))
+    elif bust and framing == "full_body":
+        stages.append(Stage("body_network", False, "--framing bust: the fitted body above the "
+                            "chest"))
     elif framing == "upper_body":
         stages.append(Stage("body_network", False, "legs out of frame or hidden: the body network "
                             "is trained on whole-body views; the fitted body is used"))

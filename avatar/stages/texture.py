@@ -185,6 +185,7 @@ def seen_weight(visible: np.ndarray, normal_z: np.ndarray, edge_px: np.ndarray,
         visible: (N,) bool, the texel is the nearest surface at its pixel, inside the mask;
             or float in [0, 1], how surely it is (:func:`visibility`).
         normal_z: (N,) the surface normal's component toward the camera (1: facing it).
+        facing: the ramp's (low, high), numbers or (N,) arrays (per texel).
         edge_px: (N,) distance of the texel's pixel to the nearest background pixel.
         edge_scale_px: the distance from the silhouette's edge at which the weight is full.
 
@@ -244,8 +245,8 @@ def _band_profile(means: np.ndarray, counts: np.ndarray) -> np.ndarray:
 def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) -> np.ndarray:
     """Each texel's position along its region's long axis, 0..1 (N,) float32.
 
-    The axis is the region's principal direction, pointing away from the torso for the limbs
-    and downward for the torso, hips, neck and head; 0 is the region's near end."""
+    The axis is the region's principal direction pointing away from the torso for the limbs,
+    and straight down (-Y) for the torso, hips, neck and head; 0 is the region's near end."""
     t = np.zeros(len(points), np.float32)
     torso = names.index("torso") if "torso" in names else None
     torso_centre = points[region == torso].mean(axis=0) if torso is not None and (
@@ -255,16 +256,17 @@ def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) 
         if len(sel) < 3:
             continue
         p = points[sel]
-        sub = p[:: max(1, len(p) // 4000)]
-        centre = sub.mean(axis=0)
-        _, _, vt = np.linalg.svd(sub - centre, full_matrices=False)
-        axis = vt[0]
         kind = names[r].split(".")[0]
         if kind in ("torso", "hips", "neck", "head", "other"):
-            if axis[1] > 0:
+            # Down the body (a bust's torso is wider than it is tall: no principal axis).
+            centre, axis = p.mean(axis=0), np.array([0.0, -1.0, 0.0])
+        else:
+            sub = p[:: max(1, len(p) // 4000)]
+            centre = sub.mean(axis=0)
+            _, _, vt = np.linalg.svd(sub - centre, full_matrices=False)
+            axis = vt[0]
+            if np.dot(centre - torso_centre, axis) < 0:
                 axis = -axis
-        elif np.dot(centre - torso_centre, axis) < 0:
-            axis = -axis
         s = (p - centre) @ axis
         lo, hi = float(s.min()), float(s.max())
         t[sel] = (s - lo) / max(hi - lo, 1e-9)
@@ -453,10 +455,14 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         rows = np.flatnonzero(mask.any(axis=1))
         person_px = float(rows[-1] - rows[0] + 1) if len(rows) else float(h)
         vis = visibility(on_person, gap)
+        region = region_of_part[face_part[face]]
+        facing = np.array(config.facing, np.float32)[None, :].repeat(len(texel), axis=0)
+        if "head" in names:
+            facing[region == names.index("head")] = config.head_facing
         weight = seen_weight(vis, normal_z, edge[vi, ui],
-                             max(1.0, config.edge_fraction * person_px), config.facing)
-        fill, regions = completion_colours(points, region_of_part[face_part[face]], names,
-                                           colours, weight, in_frame)
+                             max(1.0, config.edge_fraction * person_px),
+                             (facing[:, 0], facing[:, 1]))
+        fill, regions = completion_colours(points, region, names, colours, weight, in_frame)
         if config.local_blur > 0 and on_person.any():
             # What the photo shows at a grazing angle or by the silhouette's edge: its colour
             # averaged over the person's pixels round the texel's (no background, no
