@@ -340,7 +340,7 @@ def _colour(built, config, to_view, scan, angle: float, opts: Options, sid: str)
     """Colour from four sides (:mod:`avatar.eval.colour`) of the build's texture and of each
     of ``opts.texture_fills`` re-baked on the same surface: method -> scores (the sheets
     written to ``opts.sheets``). ``to_view`` maps build-frame vertices into the view frame."""
-    from avatar.eval.colour import colour_views, oracle_colours, sheet
+    from avatar.eval.colour import colour_views, sheet
     from avatar.eval.thuman import rotation_y
 
     if getattr(built.mesh, "texture", None) is None:  # an injected builder's untextured mesh
@@ -350,21 +350,17 @@ def _colour(built, config, to_view, scan, angle: float, opts: Options, sid: str)
         from avatar.stages.texture import textured_mesh
 
         for fill in opts.texture_fills:
-            if fill != config.texture.back_fill and fill != "oracle":
+            if fill != config.texture.back_fill:
                 meshes[f"avatar[fill={fill}]"], _ = textured_mesh(
                     built.rgb, built.mask, built.surface, built.mesh.skeleton, built.fit.camera,
                     config=dataclasses.replace(config.texture, back_fill=fill))
     gt = scan.vertices @ rotation_y(angle).T
     out = {}
-    if "oracle" in opts.texture_fills:
-        meshes["avatar[oracle colours]"] = built.mesh
     for method, mesh in meshes.items():
         source, uv, faces = mesh.split_by_uv()
         pv = to_view(np.asarray(mesh.vertices, np.float64))[source]
-        oracle = (oracle_colours(pv, gt, scan.colours) if method == "avatar[oracle colours]"
-                  else None)
         res = colour_views(pv, faces, uv, mesh.texture, gt, scan.faces, scan.colours,
-                           images=opts.sheets is not None, pred_colours=oracle)
+                           images=opts.sheets is not None)
         if opts.sheets is not None:
             import cv2
 
@@ -643,9 +639,7 @@ def summarise(out: Path, ids, provenance: dict) -> tuple[dict, dict]:
                   "rendered unlit from the photo's side (0°) and from 90°, 180° and 270° "
                   "(`unseen`: their mean); L1 in sRGB over 0..1 on the pixels both cover, SSIM "
                   "over their union. `avatar[fill=...]`: the same build's surface re-baked with "
-                  "another texture fill; `avatar[oracle colours]`: the scan's own colours moved "
-                  "onto the avatar (nearest scan vertex) and rendered as the scan is, the error "
-                  "its geometry alone leaves.", "",
+                  "another texture fill.", "",
                   "| method | n | L1 front | L1 unseen | SSIM front | SSIM unseen | L1 0° | "
                   "L1 90° | L1 180° | L1 270° |", "|---|---|---|---|---|---|---|---|---|---|"]
         for name in colour:
@@ -857,8 +851,7 @@ def main(argv=None, builder=None) -> int:
                         help="skip gt-mc and gt-body")
     parser.add_argument("--texture-fills", default="",
                         help="texture fills to re-bake and score for colour beside the build's "
-                        "own, comma-separated (completed, projected, mean; oracle: the scan's "
-                        "own colours on the avatar's geometry, the floor the geometry leaves)")
+                        "own, comma-separated (completed, projected, mean)")
     parser.add_argument("--sheets", action="store_true",
                         help="write each view's colour sheet (avatar above scan, 0/90/180/270) "
                         "to OUT/sheets")
@@ -897,10 +890,10 @@ def main(argv=None, builder=None) -> int:
     from avatar.config import BACK_FILLS
 
     fills = tuple(x.strip() for x in args.texture_fills.split(",") if x.strip())
-    unknown = [x for x in fills if x not in (*BACK_FILLS, "oracle")]
+    unknown = [x for x in fills if x not in BACK_FILLS]
     if unknown:
         print(f"error: unknown --texture-fills {', '.join(unknown)}: choose from "
-              f"{', '.join(BACK_FILLS)}, oracle", file=sys.stderr)
+              f"{', '.join(BACK_FILLS)}", file=sys.stderr)
         return EXIT_USAGE
     out = args.out or (args.data / "evaluation")
     opts = Options(views=views, mc_resolution=args.mc_resolution,

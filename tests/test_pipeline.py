@@ -113,6 +113,21 @@ def test_upper_body_portrait(tmp_path):
     assert (tmp_path / "astronaut.glb").is_file()
     stages = {s["name"]: s for s in report["plan"]["stages"]}
     assert not stages["body_network"]["run"] and "whole-body" in stages["body_network"]["reason"]
+    # A bust: head, neck and shoulders down to the photo's lower edge, closed, one piece.
+    assert stages["bust"]["run"] and "--framing full" in stages["bust"]["reason"]
+    assert report["bust"]["loops_closed"] >= 1 and report["mesh"]["components"] == 1
+    from avatar.body.model import load_body_model
+
+    model = load_body_model()
+    mesh = result.mesh
+    shoulders = np.mean([result.fit.bone_transforms[model.bone(f"upperarm01.{s}"), 1, 3]
+                         for s in "LR"])
+    depth = report["bust"]["depth_below_shoulders_m"]
+    assert mesh.vertices[:, 1].min() > shoulders - depth - 0.02  # nothing below the cut
+    # Re-posing the neck or head moves only what lies above the shoulders.
+    head_bones = [model.bone(n) for n in ("neck01", "neck02", "head")]
+    moved = (np.isin(mesh.joints, head_bones) & (mesh.weights > 0.01)).any(axis=1)
+    assert moved.any() and mesh.vertices[moved, 1].min() > shoulders - 0.08
 
 
 def test_body_network_switched_off(tmp_path):
@@ -169,5 +184,5 @@ def test_face_closeup_builds_a_head_without_the_body_network(tmp_path):
     assert report["plan"]["framing"] == "face_closeup"
     stages = {s["name"]: s for s in report["plan"]["stages"]}
     assert not stages["body_network"]["run"]
-    assert stages["face"]["run"]
+    assert stages["face"]["run"] and stages["bust"]["run"]
     assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1

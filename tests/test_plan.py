@@ -110,3 +110,26 @@ def test_face_person_keypoints_come_from_the_face_mesh():
     assert person.visibility[IDX["left_shoulder"]] == 0
     assert person.source == "face" and person.face is face
     assert person.mask.any()
+
+
+@pytest.mark.parametrize("keypoints, face_height, framing, bust", [
+    (FULL, 100, "auto", False), (("nose", "left_shoulder", "right_shoulder"), 60, "auto", True),
+    (("nose",), 200, "auto", True), (("nose",), 200, "full", False), (FULL, 100, "bust", True),
+])
+def test_bust_for_portraits_and_upper_body_unless_asked(keypoints, face_height, framing, bust):
+    plan = plan_scene(_person(keypoints, face_height=face_height), (400, 200),
+                      PlanConfig(framing=framing), available=ALL)
+    st = _stages(plan)
+    assert st["bust"].run == bust
+    if framing == "bust" and plan.framing == "full_body":
+        assert not st["body_network"].run and "--framing bust" in st["body_network"].reason
+    if bust and framing == "auto":
+        assert "--framing full" in st["bust"].reason
+
+
+def test_unknown_framing_is_a_config_error():
+    from avatar.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown framing 'torso': choose one of auto, bust, "
+                       "full"):
+        PlanConfig(framing="torso")

@@ -62,8 +62,7 @@ def compare_view(pred: np.ndarray, pred_mask: np.ndarray, gt: np.ndarray,
 
 
 def colour_views(pred_vertices, pred_faces, pred_uv, pred_texture, gt_vertices, gt_faces,
-                 gt_colours, *, size: int = 384, yaws=YAWS, images: bool = False,
-                 pred_colours=None) -> dict:
+                 gt_colours, *, size: int = 384, yaws=YAWS, images: bool = False) -> dict:
     """The avatar against the scan from each yaw (both in the same view frame, metres).
 
     Args:
@@ -72,9 +71,6 @@ def colour_views(pred_vertices, pred_faces, pred_uv, pred_texture, gt_vertices, 
         gt_vertices: (V', 3); gt_faces: (F', 3); gt_colours: (V', 3) uint8.
         size: render side in pixels (the view is the scan's height plus 10%).
         images: also return the renders (``images``: [(pred, gt)] per yaw, uint8 RGB).
-        pred_colours: (V, 3) uint8 vertex colours rendered as the scan is (lit) instead of a
-            texture (``pred_uv``, ``pred_texture`` None): with the scan's own colours moved
-            onto the prediction (:func:`oracle_colours`), the error the geometry alone leaves.
 
     Returns:
         ``by_view`` {yaw: :func:`compare_view`}, ``front`` (yaw 0's l1/ssim), ``unseen``
@@ -83,12 +79,8 @@ def colour_views(pred_vertices, pred_faces, pred_uv, pred_texture, gt_vertices, 
     gt_vertices = np.asarray(gt_vertices, np.float64)
     lo, hi = gt_vertices.min(axis=0), gt_vertices.max(axis=0)
     centre, half = (lo + hi) / 2, 0.55 * float(np.max(hi - lo))
-    if pred_colours is not None:
-        pred = view_images(pred_vertices, pred_faces, yaws, centre=centre, half=half, size=size,
-                           colors=np.asarray(pred_colours, np.uint8), lit=True)
-    else:
-        pred = view_images(pred_vertices, pred_faces, yaws, centre=centre, half=half,
-                           size=size, uv=pred_uv, texture=pred_texture)
+    pred = view_images(pred_vertices, pred_faces, yaws, centre=centre, half=half, size=size,
+                       uv=pred_uv, texture=pred_texture)
     gt = view_images(gt_vertices, gt_faces, yaws, centre=centre, half=half, size=size,
                      colors=np.asarray(gt_colours, np.uint8), lit=True)
     by_view = {f"{y:g}": compare_view(p[0], p[1], g[0], g[1])
@@ -98,17 +90,6 @@ def colour_views(pred_vertices, pred_faces, pred_uv, pred_texture, gt_vertices, 
     if images:
         out["images"] = [(p[0], g[0]) for p, g in zip(pred, gt)]
     return out
-
-
-def oracle_colours(pred_vertices, gt_vertices, gt_colours) -> np.ndarray:
-    """The scan's colour at the nearest scan vertex of every predicted vertex: (V, 3) uint8
-    (both (N, 3) in the same frame, metres): the best colours the prediction's geometry
-    allows, for :func:`colour_views`' ``pred_colours``."""
-    from scipy.spatial import cKDTree
-
-    _, idx = cKDTree(np.asarray(gt_vertices, np.float64)).query(
-        np.asarray(pred_vertices, np.float64))
-    return np.asarray(gt_colours, np.uint8)[idx]
 
 
 def _mean(by_view: dict, keys) -> dict:
