@@ -168,6 +168,11 @@ class TextureConfig:
     #: pixels with a Gaussian of this share of the person's height (0: the region's
     #: completion instead)
     local_blur: float = 0.01
+    #: behind the body, this share of the completion is the photo's colour at the texel's
+    #: projection, blurred with a Gaussian of ``back_blur`` x the person's height (the front's
+    #: garment layout without its prints); 0: the bands alone
+    back_projection: float = 0.0
+    back_blur: float = 0.04
 
     def __post_init__(self):
         if self.back_fill not in BACK_FILLS:
@@ -178,6 +183,12 @@ class TextureConfig:
             if not -1.0 <= lo < hi <= 1.0:
                 raise ConfigError(f"texture {name} {getattr(self, name)!r}: give two normal "
                                   "components -1 <= low < high <= 1")
+        if not 0.0 <= self.back_projection <= 1.0:
+            raise ConfigError(f"texture back_projection {self.back_projection!r}: give a "
+                              "share in [0, 1]")
+        if not 0.0 < self.back_blur < 0.5:
+            raise ConfigError(f"texture back_blur {self.back_blur!r}: give a share of the "
+                              "person's height in (0, 0.5)")
         if not 0.0 <= self.local_blur < 0.5:
             raise ConfigError(f"texture local_blur {self.local_blur!r}: give a share of the "
                               "person's height in [0, 0.5)")

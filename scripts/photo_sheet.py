@@ -98,6 +98,7 @@ def main() -> int:
     parser.add_argument("--height", type=int, default=300)
     parser.add_argument("--fills", default=None,
                         help="texture fills, comma-separated: a row per photo and fill")
+    parser.add_argument("--framing", choices=("auto", "bust", "full"), default="auto")
     args = parser.parse_args()
     import avatar
     from avatar.config import preset
@@ -109,7 +110,8 @@ def main() -> int:
         return _write(rows, summary, args)
     rows, summary = [], {}
     base = preset(args.preset)
-    config = dataclasses.replace(base, render=dataclasses.replace(base.render, level="all"))
+    config = dataclasses.replace(base, render=dataclasses.replace(base.render, level="all"),
+                                 plan=dataclasses.replace(base.plan, framing=args.framing))
     for photo in args.photos:
         result = avatar.build(photo, None, config)
         r = result.report

@@ -174,6 +174,8 @@ def test_texture_config_rejects_unknown_fill_and_bad_ramps():
         TextureConfig(facing=(0.5, 0.5))
     with pytest.raises(ConfigError, match="edge_fraction"):
         dataclasses.replace(TextureConfig(), edge_fraction=0.0)
+    with pytest.raises(ConfigError, match="back_projection"):
+        TextureConfig(back_projection=1.5)
 
 
 # --------------------------------------------------------------------------------------------

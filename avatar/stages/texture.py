@@ -463,6 +463,16 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
                              max(1.0, config.edge_fraction * person_px),
                              (facing[:, 0], facing[:, 1]))
         fill, regions = completion_colours(points, region, names, colours, weight, in_frame)
+        if config.back_projection > 0 and on_person.any():
+            # Behind the body, the garment's layout as the front shows it, blurred well past
+            # any print or face (a top over trousers, a patterned skirt), mixed into the bands.
+            far = _masked_blur(rgb, mask, config.back_blur * person_px)
+            behind = np.zeros((len(texel), 3), np.float32)
+            behind[on_person] = _sample(far, proj[on_person, 0], proj[on_person, 1])
+            mix = np.where(on_person, config.back_projection, 0.0).astype(np.float32)
+            if "head" in names:
+                mix[region == names.index("head")] = 0.0  # the head's back: the crown's rule
+            fill = mix[:, None] * behind + (1.0 - mix[:, None]) * fill
         if config.local_blur > 0 and on_person.any():
             # What the photo shows at a grazing angle or by the silhouette's edge: its colour
             # averaged over the person's pixels round the texel's (no background, no
