@@ -260,8 +260,13 @@ def test_report_sections_and_escaping():
     assert _json_block(page, "avatar-viewer-config")["view"] == "body"
     closeup = _report()
     closeup["plan"]["framing"] = "face_closeup"
+    closeup["bust"] = {"depth_below_shoulders_m": 0.14}
+    closeup["texture"] = {"seen_fraction": 0.25, "completed": {"upperleg.L": "default",
+                                                              "hand.R": "twin hand.L"}}
     page = report_html(_tiny_glb(), closeup, {}, "close-up")
     assert _json_block(page, "avatar-viewer-config")["view"] == "face"  # opens on the face
+    assert "cut 0.14 m below the shoulders" in page and "25% seen" in page
+    assert "completed: hand.R, upperleg.L" in page
 
 
 def test_report_reads_fields_defensively():

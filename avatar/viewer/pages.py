@@ -474,8 +474,32 @@ def _summary_tiles(report: Mapping) -> str:
               MISSING if watertight is None else ("watertight" if watertight is True
                                                   else "NOT watertight")),
         _tile("Framing", _fmt(_get(plan, "framing")), f"view: {_fmt(_get(plan, 'view'))}"),
+        _avatar_tile(report),
+        _texture_tile(report.get("texture")),
     ]
     return f'<div class="tiles">{"".join(tiles)}</div>\n'
+
+
+def _avatar_tile(report: Mapping) -> str:
+    """Whole body or bust, and where a bust was cut (the dash for a report without the
+    ``bust`` entry)."""
+    if "bust" not in report:
+        return _tile("Avatar", MISSING)
+    depth = _number(_get(report, "bust", "depth_below_shoulders_m"))
+    if report["bust"] is None:
+        return _tile("Avatar", "whole body")
+    return _tile("Avatar", "bust", MISSING if depth is None
+                 else f"cut {depth:.2f} m below the shoulders")
+
+
+def _texture_tile(texture: Any) -> str:
+    """How much of the surface the photo shows, and the regions completed without it."""
+    seen = _number(_get(texture, "seen_fraction"))
+    completed = _get(texture, "completed")
+    names = sorted(completed) if isinstance(completed, Mapping) else []
+    note = ("completed: " + ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4
+                                                     else "")) if names else ""
+    return _tile("Texture", MISSING if seen is None else f"{100 * seen:.0f}% seen", note)
 
 
 def _plan_section(plan: Any) -> str:
