@@ -292,7 +292,12 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton, fit.camera,
                                       config=config.texture)
     with clock("verify"):
-        verification = verify(mesh, fit.camera, photo.rgb, person.mask,
+        check_mask = person.mask
+        if bust is not None:  # a bust is checked against the person above its base
+            base_v = int(np.ceil(fit.camera.project(mesh.vertices)[:, 1].max()))
+            check_mask = person.mask.copy()
+            check_mask[max(base_v, 0):] = False
+        verification = verify(mesh, fit.camera, photo.rgb, check_mask,
                               None if face is None else face.placed, config.render)
 
     report = _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion,

@@ -186,3 +186,20 @@ def test_face_closeup_builds_a_head_without_the_body_network(tmp_path):
     assert not stages["body_network"]["run"]
     assert stages["face"]["run"] and stages["bust"]["run"]
     assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1
+
+
+def test_framing_bust_on_a_full_body_photo():
+    """``--framing bust`` on ryota: no body network, a bust to the waist, one closed piece,
+    its silhouette checked against the person above the bust's base."""
+    import dataclasses
+
+    cfg = preset("fast")
+    cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, framing="bust"),
+                              render=dataclasses.replace(cfg.render, level="check"))
+    report = avatar.build(SAMPLE, None, cfg).report
+    stages = {s["name"]: s for s in report["plan"]["stages"]}
+    assert stages["bust"]["run"] and stages["bust"]["reason"] == "--framing bust"
+    assert not stages["body_network"]["run"]
+    assert report["bust"]["depth_below_shoulders_m"] == pytest.approx(0.45)  # at most the waist
+    assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1
+    assert report["verify"]["silhouette_iou"] > 0.85
