@@ -53,6 +53,11 @@ class Texture:
         regions: region name -> {``seen``, ``source``} (:func:`completion_colours`); empty
             for the earlier fills.
         seconds: wall time.
+        layers: with ``bake_texture(parts=True)``, the bake's layers as (S, S, C) float32
+            images laid out as :attr:`image` (row 0 at the top): ``photo`` (the photo's colour
+            where the texel projects onto the person), ``weight`` (:func:`seen_weight`),
+            ``fill`` (the completion), ``covered`` (1 where a face covers the texel) and
+            ``points`` (world metres); None otherwise.
     """
 
     image: np.ndarray
@@ -61,6 +66,7 @@ class Texture:
     seen_fraction: float
     regions: dict
     seconds: float
+    layers: dict | None = None
 
 
 def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -406,7 +412,8 @@ def _crown(points, colours, good, sel) -> tuple[str, np.ndarray]:
 
 def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                  uv: np.ndarray, face_uv: np.ndarray, face_part: np.ndarray, camera,
-                 part_labels=None, config: TextureConfig = TextureConfig()) -> Texture:
+                 part_labels=None, config: TextureConfig = TextureConfig(),
+                 parts: bool = False) -> Texture:
     """Bake the photo into a UV texture.
 
     Args:
@@ -421,6 +428,7 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         part_labels: the label of each part (the body model's bone labels), grouping parts
             into :func:`texture_regions`; None: every part its own region, no head rule.
         config: :class:`~avatar.config.TextureConfig`.
+        parts: also return the bake's layers (:attr:`Texture.layers`, ``completed`` only).
 
     Returns:
         :class:`Texture`.
@@ -481,6 +489,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             near = np.zeros((len(texel), 3), np.float32)
             near[on_person] = _sample(local, proj[on_person, 0], proj[on_person, 1])
             fill = vis[:, None] * near + (1.0 - vis[:, None]) * fill
+        if parts:
+            layers = {"photo": colours, "weight": weight[:, None], "fill": fill}
         colours = weight[:, None] * colours + (1.0 - weight[:, None]) * fill
         seen_fraction = float((weight >= 0.5).mean())
     else:
@@ -494,8 +504,21 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     image[texel] = colours
     image = np.clip(image[layout.gutter_source], 0, 255).astype(np.uint8).reshape(size, size, 3)
     gl_uv = np.stack((uv[:, 0], 1.0 - uv[:, 1]), axis=1).astype(np.float32)
+    if parts and config.back_fill == "completed":
+        for name, values in layers.items():
+            grid = np.zeros((size * size, values.shape[1]), np.float32)
+            grid[texel] = values
+            layers[name] = grid.reshape(size, size, -1)
+        covered = np.zeros(size * size, np.float32)
+        covered[texel] = 1.0
+        layers["covered"] = covered.reshape(size, size, 1)
+        layers["points"] = np.zeros((size * size, 3), np.float32)
+        layers["points"][texel] = points
+        layers["points"] = layers["points"].reshape(size, size, 3)
+    else:
+        layers = None
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=seen_fraction,
-                   regions=regions, seconds=time.perf_counter() - start)
+                   regions=regions, seconds=time.perf_counter() - start, layers=layers)
 
 
 def _masked_blur(rgb: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
