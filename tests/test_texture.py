@@ -239,3 +239,20 @@ def test_arms_outside_the_photo_take_the_tops_colour_and_legs_trousers():
         assert np.abs(out[region == arm] - (20, 30, 90)).max() < 1
     assert np.abs(out[region == 3] - DEFAULT_COLOURS["lowerleg"]).max() < 1e-3
     assert np.abs(out[region == 4] - DEFAULT_COLOURS["foot"]).max() < 1e-3
+
+
+def test_bake_layers_recompose_the_texture(sphere_scene):
+    """``parts=True``: the texture is the photo by its weight over the completion, texel by
+    texel, and the layers are laid out as the image."""
+    v, f, uv, face_uv, cam, rgb, mask = sphere_scene
+    part = np.zeros(len(f), np.int64)
+    tex = bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=("spine01",),
+                       config=TextureConfig(size=256), parts=True)
+    layers = tex.layers
+    covered = layers["covered"][..., 0] > 0
+    w = layers["weight"]
+    recomposed = w * layers["photo"] + (1 - w) * layers["fill"]
+    diff = np.abs(np.clip(recomposed, 0, 255) - tex.image.astype(np.float32))[covered]
+    assert covered.mean() > 0.2 and diff.max() <= 1.0
+    assert bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=("spine01",),
+                        config=TextureConfig(size=256)).layers is None
