@@ -313,21 +313,20 @@ def evaluate_view(scan, angle: float, config, builder, baseline, body_faces,
     processed = _processed_size(built, detection["image_size"])
     depth = float(frame.gt_view[:, 2].mean())
     px = frame.px_per_unit if frame.projection is None else rgba.shape[1] / 2
+    in_eval = {}  # method -> its vertices in the evaluation frame
     for method, (mv, mf, secs) in candidates.items():
         pv_view = view_from_pixels(mv, camera, size, tuple(detection["offset"]), px, depth,
                                    processed_size=processed)
+        in_eval[method] = frame.to_eval(pv_view)
         try:
-            out[method] = dict(_score_all(frame.to_eval(pv_view), np.asarray(mf), scan, frame,
+            out[method] = dict(_score_all(in_eval[method], np.asarray(mf), scan, frame,
                                           seed=int(angle)), seconds=secs)
         except ValueError as exc:  # a degenerate prediction: the metrics name the problem
             out[method] = {"error": _error(exc), "stage": "score"}
     if "error" not in out.get("avatar", {}):
-        def to_view(vertices):
-            pv = view_from_pixels(vertices, camera, size, tuple(detection["offset"]), px, depth,
-                                  processed_size=processed)
-            return frame.to_eval(pv) @ rotation_y(angle).T
-
-        for method, scores in _colour(built, config, to_view, scan, angle, opts, sid).items():
+        view_vertices = in_eval["avatar"] @ rotation_y(angle).T
+        for method, scores in _colour(built, config, view_vertices, scan, angle, opts,
+                                      sid).items():
             out.setdefault(method, {}).update(scores)
     verify = built.report.get("verify") or {}
     out["avatar"]["silhouette_iou"] = verify.get("silhouette_iou")
@@ -336,10 +335,11 @@ def evaluate_view(scan, angle: float, config, builder, baseline, body_faces,
     return out
 
 
-def _colour(built, config, to_view, scan, angle: float, opts: Options, sid: str) -> dict:
+def _colour(built, config, view_vertices, scan, angle: float, opts: Options, sid: str) -> dict:
     """Colour from four sides (:mod:`avatar.eval.colour`) of the build's texture and of each
     of ``opts.texture_fills`` re-baked on the same surface: method -> scores (the sheets
-    written to ``opts.sheets``). ``to_view`` maps build-frame vertices into the view frame."""
+    written to ``opts.sheets``). ``view_vertices``: (V, 3) the build's mesh vertices in the
+    view frame; every re-baked mesh shares them, its UV seams and faces."""
     from avatar.eval.colour import colour_views, sheet
     from avatar.eval.thuman import rotation_y
 
@@ -355,10 +355,10 @@ def _colour(built, config, to_view, scan, angle: float, opts: Options, sid: str)
                     built.rgb, built.mask, built.surface, built.mesh.skeleton, built.fit.camera,
                     config=dataclasses.replace(config.texture, back_fill=fill))
     gt = scan.vertices @ rotation_y(angle).T
+    source, uv, faces = built.mesh.split_by_uv()
+    pv = view_vertices[source]
     out = {}
     for method, mesh in meshes.items():
-        source, uv, faces = mesh.split_by_uv()
-        pv = to_view(np.asarray(mesh.vertices, np.float64))[source]
         res = colour_views(pv, faces, uv, mesh.texture, gt, scan.faces, scan.colours,
                            images=opts.sheets is not None)
         if opts.sheets is not None:

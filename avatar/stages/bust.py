@@ -120,13 +120,6 @@ def cut_surface(surface: Surface, cut: BustCut) -> tuple[Surface, BustCut]:
     outgoing: dict[int, list[int]] = {}
     for e in boundary:
         outgoing.setdefault(int(corner[e, 0]), []).append(int(e))
-    face_of = boundary // 3
-    slot = boundary % 3
-    uv_of_edge = {int(e): (int(surface.face_uv[face_idx[f], s]),
-                           int(surface.face_uv[face_idx[f], (s + 1) % 3]))
-                  for e, f, s in zip(boundary, face_of, slot)}
-    part_of_edge = {int(e): int(surface.face_part[face_idx[f]]) for e, f in zip(boundary,
-                                                                                  face_of)}
     loops = []
     for start in boundary:
         start = int(start)
@@ -148,22 +141,23 @@ def cut_surface(surface: Surface, cut: BustCut) -> tuple[Surface, BustCut]:
     new_faces, new_uv_idx, new_part = [], [], []
     centres, joint_rows, weight_rows = [], [], []
     for loop in loops:
+        # Half-edge e is corner e % 3 of kept face e // 3, running to the next corner.
+        loop = np.asarray(loop, np.int64)
         ring = corner[loop, 0]
         centre = len(v) + len(centres)
         centres.append(v[ring].mean(axis=0))
         joint_rows.append(surface.joints[ring[0]])
         weight_rows.append(surface.weights[ring[0]])
-        for e in loop:
-            a, b = int(corner[e, 0]), int(corner[e, 1])
-            ua, ub = uv_of_edge[e]
-            new_faces.append((b, a, centre))
-            new_uv_idx.append((ub, ua, ua))
-            new_part.append(part_of_edge[e])
+        corner_uv = surface.face_uv[face_idx[loop // 3]]
+        ua = corner_uv[np.arange(len(loop)), loop % 3]
+        ub = corner_uv[np.arange(len(loop)), (loop % 3 + 1) % 3]
+        new_faces.append(np.stack((corner[loop, 1], ring, np.full(len(loop), centre)), 1))
+        new_uv_idx.append(np.stack((ub, ua, ua), 1))
+        new_part.append(surface.face_part[face_idx[loop // 3]])
     vertices = np.concatenate((v, np.asarray(centres).reshape(-1, 3)))
-    all_faces = np.concatenate((kept, np.asarray(new_faces, np.int64).reshape(-1, 3)))
-    face_uv = np.concatenate((surface.face_uv[face_idx],
-                              np.asarray(new_uv_idx, np.int64).reshape(-1, 3)))
-    face_part = np.concatenate((surface.face_part[face_idx], np.asarray(new_part, np.int64)))
+    all_faces = np.concatenate((kept, *new_faces)).astype(np.int64)
+    face_uv = np.concatenate((surface.face_uv[face_idx], *new_uv_idx)).astype(np.int64)
+    face_part = np.concatenate((surface.face_part[face_idx], *new_part))
     joints = np.concatenate((surface.joints, np.asarray(joint_rows).reshape(-1, 4)))
     weights = np.concatenate((surface.weights, np.asarray(weight_rows).reshape(-1, 4)))
     deltas = surface.morph_deltas

@@ -149,6 +149,8 @@ DEFAULT_COLOURS = {"torso": (112, 112, 116), "upperarm": (112, 112, 116),
 _SKIN_KINDS = ("hand", "neck")
 #: Regions that take the torso's colour when they are outside the photo (sleeves).
 _SLEEVE_KINDS = ("upperarm", "lowerarm")
+#: Region kinds without a side: one region each, banded straight down the body.
+_UNSIDED = ("head", "neck", "torso", "hips", "other")
 _BANDS = 12  #: bands along each region's long axis
 _MIN_SEEN = 0.02  #: a region counts as seen when this share of its texels is well seen
 
@@ -169,8 +171,7 @@ def texture_regions(part_labels) -> tuple[np.ndarray, tuple[str, ...]]:
     for i, label in enumerate(part_labels):
         kind = next((k for prefix, k in _REGION_KINDS if str(label).startswith(prefix)), "other")
         side = str(label).rsplit(".", 1)[-1] if "." in str(label) else ""
-        name = f"{kind}.{side}" if side in ("L", "R") and kind not in (
-            "head", "neck", "torso", "hips", "other") else kind
+        name = f"{kind}.{side}" if side in ("L", "R") and kind not in _UNSIDED else kind
         if name not in names:
             names.append(name)
         region[i] = names.index(name)
@@ -263,7 +264,7 @@ def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) 
             continue
         p = points[sel]
         kind = names[r].split(".")[0]
-        if kind in ("torso", "hips", "neck", "head", "other"):
+        if kind in _UNSIDED:
             # Down the body (a bust's torso is wider than it is tall: no principal axis).
             centre, axis = p.mean(axis=0), np.array([0.0, -1.0, 0.0])
         else:
@@ -325,6 +326,7 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
         if face.any():
             skin, skin_source = np.median(colours[face], axis=0), "face skin"
 
+    torso = names.index("torso") if "torso" in names else None
     out = np.zeros((len(points), 3), np.float32)
     info = {}
     for r, name in enumerate(names):
@@ -344,7 +346,6 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             continue
         chain = [] if not is_seen[r] and framed[r] < 0.5 else [
             names.index(c) for c in _sources(name) if c in names and is_seen[names.index(c)]]
-        torso = names.index("torso") if "torso" in names else None
         if chain:
             src = chain[0]
             # (a seen region is its own first source)
@@ -375,7 +376,7 @@ def _sources(name: str) -> list[str]:
     if side:
         out.append(f"{kind}.{'R' if side == 'L' else 'L'}")
     for k in _NEIGHBOURS.get(kind, ()):
-        if k in ("torso", "hips", "neck", "head", "other"):
+        if k in _UNSIDED:
             out.append(k)
         elif side:
             out += [f"{k}.{side}", f"{k}.{'R' if side == 'L' else 'L'}"]
@@ -474,9 +475,7 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         if config.back_projection > 0 and on_person.any():
             # Behind the body, the garment's layout as the front shows it, blurred well past
             # any print or face (a top over trousers, a patterned skirt), mixed into the bands.
-            far = _masked_blur(rgb, mask, config.back_blur * person_px)
-            behind = np.zeros((len(texel), 3), np.float32)
-            behind[on_person] = _sample(far, proj[on_person, 0], proj[on_person, 1])
+            behind = _blurred_at(rgb, mask, config.back_blur * person_px, proj, on_person)
             mix = np.where(on_person, config.back_projection, 0.0).astype(np.float32)
             if "head" in names:
                 mix[region == names.index("head")] = 0.0  # the head's back: the crown's rule
@@ -485,12 +484,11 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             # What the photo shows at a grazing angle or by the silhouette's edge: its colour
             # averaged over the person's pixels round the texel's (no background, no
             # one-pixel streak), where the texel is visible; the region's completion behind.
-            local = _masked_blur(rgb, mask, config.local_blur * person_px)
-            near = np.zeros((len(texel), 3), np.float32)
-            near[on_person] = _sample(local, proj[on_person, 0], proj[on_person, 1])
+            near = _blurred_at(rgb, mask, config.local_blur * person_px, proj, on_person)
             fill = vis[:, None] * near + (1.0 - vis[:, None]) * fill
         if parts:
-            layers = {"photo": colours, "weight": weight[:, None], "fill": fill}
+            layers = {"photo": colours, "weight": weight[:, None], "fill": fill,
+                      "covered": np.ones((len(texel), 1), np.float32), "points": points}
         colours = weight[:, None] * colours + (1.0 - weight[:, None]) * fill
         seen_fraction = float((weight >= 0.5).mean())
     else:
@@ -509,12 +507,6 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             grid = np.zeros((size * size, values.shape[1]), np.float32)
             grid[texel] = values
             layers[name] = grid.reshape(size, size, -1)
-        covered = np.zeros(size * size, np.float32)
-        covered[texel] = 1.0
-        layers["covered"] = covered.reshape(size, size, 1)
-        layers["points"] = np.zeros((size * size, 3), np.float32)
-        layers["points"][texel] = points
-        layers["points"] = layers["points"].reshape(size, size, 3)
     else:
         layers = None
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=seen_fraction,
@@ -530,6 +522,15 @@ def _masked_blur(rgb: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarr
     den = cv2.GaussianBlur(m, (0, 0), sigma)
     out = num / np.maximum(den, 1e-6)[..., None]
     return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _blurred_at(rgb, mask, sigma_px: float, proj: np.ndarray, on_person: np.ndarray):
+    """:func:`_masked_blur` sampled at the texels' projections ``proj`` (N, 2) where they fall
+    on the person (``on_person`` (N,)); 0 elsewhere. Returns (N, 3) float32."""
+    out = np.zeros((len(proj), 3), np.float32)
+    out[on_person] = _sample(_masked_blur(rgb, mask, sigma_px), proj[on_person, 0],
+                             proj[on_person, 1])
+    return out
 
 
 def _earlier_fill(colours, seen, on_person, points, parts, face_part, head_part, back_fill):
@@ -550,11 +551,8 @@ def _earlier_fill(colours, seen, on_person, points, parts, face_part, head_part,
     if head_part is not None:
         head = parts == head_part
         if (head & seen).any():
-            y = points[:, 1]
-            top = y[head].max() - 0.3 * np.ptp(y[head])
-            crown = head & seen & (y >= top)
-            crown_colour = colours[crown].mean(axis=0) if crown.any() else part_mean[head_part]
-            colours[head & unseen] = crown_colour
+            source, crown_colour = _crown(points, colours, seen, head)
+            colours[head & unseen] = part_mean[head_part] if source == "default" else crown_colour
     return colours
 
 
