@@ -28,6 +28,7 @@ from avatar.geometry.camera import Camera
 from avatar.geometry.frames import ANNY_TO_WORLD
 from avatar.geometry.rotations import rotvec_to_matrix
 from avatar.fitting.losses import gmof
+from avatar.fitting.optim import Adam
 from avatar.system import torch_threads
 from avatar.geometry.mesh import vertex_normals
 
@@ -420,7 +421,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     stage_seconds = {}
     for stage, params, iterations, full in stages:
         t_stage = time.perf_counter()
-        optimiser = torch.optim.Adam(
+        optimiser = Adam(
             [{"params": [q for q in params if q is not phen_raw]},
              {"params": [q for q in params if q is phen_raw],
               "lr": config.learning_rate * config.shape_lr_factor}], lr=config.learning_rate)
@@ -520,7 +521,7 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhoue
     lap = _uniform_laplacian(faces, n)
     lo, hi = -config.max_inset, config.max_offset
     raw = torch.full((n,), math.log(-lo / hi), requires_grad=True)  # offset 0 at the start
-    optimiser = torch.optim.Adam([raw], lr=0.1)
+    optimiser = Adam([raw], lr=0.1)
 
     def offsets_of(raw):
         return lo + (hi - lo) * torch.sigmoid(raw)

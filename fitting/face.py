@@ -33,6 +33,7 @@ from avatar.face.model import EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LAND
 from avatar.geometry.rotations import rotvec_to_matrix
 from avatar.face.params import FaceParams
 from avatar.fitting.losses import gmof
+from avatar.fitting.optim import Adam
 from avatar.system import torch_threads
 
 #: Landmarks of the inner face (eyes, nose, mouth, brows: MediaPipe's own inner points) have a
@@ -302,7 +303,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     for params, iterations in stages:
         if iterations <= 0:
             continue
-        opt = torch.optim.Adam(params, lr=config.learning_rate)
+        opt = Adam(params, lr=config.learning_rate)
         for i in range(iterations):
             for group in opt.param_groups:  # linear decay to a tenth: the fit settles
                 group["lr"] = config.learning_rate * (1.0 - 0.9 * i / iterations)
