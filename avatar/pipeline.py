@@ -180,15 +180,25 @@ class _StageClock:
         return time.perf_counter() - self.started
 
 
-def _detect(photo, config: BuildConfig):
-    """Detections of the photo, while the body model (torch, anny; ~1.5 s on a cold start)
-    loads on a thread. Returns (detections, body model)."""
-    from concurrent.futures import ThreadPoolExecutor
-
+def _load_body_model():
+    """The body model, imported and loaded on the caller's thread (torch and anny: ~1.6 s of
+    imports and ~0.3 s of loading on a cold start)."""
     from avatar.body.model import load_body_model
 
+    return load_body_model()
+
+
+def _detect(photo, config: BuildConfig):
+    """Detections of the photo, while the body model loads on a thread. Returns (detections,
+    body model).
+
+    torch is imported on that thread, not here: its imports (Python) overlap with the
+    detectors' inference (native code, without the GIL). Nothing on this thread may import
+    torch before the detections are made, or it waits for the loader's import."""
+    from concurrent.futures import ThreadPoolExecutor
+
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avatar-body-model") as loader:
-        body_model = loader.submit(load_body_model)
+        body_model = loader.submit(_load_body_model)
         detections = get_detector(config.detect).detect(photo.rgb, photo.alpha)
         return detections, body_model.result()
 
@@ -215,7 +225,6 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         MeshError, OutputExistsError / OutputNotWritableError, RenderError, DependencyError.
     """
     from avatar.body.rig import Skeleton
-    from avatar.stages.fit import body_surface, fit_person, translate_fit
     from avatar.stages.io import load_photo
     from avatar.stages.plan import fit_config, plan_build
     from avatar.stages.texture import textured_mesh
@@ -234,6 +243,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     with clock("detect"):
         detections, model = _detect(photo, config)
         person = detections.select(config.person)
+    from avatar.stages.fit import body_surface, fit_person, translate_fit  # torch: see _detect
     with clock("plan"):
         plan = plan_build(person, detections.image_size, config)
     with clock("body_fit"):
