@@ -87,7 +87,8 @@ class BodyFit:
         losses: final values of each loss term.
         cues: what the fit read from the photo ("keypoints", "silhouette", "world_landmarks",
             "face_orientation"); a cue that is missing is left out, never an error.
-        iterations: iterations run per stage.
+        iterations: iterations run per stage (and ``rest_expansions``: how often the full
+            stage expanded the rest body anew, ``FitConfig.shape_linear_tolerance``).
         seconds: wall time of the fit.
     """
 
@@ -332,10 +333,17 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     # step instead of ~30, forward and backward).
     sampled = model.sampled(vsub)
 
+    # The full stage's steps take the rest body (phenotypes -> rest vertices, bones and
+    # keypoint rows, half of a step's time) from its first-order expansion, made again
+    # whenever the phenotypes have moved config.shape_linear_tolerance from where it was made.
+    linear: list = [None]
+
     def forward(phen_raw, root, joints_raw, body=sampled):
         rot = rotvec_to_matrix(torch.cat((root, limits * torch.tanh(joints_raw / limits))))
         pose = model.identity_pose().clone()
         pose[0, [0] + bones, :3, :3] = rot
+        if body is sampled and linear[0] is not None:
+            return sampled.posed(linear[0](torch.sigmoid(phen_raw)), pose)
         return body(torch.sigmoid(phen_raw), pose)
 
     a2w = torch.from_numpy(ANNY_TO_WORLD.astype(np.float32))
@@ -419,6 +427,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     stages = (("camera", [cam_raw, root], config.iterations_camera, False),
               ("full", [cam_raw, root, joints_raw, phen_raw], config.iterations_full, True))
     stage_seconds = {}
+    linearisations = 0
     for stage, params, iterations, full in stages:
         t_stage = time.perf_counter()
         optimiser = Adam(
@@ -427,6 +436,12 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
               "lr": config.learning_rate * config.shape_lr_factor}], lr=config.learning_rate)
         for it in range(iterations):
             optimiser.zero_grad()
+            if full and config.shape_linear_tolerance > 0:
+                p = torch.sigmoid(phen_raw.detach())
+                if linear[0] is None or float((p - linear[0].origin).abs().max()) \
+                        > config.shape_linear_tolerance:
+                    linear[0] = sampled.linearised(p)
+                    linearisations += 1
             # The limb directions choose each limb's side in depth early; their weight then
             # falls to config.world_final (x its start) so that the last steps fit the 2D
             # keypoints, which are more precise, within that choice.
@@ -470,7 +485,8 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         phenotypes={n: float(v) for n, v in zip(PHENOTYPES, torch.sigmoid(phen_raw).detach()[0])},
         pose=pose, camera=cam, facing=facing, losses=losses, cues=tuple(cues),
         iterations={"camera": config.iterations_camera, "full": config.iterations_full,
-                    "offsets": config.iterations_offsets},
+                    "offsets": config.iterations_offsets,
+                    "rest_expansions": linearisations},
         offsets=offsets, body_vertices=naked,
         seconds=time.perf_counter() - start, stage_seconds=stage_seconds)
 

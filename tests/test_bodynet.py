@@ -103,6 +103,23 @@ def test_body_field_of_a_sphere():
     assert (np.einsum("ij,ij->i", normal[near], d[near]) > 0.99).all()
 
 
+def test_body_field_columns_read_what_the_full_grid_holds():
+    v, f = _icosphere(0.3, subdivisions=4)
+    full = BodyField(v, f, spacing=0.02)
+    # Queries only in a thin strip x in [0.05, 0.08]: its columns, grown, are computed.
+    strip = lambda xy: (xy[:, 0] >= 0.05 - 0.01) & (xy[:, 0] <= 0.08 + 0.01)  # noqa: E731
+    part = BodyField(v, f, spacing=0.02, columns=strip)
+    assert part.computed < 0.6 and np.isnan(part.sdf).any()
+    rng = np.random.default_rng(2)
+    q = np.column_stack((rng.uniform(0.05, 0.08, 400), rng.uniform(-0.5, 0.5, 400),
+                         rng.uniform(-0.5, 0.5, 400)))
+    beyond = np.column_stack((np.full(50, 0.06), rng.uniform(0.45, 0.9, 50),
+                              rng.uniform(-0.3, 0.3, 50)))  # beyond the grid: its sides
+    for points in (q, beyond):
+        for a, b in zip(full.query(points), part.query(points)):
+            np.testing.assert_array_equal(a, b)
+
+
 class _OffsetBody:
     """An analytic 'network': inside where the body's signed distance is below 2 cm."""
 

@@ -255,27 +255,96 @@ class SampledBody:
 
         return apply_linear_blendshape(self.template, self.blendshapes, coeffs)
 
-    def __call__(self, phenotypes: torch.Tensor, pose: torch.Tensor) -> BodyOutput:
-        """Like :meth:`BodyModel.forward`, ``vertices`` (B, S, 3) being the sampled ones."""
-        from anny.skinning.skinning import dense_linear_blend_skinning
-
+    def rest(self, phenotypes: torch.Tensor) -> RestState:
+        """(B, 6) phenotypes in [0, 1] (:data:`PHENOTYPES` order) -> the rest state of the
+        sampled vertices, the bones and the keypoints' per-bone rows (anny frame)."""
         a = self.anny
-        pose, phen, local, facial = a.get_tensor_inputs(
-            pose, {name: phenotypes[:, i] for i, name in enumerate(PHENOTYPES)}, None, None)
+        phen = a._parse_parameter_kwargs(
+            {name: phenotypes[:, i] for i, name in enumerate(PHENOTYPES)},
+            a.phenotype_labels, 0.5, "phenotype_kwargs")
+        local = a._parse_parameter_kwargs(None, a.local_change_labels, 0.0, "local_changes_kwargs")
+        facial = a._parse_parameter_kwargs(None, a.facial_action_labels, 0.0, "facial_actions")
         coeffs = a._get_phenotype_blendshape_coefficients(phen, local, facial)
         rest = a.get_rest_model(coeffs)  # its rest_vertices: the sampled ones (see __init__)
-        transforms, bone_poses = a.get_bone_transforms(pose, rest["rest_bone_poses"])
-        vertices = dense_linear_blend_skinning(rest["rest_vertices"], self.weights, transforms)
         points = self.kp_template[None] + (coeffs @ self.kp_blend).reshape(
             -1, *self.kp_template.shape)  # a plain product: einsum would copy the table
+        return RestState(rest["rest_vertices"], rest["rest_bone_poses"], points)
+
+    def linearised(self, phenotypes: torch.Tensor, step: float = 1e-3) -> "LinearRest":
+        """The rest state as an affine function of the phenotypes about ``phenotypes`` (1, 6):
+        :class:`LinearRest`, from forward differences of one batched :meth:`rest` (7 rows).
+
+        Its value at ``phenotypes`` is the rest state there (to float rounding); away from it the error is second order in the
+        change (rotations of the rest bones are not exactly orthonormal), except across
+        anny's anchor phenotypes, where its piecewise-linear blend-shape weights bend and
+        the error is first order in the distance past the anchor. The fit's steps
+        use it between re-linearisations (``FitConfig.shape_relinearise``); every returned
+        body is evaluated exactly."""
+        with torch.no_grad():
+            p0 = phenotypes.detach().reshape(1, len(PHENOTYPES))
+            # Step towards the middle of [0, 1], so that no row leaves the phenotype range.
+            h = torch.where(p0[0] < 0.5, step, -step)
+            batch = torch.cat((p0, p0 + torch.diag(h)))
+            r = self.rest(batch)
+
+        def jac(x: torch.Tensor) -> torch.Tensor:  # (7, ...) -> (6, prod(...)) per unit change
+            return ((x[1:] - x[:1]).reshape(len(h), -1) / h[:, None]).contiguous()
+
+        return LinearRest(p0, RestState(r.vertices[:1], r.bone_poses[:1], r.keypoint_rows[:1]),
+                          (jac(r.vertices), jac(r.bone_poses), jac(r.keypoint_rows)))
+
+    def posed(self, rest: RestState, pose: torch.Tensor) -> BodyOutput:
+        """A rest state (batch B) posed by ``pose`` ((B, J, 4, 4) local deltas, anny's): the
+        sampled vertices (B, S, 3), bones and keypoints in the world frame."""
+        from anny.skinning.skinning import dense_linear_blend_skinning
+
+        transforms, bone_poses = self.anny.get_bone_transforms(pose, rest.bone_poses)
+        vertices = dense_linear_blend_skinning(rest.vertices, self.weights, transforms)
+        points = rest.keypoint_rows
         keypoints = (torch.einsum("bjde,bkje->bkd", transforms[:, :, :3, :3], points)
                      + torch.einsum("kj,bjd->bkd", self.kp_mass, transforms[:, :, :3, 3]))
         return BodyOutput(
             vertices=anny_to_world_points(vertices),
             bone_transforms=anny_to_world_transforms(bone_poses),
-            rest_bone_transforms=anny_to_world_transforms(rest["rest_bone_poses"]),
+            rest_bone_transforms=anny_to_world_transforms(rest.bone_poses),
             keypoints=anny_to_world_points(keypoints),
         )
+
+    def __call__(self, phenotypes: torch.Tensor, pose: torch.Tensor) -> BodyOutput:
+        """Like :meth:`BodyModel.forward`, ``vertices`` (B, S, 3) being the sampled ones."""
+        return self.posed(self.rest(phenotypes), pose)
+
+
+@dataclass(frozen=True)
+class RestState:
+    """The body in its rest pose for some phenotypes (anny frame, batch B).
+
+    Attributes:
+        vertices: (B, S, 3) rest positions of the sampled vertices, metres.
+        bone_poses: (B, J, 4, 4) bone-local -> model frames of the rest bones.
+        keypoint_rows: (B, K, J, 3) each keypoint's per-bone blend of the rest vertices
+            (:attr:`BodyModel.keypoint_tables`).
+    """
+
+    vertices: torch.Tensor
+    bone_poses: torch.Tensor
+    keypoint_rows: torch.Tensor
+
+
+@dataclass(frozen=True)
+class LinearRest:
+    """:meth:`SampledBody.linearised`: the rest state at ``origin`` (1, 6) and its derivatives,
+    ``jacobians`` (6, n) per field of :class:`RestState` (flattened)."""
+
+    origin: torch.Tensor
+    value: RestState
+    jacobians: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+    def __call__(self, phenotypes: torch.Tensor) -> RestState:
+        """(1, 6) phenotypes -> the first-order rest state there (differentiable)."""
+        d = phenotypes - self.origin  # (1, 6)
+        fields = (self.value.vertices, self.value.bone_poses, self.value.keypoint_rows)
+        return RestState(*(x + (d @ j).reshape(x.shape) for x, j in zip(fields, self.jacobians)))
 
 
 @functools.lru_cache(maxsize=1)

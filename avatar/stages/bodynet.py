@@ -32,6 +32,9 @@ from avatar.registry import available, checked_file, entry, onnx_session
 SDF_RANGE_M = 0.15
 #: Body-SDF grid spacing, metres.
 SDF_SPACING_M = 0.015
+#: Grid cells around a query that :class:`BodyField` reads: the trilinear cell's corners and
+#: their neighbours for the gradient.
+STENCIL_CELLS = 2
 #: Margin of the extraction volume (and of training's uniform points) around the body's depth,
 #: metres.
 DEPTH_MARGIN_M = 0.3
@@ -129,13 +132,23 @@ class BodyField:
     normalised gradient of that grid. Outside the grid the distance grows with the distance
     to the grid's box. One grid costs ~0.5 s for an adult; a query ~0.3 µs.
 
+    With ``columns``, only the grid's columns along the view (world z) that queries can reach
+    are computed: those whose (x, y) node ``columns`` accepts, grown by :data:`STENCIL_CELLS`
+    cells (a query reads the nodes of its cell and their neighbours, the gradient's
+    differences: all within two cells of its nearest node), and the columns along the grid's
+    sides (where queries beyond the grid are read). A query whose nearest node ``columns``
+    accepts reads exactly what the full grid holds; the other columns hold NaN, so that a read
+    of them shows.
+
     Args:
         vertices: (V, 3) world metres; faces: (F, 3) int (a closed surface).
         spacing: grid spacing, metres; margin: grid padding around the body, metres.
+        columns: None (every column), or a function of (N, 2) world x, y (metres) of grid
+            nodes -> (N,) bool: True where a query may have that node as its nearest.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, spacing: float = SDF_SPACING_M,
-                 margin: float = 0.1):
+                 margin: float = 0.1, columns=None):
         import igl
 
         v = np.ascontiguousarray(vertices, np.float64)
@@ -145,9 +158,27 @@ class BodyField:
         self.spacing = float(spacing)
         self.shape = tuple(int(np.ceil((hi[i] - self.lo[i]) / spacing)) + 1 for i in range(3))
         axes = [self.lo[i] + spacing * np.arange(self.shape[i]) for i in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        sd = igl.signed_distance(grid, v, f, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
-        self.sdf = np.asarray(sd, np.float32).reshape(self.shape)
+        if columns is None:
+            keep = np.ones(self.shape[:2], bool)
+        else:
+            xy = np.stack(np.meshgrid(axes[0], axes[1], indexing="ij"), axis=-1).reshape(-1, 2)
+            keep = np.asarray(columns(xy), bool).reshape(self.shape[:2])
+            grow = 2 * STENCIL_CELLS + 1
+            keep = cv2.dilate(keep.astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
+            side = STENCIL_CELLS + 1
+            keep[:side], keep[-side:], keep[:, :side], keep[:, -side:] = True, True, True, True
+        ix, iy = np.nonzero(keep)
+        grid = np.empty((len(ix), self.shape[2], 3))
+        grid[..., 0] = axes[0][ix, None]
+        grid[..., 1] = axes[1][iy, None]
+        grid[..., 2] = axes[2][None, :]
+        sdf = np.full(self.shape, np.nan, np.float32)
+        if len(ix):
+            sd = igl.signed_distance(grid.reshape(-1, 3), v, f,
+                                     igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
+            sdf[ix, iy] = np.asarray(sd, np.float32).reshape(len(ix), self.shape[2])
+        self.sdf = sdf
+        self.computed = float(keep.mean())  #: the share of the grid's columns computed
         self.grad = np.stack(np.gradient(self.sdf, spacing), axis=-1).astype(np.float32)
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -418,7 +449,43 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     feats = network.encode(image)
     seconds["encode"] = time.perf_counter() - t
     t = time.perf_counter()
-    field_ = BodyField(body_vertices, body_faces)
+    s = norm.frame.size
+    f = norm.frame
+    photo_h, photo_w = mask.shape
+    crop_mask = crop_image(mask.astype(np.uint8) * 255, f) > 64
+    grow = 2 * int(config.mask_margin_px) + 1
+    crop_mask = cv2.dilate(crop_mask.astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
+
+    def who_asks(q: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) crop points -> (in the photo, asked of the network) (N,) bool each: the
+        points of the photo, and of those (config.skip_outside_mask) only the crop's points
+        in ``region``, the dilated silhouette."""
+        u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
+        in_photo = (u >= 0) & (u < photo_w) & (v >= 0) & (v < photo_h)
+        ask = in_photo
+        if config.skip_outside_mask:
+            px = np.clip(((q[:, :2] + 1.0) * 0.5 * s).astype(np.int64), 0, s - 1)
+            in_crop = (np.abs(q[:, 0]) < 1) & (np.abs(q[:, 1]) < 1)
+            ask = ask & in_crop & region[px[:, 1], px[:, 0]]
+        return in_photo, ask
+
+    columns = None
+    if config.skip_outside_mask:
+        # The body field's columns that a query may have nearest: the asked points' region
+        # grown by half a field cell (and a pixel of rounding), and all beyond the photo.
+        half_px = int(math.ceil(0.5 * SDF_SPACING_M * norm.scale * s / (2.0 * f.half))) + 1
+        k = 2 * half_px + 1
+        reach = cv2.dilate(crop_mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        margin = half_px * 2.0 / s  # crop units
+
+        def columns(xy: np.ndarray) -> np.ndarray:
+            q = norm.to_crop(np.column_stack((xy, np.zeros(len(xy)))))
+            in_photo, ask = who_asks(q, reach)
+            u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
+            pad = margin * f.half  # photo pixels
+            near_edge = (u < pad) | (u >= photo_w - pad) | (v < pad) | (v >= photo_h - pad)
+            return ask | ~in_photo | near_edge
+    field_ = BodyField(body_vertices, body_faces, columns=columns)
     reach = None
     if limb_groups is not None and config.garment_reach:
         reach = GarmentReach(body_vertices, limb_groups)
@@ -436,28 +503,16 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     levels = max(0, int(round(math.log2(max(res // coarse, 1)))))
     coarse_h = h * 2 ** levels
     cells = tuple(int(math.ceil((hi[i] - lo[i]) / coarse_h)) for i in range(3))
-    s = norm.frame.size
-    crop_mask = crop_image(mask.astype(np.uint8) * 255, norm.frame) > 64
-    grow = 2 * int(config.mask_margin_px) + 1
-    crop_mask = cv2.dilate(crop_mask.astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
-    photo_h, photo_w = mask.shape
-    f = norm.frame
     # Beyond the photo's edges the image says nothing: the fitted body stands in there.
     body_logit_per_m = 40.0
 
     def evaluate(idx: np.ndarray) -> np.ndarray:
         q = lo + idx * h
         out = np.full(len(q), OUTSIDE_LOGIT, np.float32)
-        u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
-        in_photo = (u >= 0) & (u < photo_w) & (v >= 0) & (v < photo_h)
+        in_photo, ask = who_asks(q, crop_mask)
         if (~in_photo).any():
             sdf, _ = field_.query(norm.to_world(q[~in_photo]))
             out[~in_photo] = np.clip(-body_logit_per_m * sdf, -8, 8)
-        ask = in_photo
-        if config.skip_outside_mask:
-            px = np.clip(((q[:, :2] + 1.0) * 0.5 * s).astype(np.int64), 0, s - 1)
-            in_crop = (np.abs(q[:, 0]) < 1) & (np.abs(q[:, 1]) < 1)
-            ask = ask & in_crop & crop_mask[px[:, 1], px[:, 0]]
         if ask.any():
             qa = q[ask].astype(np.float32)
             wa = norm.to_world(qa)
