@@ -1,4 +1,5 @@
-"""The fits' Adam against torch's: the same numbers, step for step, and no dynamo import."""
+"""The build's runtime plumbing: the fits' Adam against torch's (the same numbers, step for step),
+and no dynamo import."""
 
 import subprocess
 import sys
@@ -53,3 +54,4 @@ def test_the_fits_do_not_import_dynamo():
             "print('torch._dynamo' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
