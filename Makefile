@@ -19,7 +19,8 @@ $(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/p
 	# mediapipe 0.10.21 is the last release with bundled models; --no-deps keeps its GUI
 	# OpenCV and jax out (two cv2 packages overwrite each other)
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.21
-	$(BIN)/python -m avatar.doctor
+	# checks the environment, then makes the body model's one-time cache (about a minute)
+	$(BIN)/python -m avatar.doctor --prepare
 	npm ci --prefix tools/gltf-validator --no-audit --no-fund --loglevel=error
 	# playwright-core drives Debian's Chromium in the viewer's browser test
 	npm ci --prefix tools/browser --no-audit --no-fund --loglevel=error

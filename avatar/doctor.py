@@ -1,7 +1,9 @@
-"""Environment check run by ``make setup`` (``python -m avatar.doctor``).
+"""Environment check run by ``make setup`` (``python -m avatar.doctor [--prepare]``).
 
 Checks what silently breaks the toolkit: a second OpenCV distribution overwriting the first,
-a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch.
+a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch, a roma
+that imports torch's compiler. ``--prepare`` then makes the body model's one-time cache (about
+a minute, once), so that the first build does not.
 """
 
 from __future__ import annotations
@@ -53,6 +55,13 @@ def problems() -> list[str]:
         found.append("mediapipe is not installed: pip install --no-deps mediapipe==0.10.21")
     except ImportError as exc:
         found.append(f"mediapipe does not import ({exc}): check protobuf==4.25.9 and numpy<2")
+    try:
+        roma_version = metadata.version("roma")
+        if roma_version != "1.6":
+            found.append(f"roma {roma_version} is installed; 1.7 and later import torch's compiler "
+                         "when imported (over a second of every build): pip install roma==1.6")
+    except metadata.PackageNotFoundError:
+        found.append("roma (anny's rotations) is not installed: pip install roma==1.6")
     import torch
 
     if torch.version.cuda is not None:
@@ -61,13 +70,37 @@ def problems() -> list[str]:
     return found
 
 
-def main() -> int:
+def prepare() -> None:
+    """Make the body model's one-time cache if it is missing, saying so and what it took."""
+    import time
+
+    from avatar.body.model import BodyModel, cache_dir, cache_ready
+
+    if cache_ready():
+        print(f"doctor: the body model's cache is ready ({cache_dir()})", file=sys.stderr)
+        return
+    print(f"doctor: making the body model's one-time cache in {cache_dir()} (~1.2 GB, about a "
+          "minute)...", file=sys.stderr, flush=True)
+    start = time.perf_counter()
+    BodyModel()
+    print(f"doctor: body model cache made in {time.perf_counter() - start:.0f} s",
+          file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args not in ([], ["--prepare"]):
+        print("usage: python -m avatar.doctor [--prepare]", file=sys.stderr)
+        return 2
     issues = problems()
     for line in issues:
         print(f"doctor: {line}", file=sys.stderr)
-    if not issues:
-        print("doctor: environment OK", file=sys.stderr)
-    return 1 if issues else 0
+    if issues:
+        return 1
+    print("doctor: environment OK", file=sys.stderr)
+    if args == ["--prepare"]:
+        prepare()
+    return 0
 
 
 if __name__ == "__main__":

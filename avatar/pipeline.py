@@ -182,15 +182,21 @@ class _StageClock:
 
 def _load_body_model():
     """The body model, imported and loaded on the caller's thread (torch and anny: ~1.6 s of
-    imports and ~0.3 s of loading on a cold start)."""
+    imports and ~0.3 s of loading on a cold start, about a minute more while anny makes its
+    one-time cache). Returns (model, the report's ``body_model`` entry: whether this build
+    loaded it, the seconds that took, imports included, and whether it made the cache)."""
+    start = time.perf_counter()
     from avatar.body.model import load_body_model
 
-    return load_body_model()
+    loaded = load_body_model.cache_info().currsize == 0
+    model = load_body_model()
+    return model, {"loaded": loaded, "seconds": round(time.perf_counter() - start, 4),
+                   "made_cache": bool(loaded and model.made_cache)}
 
 
 def _detect(photo, config: BuildConfig):
     """Detections of the photo, while the body model loads on a thread. Returns (detections,
-    body model).
+    body model, the report's ``body_model`` entry).
 
     torch is imported on that thread, not here: its imports (Python) overlap with the
     detectors' inference (native code, without the GIL). Nothing on this thread may import
@@ -200,7 +206,7 @@ def _detect(photo, config: BuildConfig):
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avatar-body-model") as loader:
         body_model = loader.submit(_load_body_model)
         detections = get_detector(config.detect).detect(photo.rgb, photo.alpha)
-        return detections, body_model.result()
+        return (detections, *body_model.result())
 
 
 def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESETS["balanced"],
@@ -241,7 +247,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     with clock("load"):
         photo = load_photo(source, config.input)
     with clock("detect"):
-        detections, model = _detect(photo, config)
+        detections, model, body_model_load = _detect(photo, config)
         person = detections.select(config.person)
     from avatar.stages.fit import body_surface, fit_person, translate_fit  # torch: see _detect
     with clock("plan"):
@@ -313,6 +319,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     report = _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion,
                      field, texture, verification, len(skeleton.names))
     report["bust"] = None if bust is None else bust.report()
+    report["body_model"] = body_model_load
     with clock("export"):
         files = encode_outputs(mesh, verification.renders, report, name, config)
     report["timings_s"] = dict(clock.timings, total=clock.total())

@@ -99,3 +99,23 @@ def test_linearised_rest_is_the_rest_at_its_origin_and_first_order_away(body_mod
     p = p0.clone().requires_grad_(True)
     sampled.posed(lin(p), pose).keypoints.sum().backward()
     assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+
+
+def test_cache_ready_reads_this_anny_versions_folder(tmp_path):
+    from anny.models.model_data import CURRENT_DATA_VERSION
+    from anny.paths import get_anny_cache_path, set_anny_cache_path
+
+    from avatar.body.model import cache_ready
+
+    previous = get_anny_cache_path()
+    try:
+        set_anny_cache_path(tmp_path)
+        assert not cache_ready()
+        (tmp_path / f"v{CURRENT_DATA_VERSION - 1}").mkdir()
+        (tmp_path / f"v{CURRENT_DATA_VERSION - 1}" / "build_model_data_0.safetensors").touch()
+        assert not cache_ready()  # an older anny's cache does not count
+        (tmp_path / f"v{CURRENT_DATA_VERSION}").mkdir()
+        (tmp_path / f"v{CURRENT_DATA_VERSION}" / "build_model_data_0.safetensors").touch()
+        assert cache_ready()
+    finally:
+        set_anny_cache_path(previous)

@@ -47,6 +47,8 @@ def test_outputs_and_report(built):
     for name in ("front", "side", "back", "overlay"):
         assert (out / "ryota_renders" / f"{name}.png").is_file()
     assert set(report["timings_s"]) >= {"detect", "body_fit", "texture", "verify", "total"}
+    load = report["body_model"]  # loaded by this build or an earlier one in this process
+    assert set(load) == {"loaded", "seconds", "made_cache"} and not load["made_cache"]
     assert report["config"]["preset"] == "balanced"
     assert not list(out.rglob("*.part"))
 

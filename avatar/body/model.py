@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import functools
 import logging
-import os
 import time
 from dataclasses import dataclass
 
@@ -78,9 +77,13 @@ class BodyModel:
             raise DependencyError(f"the body model package 'anny' cannot be imported ({exc}): "
                                   "run `make setup`") from exc
         start = time.perf_counter()
-        cache = os.environ.get("ANNY_CACHE_DIR", "~/.cache/anny")
-        log.info("loading the Anny body model (first start builds a ~1.2 GB cache in %s, ~1 min)",
-                 cache)
+        #: True when this load made anny's one-time cache (:func:`cache_ready` was False).
+        self.made_cache = not cache_ready()
+        if self.made_cache:
+            log.warning("making the body model's one-time cache (~1.2 GB in %s; about a "
+                        "minute on 2 cores; `make setup` makes it ahead)", cache_dir())
+        else:
+            log.info("loading the Anny body model from its cache in %s", cache_dir())
         # Plain torch skinning: as fast as warp's on a CPU, and no native start-up output.
         model = anny.Anny(skinning_method="lbs").to(dtype=torch.float32)
         self.anny = model
@@ -345,6 +348,22 @@ class LinearRest:
         d = phenotypes - self.origin  # (1, 6)
         fields = (self.value.vertices, self.value.bone_poses, self.value.keypoint_rows)
         return RestState(*(x + (d @ j).reshape(x.shape) for x, j in zip(fields, self.jacobians)))
+
+
+def cache_dir():
+    """The folder of anny's cache (``$ANNY_CACHE_DIR``, default ``~/.cache/anny``)."""
+    from anny.paths import get_anny_cache_path
+
+    return get_anny_cache_path()
+
+
+def cache_ready() -> bool:
+    """Whether anny's one-time cache of this anny version's model data exists (a load then
+    takes ~0.3 s instead of about a minute)."""
+    from anny.models.model_data import CURRENT_DATA_VERSION
+
+    folder = cache_dir() / f"v{CURRENT_DATA_VERSION}"
+    return folder.is_dir() and any(folder.glob("build_model_data_*.safetensors"))
 
 
 @functools.lru_cache(maxsize=1)
