@@ -223,7 +223,7 @@ class GarmentReach:
         self.limit = np.asarray(GARMENT_REACH_M, np.float32)[np.asarray(groups, np.int64)]
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        return self.limit[self.tree.query(np.asarray(points, np.float64))[1]]
+        return self.limit[self.tree.query(np.asarray(points, np.float64), workers=-1)[1]]
 
 
 def body_point_features(field: BodyField, points_world: np.ndarray) -> np.ndarray:

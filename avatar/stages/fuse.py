@@ -200,6 +200,16 @@ class FaceField:
                       & (self.vertices <= self.hi + HEAD_MARGIN), axis=1)
         keep = near[self.faces].all(axis=1)
         self.faces, self.filled = self.faces[keep], self.filled[keep]
+        # A point whose nearest skin vertex is farther than the fade's end (twice the snap
+        # distance) plus the longest skin edge is farther than that from the skin: weight 0,
+        # without its exact closest point.
+        from scipy.spatial import cKDTree
+
+        used = np.unique(face.faces)
+        corners = face.vertices[face.faces]
+        self._skin_tree = cKDTree(face.vertices[used])
+        self._fade_end = 2 * SNAP_DISTANCE + float(np.linalg.norm(
+            corners - np.roll(corners, 1, axis=1), axis=2).max())
         self.points = 0  #: points whose signed distance was asked
         self.seconds = 0.0  #: time spent in calls
 
@@ -212,6 +222,8 @@ class FaceField:
         w = np.zeros(len(p))
         logit = np.zeros(len(p))
         near = np.flatnonzero(np.all((p >= self.lo) & (p <= self.hi), axis=1))
+        if len(near):
+            near = near[self._skin_tree.query(p[near], workers=-1)[0] < self._fade_end]
         if len(near):
             d, _, tri, bary, _ = _on_head(p[near], self.face)
             wn = _near_weight(self.face, d, tri, bary, SNAP_DISTANCE)
