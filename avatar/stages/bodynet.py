@@ -191,6 +191,9 @@ class BodyField:
         t = (c - i0).astype(np.float32)
         sdf = np.zeros(len(p), np.float32)
         grad = np.zeros((len(p), 3), np.float32)
+        _, sy, sz = self.shape
+        base = (i0[:, 0] * sy + i0[:, 1]) * sz + i0[:, 2]  # flat index of the cell's corner 0
+        flat_sdf, flat_grad = self.sdf.reshape(-1), self.grad.reshape(-1, 3)
         for dx in (0, 1):
             wx = t[:, 0] if dx else 1 - t[:, 0]
             for dy in (0, 1):
@@ -198,9 +201,9 @@ class BodyField:
                 for dz in (0, 1):
                     wz = t[:, 2] if dz else 1 - t[:, 2]
                     w = wx * wy * wz
-                    ix, iy, iz = i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz
-                    sdf += w * self.sdf[ix, iy, iz]
-                    grad += w[:, None] * self.grad[ix, iy, iz]
+                    corner = base + ((dx * sy + dy) * sz + dz)
+                    sdf += w * flat_sdf[corner]
+                    grad += w[:, None] * flat_grad[corner]
         normal = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-6)
         return sdf + outside.astype(np.float32), normal
 
