@@ -33,3 +33,37 @@ def test_cube_dilation_and_cell_points_are_scipys_dilations():
     centres = np.zeros((19, 15, 11), bool)
     centres[1::2, 1::2, 1::2] = mask
     np.testing.assert_array_equal(cell_points(mask), ndimage.binary_dilation(centres, cube))
+
+
+def _tetrahedron(points):
+    """A closed, outward tetrahedron on four points (the first three counter-clockwise seen
+    from outside when the fourth lies below them)."""
+    f = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [2, 0, 3]])
+    from avatar.geometry.mesh import signed_volume
+
+    p = np.asarray(points, np.float64)
+    return p, (f if signed_volume(p, f) > 0 else f[:, ::-1].copy())
+
+
+def test_split_nonmanifold_edges_separates_two_solids_sharing_an_edge():
+    from avatar.geometry.grid import split_nonmanifold_edges
+    from avatar.geometry.mesh import mesh_checks
+
+    # Two tetrahedra whose only contact is the edge (0, 0, 0) - (1, 0, 0).
+    a, fa = _tetrahedron([[0, 0, 0], [1, 0, 0], [0.5, 1, 0.2], [0.5, 0.5, 1]])
+    b, fb = _tetrahedron([[0, 0, 0], [1, 0, 0], [0.5, -1, 0.2], [0.5, -0.5, -1]])
+    v = np.concatenate((a, b[2:]))
+    remap = np.array([0, 1, 4, 5])
+    f = np.concatenate((fa, remap[fb]))
+    before = mesh_checks(v, f)
+    assert not before["edge_manifold"] and before["components"] == 1
+    sv, sf = split_nonmanifold_edges(v, f, separation=1e-3)
+    after = mesh_checks(sv, sf)
+    assert after["watertight"] and after["edge_manifold"] and after["components"] == 2
+    assert len(sv) == len(v) + 2  # each end of the shared edge gets one copy
+    moved = np.linalg.norm(sv[len(v):] - v[[0, 1]], axis=1)
+    np.testing.assert_allclose(np.sort(moved), 1e-3, rtol=1e-9)
+    # A surface without such edges comes back as it was.
+    same_v, same_f = split_nonmanifold_edges(a, fa)
+    np.testing.assert_array_equal(same_v, a)
+    np.testing.assert_array_equal(same_f, fa)

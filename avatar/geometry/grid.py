@@ -208,6 +208,71 @@ def collapse_short_edges(vertices, faces, min_length=1e-5, passes=5):
     return v, f
 
 
+def split_nonmanifold_edges(vertices, faces, separation: float = 1e-4):
+    """Separate the sheets that meet at edges of more than two faces.
+
+    Quadric decimation now and then pinches two close sheets of a surface (an arm against
+    the torso) into one edge of four faces. Around each vertex of such an edge, its faces are
+    grouped into fans joined through edges of exactly two faces; every fan but the first gets
+    its own copy of the vertex, moved ``separation`` metres along the fan's mean normal. The
+    sheets then touch without sharing an edge: every edge has two faces again, and the surface
+    stays closed. Where no edge has more than two faces, the input is returned unchanged.
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int64, consistently oriented.
+        separation: how far the copies move apart, metres.
+
+    Returns:
+        (vertices (V', 3) float64, faces (F, 3) int64), V' >= V.
+    """
+    from avatar.geometry.mesh import face_normals
+
+    v, f = np.array(vertices, np.float64), np.array(faces, np.int64)
+    corner_edges = np.stack((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]), axis=1)  # (F, 3, 2)
+    keys = np.sort(corner_edges, axis=2).reshape(-1, 2)
+    edges, inverse, counts = unique_rows(keys, return_inverse=True, return_counts=True)
+    bad = counts > 2
+    if not bad.any():
+        return v, f
+    normals = face_normals(v, f)
+    edge_of = inverse.reshape(-1, 3)  # (F, 3) edge index of each face's edges
+    manifold = counts == 2
+    new_vertices = [v]
+    count = len(v)
+    for vertex in np.unique(edges[bad]):
+        around = np.flatnonzero((f == vertex).any(axis=1))
+        # Union the faces around the vertex that share one of its two-face edges.
+        parent = {int(x): int(x) for x in around}
+
+        def root(x):
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        by_edge: dict[int, int] = {}
+        for face in around:
+            for k in range(3):
+                e = int(edge_of[face, k])
+                if not manifold[e] or vertex not in edges[e]:
+                    continue
+                if e in by_edge:
+                    parent[root(int(face))] = root(by_edge[e])
+                else:
+                    by_edge[e] = int(face)
+        groups: dict[int, list[int]] = {}
+        for face in around:
+            groups.setdefault(root(int(face)), []).append(int(face))
+        for fan in list(groups.values())[1:]:
+            n = normals[fan].sum(axis=0)
+            n /= max(np.linalg.norm(n), 1e-12)
+            new_vertices.append((v[vertex] + separation * n)[None])
+            rows = np.asarray(fan)
+            f[rows] = np.where(f[rows] == vertex, count, f[rows])
+            count += 1
+    return np.concatenate(new_vertices), f
+
+
 def is_clean(vertices, faces) -> bool:
     """One watertight, edge-manifold component with finite vertices."""
     from avatar.geometry.mesh import mesh_checks
@@ -219,8 +284,9 @@ def is_clean(vertices, faces) -> bool:
 def simplify(verts, faces, target_faces: int):
     """Quadric decimation to about ``target_faces``, or None if every try broke the surface.
 
-    Quadric decimation occasionally pinches two nearby sheets into a non-manifold edge;
-    another aggressiveness or target usually avoids it."""
+    Quadric decimation occasionally pinches two nearby sheets into a non-manifold edge: the
+    sheets are separated there (:func:`split_nonmanifold_edges`; tiny pieces held on only by
+    such an edge are dropped), or another aggressiveness or target is tried."""
     import fast_simplification
 
     for agg, factor in ((7.0, 1.0), (3.0, 1.0), (7.0, 0.85)):
@@ -231,6 +297,12 @@ def simplify(verts, faces, target_faces: int):
             continue
         sv, sf = compact(np.asarray(sv, np.float64), largest(sf))
         sv, sf = collapse_short_edges(sv, sf)
+        if is_clean(sv, sf):
+            return sv, sf
+        # Separated, the pinched sheets leave the surface whole; what they held on (4-face
+        # bubbles of decimation) falls away as components of its own.
+        sv, sf = split_nonmanifold_edges(sv, sf)
+        sv, sf = compact(sv, largest(sf))
         if is_clean(sv, sf):
             return sv, sf
     return None
