@@ -19,6 +19,9 @@ $(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/p
 	# mediapipe 0.10.21 is the last release with bundled models; --no-deps keeps its GUI
 	# OpenCV and jax out (two cv2 packages overwrite each other)
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.21
+	# roma 1.6 over the 1.7+ that anny asks for: 1.7+ imports torch's compiler on import (over a
+	# second of every build); 1.6 has every function anny 0.6.2 calls (tests/test_runtime.py)
+	$(BIN)/pip install -q --no-deps roma==1.6
 	# checks the environment, then makes the body model's one-time cache (about a minute)
 	$(BIN)/python -m avatar.doctor --prepare
 	npm ci --prefix tools/gltf-validator --no-audit --no-fund --loglevel=error

@@ -1,8 +1,8 @@
 """Environment check run by ``make setup`` (``python -m avatar.doctor [--prepare]``).
 
 Checks what silently breaks the toolkit: a second OpenCV distribution overwriting the first,
-a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch, a roma
-that imports torch's compiler. ``--prepare`` then makes the body model's one-time cache (about
+a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch; it notes a
+roma that imports torch's compiler (slower, not broken). ``--prepare`` then makes the body model's one-time cache (about
 a minute, once), so that the first build does not.
 """
 
@@ -55,19 +55,24 @@ def problems() -> list[str]:
         found.append("mediapipe is not installed: pip install --no-deps mediapipe==0.10.21")
     except ImportError as exc:
         found.append(f"mediapipe does not import ({exc}): check protobuf==4.25.9 and numpy<2")
-    try:
-        roma_version = metadata.version("roma")
-        if roma_version != "1.6":
-            found.append(f"roma {roma_version} is installed; 1.7 and later import torch's compiler "
-                         "when imported (over a second of every build): pip install roma==1.6")
-    except metadata.PackageNotFoundError:
-        found.append("roma (anny's rotations) is not installed: pip install roma==1.6")
     import torch
 
     if torch.version.cuda is not None:
         found.append(f"torch {torch.__version__} is a CUDA build; the toolkit pins the CPU "
                      "build: pip install torch==2.13.0 (from the machine's wheel folder)")
     return found
+
+
+def notes() -> list[str]:
+    """What works but costs time, as sentences that name the remedy."""
+    try:
+        roma_version = metadata.version("roma")
+    except metadata.PackageNotFoundError:
+        return []  # anny's own requirement; problems() finds the failing import
+    if roma_version != "1.6":
+        return [f"roma {roma_version} imports torch's compiler when imported (1-2 s of every "
+                "build): pip install --no-deps roma==1.6 (make setup does)"]
+    return []
 
 
 def prepare() -> None:
@@ -97,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"doctor: {line}", file=sys.stderr)
     if issues:
         return 1
+    for line in notes():
+        print(f"doctor: note: {line}", file=sys.stderr)
     print("doctor: environment OK", file=sys.stderr)
     if args == ["--prepare"]:
         prepare()
