@@ -1,9 +1,9 @@
 """Environment check run by ``make setup`` (``python -m avatar.doctor [--prepare]``).
 
 Checks what silently breaks the toolkit: a second OpenCV distribution overwriting the first,
-a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch; it notes a
-roma that imports torch's compiler (slower, not broken). ``--prepare`` then makes the body model's one-time cache (about
-a minute, once), so that the first build does not.
+a mediapipe without bundled models, a numpy 2 under mediapipe 0.10.21, a CUDA torch; it notes
+a roma that imports torch's compiler (slower, not broken). ``--prepare`` then makes the body
+model's one-time cache (about a minute, once), so that the first build does not.
 """
 
 from __future__ import annotations

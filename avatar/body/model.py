@@ -277,12 +277,12 @@ class SampledBody:
         """The rest state as an affine function of the phenotypes about ``phenotypes`` (1, 6):
         :class:`LinearRest`, from forward differences of one batched :meth:`rest` (7 rows).
 
-        Its value at ``phenotypes`` is the rest state there (to float rounding); away from it the error is second order in the
-        change (rotations of the rest bones are not exactly orthonormal), except across
-        anny's anchor phenotypes, where its piecewise-linear blend-shape weights bend and
-        the error is first order in the distance past the anchor. The fit's steps
-        use it between re-linearisations (``FitConfig.shape_relinearise``); every returned
-        body is evaluated exactly."""
+        Its value at ``phenotypes`` is the rest state there (to float rounding); away from it
+        the error is second order in the change (rotations of the rest bones are not exactly
+        orthonormal), except across anny's anchor phenotypes, where its piecewise-linear
+        blend-shape weights bend and the error is first order in the distance past the
+        anchor. The fit's steps use it between re-linearisations
+        (``FitConfig.shape_linear_tolerance``); every returned body is evaluated exactly."""
         with torch.no_grad():
             p0 = phenotypes.detach().reshape(1, len(PHENOTYPES))
             # Step towards the middle of [0, 1], so that no row leaves the phenotype range.
@@ -293,8 +293,8 @@ class SampledBody:
         def jac(x: torch.Tensor) -> torch.Tensor:  # (7, ...) -> (6, prod(...)) per unit change
             return ((x[1:] - x[:1]).reshape(len(h), -1) / h[:, None]).contiguous()
 
-        return LinearRest(p0, RestState(r.vertices[:1], r.bone_poses[:1], r.keypoint_rows[:1]),
-                          (jac(r.vertices), jac(r.bone_poses), jac(r.keypoint_rows)))
+        return LinearRest(p0, RestState(*(x[:1] for x in r.fields())),
+                          tuple(jac(x) for x in r.fields()))
 
     def posed(self, rest: RestState, pose: torch.Tensor) -> BodyOutput:
         """A rest state (batch B) posed by ``pose`` ((B, J, 4, 4) local deltas, anny's): the
@@ -333,6 +333,10 @@ class RestState:
     bone_poses: torch.Tensor
     keypoint_rows: torch.Tensor
 
+    def fields(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The three tensors, in attribute order."""
+        return (self.vertices, self.bone_poses, self.keypoint_rows)
+
 
 @dataclass(frozen=True)
 class LinearRest:
@@ -346,8 +350,8 @@ class LinearRest:
     def __call__(self, phenotypes: torch.Tensor) -> RestState:
         """(1, 6) phenotypes -> the first-order rest state there (differentiable)."""
         d = phenotypes - self.origin  # (1, 6)
-        fields = (self.value.vertices, self.value.bone_poses, self.value.keypoint_rows)
-        return RestState(*(x + (d @ j).reshape(x.shape) for x, j in zip(fields, self.jacobians)))
+        return RestState(*(x + (d @ j).reshape(x.shape)
+                           for x, j in zip(self.value.fields(), self.jacobians)))
 
 
 def cache_dir():

@@ -459,35 +459,36 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     grow = 2 * int(config.mask_margin_px) + 1
     crop_mask = cv2.dilate(crop_mask.astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
 
+    def in_photo(q: np.ndarray, pad: float = 0.0) -> np.ndarray:
+        """(N, 3) crop points -> (N,) bool: inside the photo, ``pad`` pixels from its edges."""
+        u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
+        return (u >= pad) & (u < photo_w - pad) & (v >= pad) & (v < photo_h - pad)
+
     def who_asks(q: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) crop points -> (in the photo, asked of the network) (N,) bool each: the
         points of the photo, and of those (config.skip_outside_mask) only the crop's points
         in ``region``, the dilated silhouette."""
-        u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
-        in_photo = (u >= 0) & (u < photo_w) & (v >= 0) & (v < photo_h)
-        ask = in_photo
+        inside = in_photo(q)
+        ask = inside
         if config.skip_outside_mask:
             px = np.clip(((q[:, :2] + 1.0) * 0.5 * s).astype(np.int64), 0, s - 1)
             in_crop = (np.abs(q[:, 0]) < 1) & (np.abs(q[:, 1]) < 1)
             ask = ask & in_crop & region[px[:, 1], px[:, 0]]
-        return in_photo, ask
+        return inside, ask
 
     columns = None
     if config.skip_outside_mask:
         # The body field's columns that a query may have nearest: the asked points' region
-        # grown by half a field cell (and a pixel of rounding), and all beyond the photo.
+        # grown by half a field cell (and a pixel of rounding), and all beyond the photo
+        # shrunk by as much (the queries beyond the photo read the field).
         half_px = int(math.ceil(0.5 * SDF_SPACING_M * norm.scale * s / (2.0 * f.half))) + 1
         k = 2 * half_px + 1
         reach = cv2.dilate(crop_mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        margin = half_px * 2.0 / s  # crop units
+        pad = half_px * 2.0 / s * f.half  # photo pixels
 
         def columns(xy: np.ndarray) -> np.ndarray:
             q = norm.to_crop(np.column_stack((xy, np.zeros(len(xy)))))
-            in_photo, ask = who_asks(q, reach)
-            u, v = f.cx + q[:, 0] * f.half, f.cy + q[:, 1] * f.half
-            pad = margin * f.half  # photo pixels
-            near_edge = (u < pad) | (u >= photo_w - pad) | (v < pad) | (v >= photo_h - pad)
-            return ask | ~in_photo | near_edge
+            return who_asks(q, reach)[1] | ~in_photo(q, pad)
     field_ = BodyField(body_vertices, body_faces, columns=columns)
     reach = None
     if limb_groups is not None and config.garment_reach:
@@ -512,10 +513,10 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     def evaluate(idx: np.ndarray) -> np.ndarray:
         q = lo + idx * h
         out = np.full(len(q), OUTSIDE_LOGIT, np.float32)
-        in_photo, ask = who_asks(q, crop_mask)
-        if (~in_photo).any():
-            sdf, _ = field_.query(norm.to_world(q[~in_photo]))
-            out[~in_photo] = np.clip(-body_logit_per_m * sdf, -8, 8)
+        inside, ask = who_asks(q, crop_mask)
+        if (~inside).any():
+            sdf, _ = field_.query(norm.to_world(q[~inside]))
+            out[~inside] = np.clip(-body_logit_per_m * sdf, -8, 8)
         if ask.any():
             qa = q[ask].astype(np.float32)
             wa = norm.to_world(qa)
