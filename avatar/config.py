@@ -106,6 +106,16 @@ class BodyNetConfig:
     skip_outside_mask: bool = True  #: points outside the (dilated) silhouette are outside, unqueried
     mask_margin_px: int = 3  #: the silhouette grown by this many crop pixels before that test
     garment_reach: bool = True  #: nothing farther out than garments reach (GARMENT_REACH_M)
+    #: the network's logit is lowered by this much per metre that a point lies farther than
+    #: ``body_prior_free_m`` outside the fitted body (0: off): far from the body only a confident
+    #: network keeps surface there
+    body_prior_per_m: float = 0.0
+    body_prior_free_m: float = 0.03  #: metres outside the body where the network alone decides
+    #: ... or this share of the garment reach of the nearest limb (GARMENT_REACH_M), if more
+    #: (skirts and long hair reach far from the legs and the head; sleeves do not)
+    body_prior_reach_share: float = 0.0
+    #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes
+    smooth_cells: float = 0.0
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 
@@ -286,6 +296,46 @@ def preset(name: str, **overrides) -> BuildConfig:
     if unknown:
         raise ConfigError(f"unknown config field(s) {sorted(unknown)}: known are {sorted(names)}")
     return dataclasses.replace(PRESETS[name], **overrides)
+
+
+def with_settings(config: BuildConfig, settings) -> BuildConfig:
+    """``config`` with ``SECTION.FIELD=VALUE`` settings applied (ablations, evaluations).
+
+    Values are read as the field's type (``bool``: true/false/1/0; numbers; strings).
+
+    Raises:
+        ConfigError: a setting not of that form, an unknown section or field, or a value that
+            does not parse as the field's type.
+    """
+    for setting in settings:
+        key, sep, text = str(setting).partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"setting {setting!r} is not SECTION.FIELD=VALUE "
+                              "(e.g. body_network.smooth_cells=1.0)")
+        sub = getattr(config, section, None)
+        if not dataclasses.is_dataclass(sub):
+            raise ConfigError(f"setting {setting!r}: no config section {section!r}")
+        fields = {f.name: f for f in dataclasses.fields(sub)}
+        if name not in fields:
+            raise ConfigError(f"setting {setting!r}: {section} has no field {name!r}; known are "
+                              f"{sorted(fields)}")
+        current = getattr(sub, name)
+        text = text.strip()
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value = text.lower() in ("true", "1")
+            elif isinstance(current, (int, float)):
+                value = type(current)(float(text) if isinstance(current, float) else int(text))
+            else:
+                value = text
+        except ValueError as exc:
+            raise ConfigError(f"setting {setting!r}: {text!r} is not a "
+                              f"{type(current).__name__}") from exc
+        config = dataclasses.replace(config, **{section: dataclasses.replace(sub, **{name: value})})
+    return config
 
 
 def config_from_dict(data: dict) -> BuildConfig:

@@ -844,6 +844,9 @@ def main(argv=None, builder=None) -> int:
                         help="the exported calibs' ortho_ratio (default ICON's 0.4 at 512 px; "
                         "0.390625 frames the person as this script's own renders do)")
     parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="a configuration setting over the preset (repeatable), e.g. "
+                        "body_network.smooth_cells=1.0")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--mc-resolution", type=int, default=256)
@@ -901,8 +904,15 @@ def main(argv=None, builder=None) -> int:
                    loader_scale=args.loader_scale, references=not args.no_references,
                    texture_fills=fills, sheets=str(out / "sheets") if args.sheets else None)
     (out / "subjects").mkdir(parents=True, exist_ok=True)
-    config = preset(args.preset, render=dataclasses.replace(preset(args.preset).render,
-                                                            enabled=False))
+    from avatar.config import with_settings
+    from avatar.errors import ConfigError
+
+    try:
+        config = with_settings(preset(args.preset, render=dataclasses.replace(
+            preset(args.preset).render, enabled=False)), args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     todo = [sid for sid in ids if not _done(out, args.data, sid, opts)]
     print(f"{len(ids)} subjects, {len(ids) - len(todo)} already done, {len(todo)} to go",
           flush=True)
@@ -928,7 +938,7 @@ def main(argv=None, builder=None) -> int:
     weights = sorted((ROOT / "models").glob("weights/*"))
     provenance = {
         "data": str(args.data), "renders": opts.renders, "views": args.views,
-        "preset": args.preset, "git": git_revision(), "date": time.strftime("%Y-%m-%d"),
+        "preset": args.preset, "settings": list(args.set), "git": git_revision(), "date": time.strftime("%Y-%m-%d"),
         "config_sha256": config_sha256(config),
         "weights": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in weights},
         "python": platform.python_version(),

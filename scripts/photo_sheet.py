@@ -8,7 +8,7 @@ and 90 degrees when the build fitted a face; the texture stage's time and the re
 completed in the JSON.
 
     python scripts/photo_sheet.py OUT.png PHOTO [PHOTO ...] [--preset balanced] [--json OUT.json]
-        [--fills projected,completed]
+        [--fills projected,completed] [--set body_network.smooth_cells=1.5 ...]
 """
 
 from __future__ import annotations
@@ -42,15 +42,15 @@ def _views(mesh, centre, half, yaws, size):
         mesh.vertices[source], faces, views, uv=uv, texture=mesh.texture, encode=False)]
 
 
-def texture_rows(photos, fills, preset_name: str, size: int):
+def texture_rows(photos, fills, preset_name: str, size: int, settings=()):
     """One row per photo and fill: the photo, the avatar from each of :data:`YAWS` and the
     head from :data:`FACE_YAWS`. Returns (rows, summary)."""
     import avatar
-    from avatar.config import preset
+    from avatar.config import preset, with_settings
     from avatar.stages.io import load_image
     from avatar.stages.texture import textured_mesh
 
-    base = preset(preset_name)
+    base = with_settings(preset(preset_name), settings)
     config = dataclasses.replace(base, render=dataclasses.replace(base.render, enabled=False))
     rows, summary = [], {}
     for photo in photos:
@@ -99,17 +99,20 @@ def main() -> int:
     parser.add_argument("--fills", default=None,
                         help="texture fills, comma-separated: a row per photo and fill")
     parser.add_argument("--framing", choices=("auto", "bust", "full"), default="auto")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="a configuration setting over the preset (repeatable)")
     args = parser.parse_args()
     import avatar
-    from avatar.config import preset
+    from avatar.config import preset, with_settings
     from avatar.stages.io import load_image
 
     if args.fills:
         rows, summary = texture_rows(args.photos, [f.strip() for f in args.fills.split(",")
-                                                   if f.strip()], args.preset, args.height)
+                                                   if f.strip()], args.preset, args.height,
+                                    args.set)
         return _write(rows, summary, args)
     rows, summary = [], {}
-    base = preset(args.preset)
+    base = with_settings(preset(args.preset), args.set)
     config = dataclasses.replace(base, render=dataclasses.replace(base.render, level="all"),
                                  plan=dataclasses.replace(base.plan, framing=args.framing))
     for photo in args.photos:

@@ -121,16 +121,20 @@ def test_body_field_columns_read_what_the_full_grid_holds():
 
 
 class _OffsetBody:
-    """An analytic 'network': inside where the body's signed distance is below 2 cm."""
+    """An analytic 'network': inside where the body's signed distance is below ``offset``
+    metres (logit 200 per metre)."""
 
     body_features, input_size = True, 128
+
+    def __init__(self, offset: float = 0.02):
+        self.offset = offset
 
     def encode(self, image):
         assert image.shape == (7, 128, 128) and np.isfinite(image).all()
         return np.zeros((1, 1, 1, 1), np.float32), np.zeros((1, 1, 1, 1), np.float32)
 
     def query(self, feats, points, body):
-        return (-(body[:, 0] * SDF_RANGE_M - 0.02) * 200.0).astype(np.float32)
+        return (-(body[:, 0] * SDF_RANGE_M - self.offset) * 200.0).astype(np.float32)
 
 
 class _Cam:
@@ -159,6 +163,46 @@ def test_reconstruct_body_of_an_analytic_network_gives_the_offset_surface():
                              BodyNetConfig(resolution=128, coarse=32, max_faces=8000, octree=False))
     assert surf.queries * 4 < dense.queries
     assert surf.grid_points == dense.grid_points
+
+
+def test_smoothing_removes_a_thin_sheet_and_keeps_a_ball():
+    from avatar.stages.bodynet import smooth_occupancy
+
+    n, h = 64, 1.0 / 32
+    idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1) * h - 1.0
+    ball = 0.5 - np.linalg.norm(idx, axis=-1)
+    values = np.clip(40.0 * ball, -8, 8).astype(np.float32)
+    sheet = (np.abs(idx[..., 1] - 0.75) < 0.5 * h) & (np.abs(idx[..., 0]) < 0.4)
+    values[sheet] = 2.0  # a fin one cell thick, weakly inside
+    out = smooth_occupancy(values, 1.5)
+    assert out.dtype == np.float32 and out.shape == values.shape
+    assert not (out[sheet] > 0).any()  # the fin is gone
+    inside = out > 0
+    radius = np.linalg.norm(idx[inside], axis=-1).max()
+    assert abs(radius - 0.5) < 2 * h  # the ball keeps its size
+    far = (np.abs(ball) > 0.45) & (np.abs(idx[..., 1] - 0.75) > 0.3)  # far from both: as it was
+    assert (np.sign(out[far]) == np.sign(values[far])).all()
+    same = smooth_occupancy(np.full((8, 8, 8), -8, np.float32), 1.5)
+    np.testing.assert_array_equal(same, -8)  # nothing inside: nothing to filter
+
+
+def test_the_body_prior_keeps_the_surface_near_the_body():
+    v, f = _icosphere(0.4, subdivisions=4)
+    mask = np.zeros((400, 400), bool)
+    yy, xx = np.mgrid[:400, :400]
+    mask[(xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (0.5 * 200) ** 2] = True
+    rgb = np.zeros((400, 400, 3), np.uint8)
+    far = _OffsetBody(0.08)  # a network that puts the surface 8 cm out
+    loose = reconstruct_body(far, rgb, mask, _Cam(), v, f,
+                             BodyNetConfig(resolution=128, coarse=32, max_faces=8000))
+    held = reconstruct_body(far, rgb, mask, _Cam(), v, f,
+                            BodyNetConfig(resolution=128, coarse=32, max_faces=8000,
+                                          body_prior_per_m=400.0, body_prior_free_m=0.03))
+    r_loose = np.median(np.linalg.norm(loose.vertices, axis=1))
+    r_held = np.median(np.linalg.norm(held.vertices, axis=1))
+    assert abs(r_loose - 0.48) < 0.01
+    # logit 200 * (0.08 - d) - 400 * (d - 0.03) = 0 at d = (16 + 12) / 600 = 0.0467
+    assert abs(r_held - 0.4467) < 0.006
 
 
 def test_skin_weight_transfer_on_the_body_itself(body_model):

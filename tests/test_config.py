@@ -84,3 +84,35 @@ def test_to_dict_is_json_serialisable(name):
     assert back["texture"]["size"] == cfg.texture.size
     assert back["export"]["formats"] == list(cfg.export.formats)
     assert set(back) == {f.name for f in dataclasses.fields(BuildConfig)}
+
+
+def test_settings_are_applied_with_the_fields_types():
+    from avatar.config import with_settings
+
+    c = with_settings(preset("balanced"), ["body_network.smooth_cells=1.5",
+                                           "body_network.octree=false", "fit.iterations_full=7"])
+    assert c.body_network.smooth_cells == 1.5 and c.body_network.octree is False
+    assert c.fit.iterations_full == 7 and isinstance(c.fit.iterations_full, int)
+    assert c.texture == preset("balanced").texture
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("smooth_cells=1", "setting 'smooth_cells=1' is not SECTION.FIELD=VALUE "
+                       "(e.g. body_network.smooth_cells=1.0)"),
+    ("nothing.x=1", "setting 'nothing.x=1': no config section 'nothing'"),
+    ("body_network.octree=maybe", "setting 'body_network.octree=maybe': 'maybe' is not a bool"),
+    ("fit.iterations_full=a", "setting 'fit.iterations_full=a': 'a' is not a int"),
+])
+def test_bad_settings_say_what_is_wrong(setting, message):
+    from avatar.config import with_settings
+
+    with pytest.raises(ConfigError) as info:
+        with_settings(preset("balanced"), [setting])
+    assert str(info.value) == message
+
+
+def test_an_unknown_setting_field_lists_the_known_ones():
+    from avatar.config import with_settings
+
+    with pytest.raises(ConfigError, match="body_network has no field 'smoothing'; known are"):
+        with_settings(preset("balanced"), ["body_network.smoothing=1"])

@@ -523,10 +523,23 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             sdf, normal = field_.query(wa)
             body = body_features(sdf, normal) if use_body else None
             logits = network.query(feats, qa, body)
+            free_m = float(config.body_prior_free_m)
+            # The points whose limb's reach matters: those that may lie beyond it, and those
+            # the body prior holds in by a share of it (none nearer than free_m).
+            near = min(GARMENT_REACH_M)
+            if config.body_prior_per_m > 0 and config.body_prior_reach_share > 0:
+                near = min(near, free_m)
+            ask_reach = np.flatnonzero(sdf > near) if reach is not None else np.zeros(0, int)
+            limit = reach(wa[ask_reach]) if len(ask_reach) else np.zeros(0, np.float32)
+            if config.body_prior_per_m > 0:
+                free = np.full(len(qa), free_m, np.float32)
+                if config.body_prior_reach_share > 0 and len(ask_reach):
+                    free[ask_reach] = np.maximum(free_m, config.body_prior_reach_share * limit)
+                logits = logits - np.float32(config.body_prior_per_m) * np.maximum(
+                    sdf - free, 0).astype(np.float32)
             if reach is not None:
                 far = np.zeros(len(qa), bool)
-                out_of = np.flatnonzero(sdf > min(GARMENT_REACH_M))  # the only ones that can be
-                far[out_of] = sdf[out_of] > reach(wa[out_of])
+                far[ask_reach] = sdf[ask_reach] > limit
                 logits = np.where(far, np.minimum(logits, OUTSIDE_LOGIT), logits)
                 counter[1] += int(far.sum())
             out[ask] = logits
@@ -545,7 +558,12 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     if not np.isfinite(grid.values).all():
         raise BodyNetworkError("the body network returned non-finite occupancy: the input "
                                "photo or fit is degenerate")
-    v, faces, simplified, step = _surface(grid.values, lo, h, norm, int(config.max_faces), seconds)
+    values = grid.values
+    if config.smooth_cells > 0:
+        t = time.perf_counter()
+        values = smooth_occupancy(values, float(config.smooth_cells))
+        seconds["smooth"] = time.perf_counter() - t
+    v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
     if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
         raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
                                "component; nothing was written")
@@ -556,6 +574,35 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        levels=grid.levels, resolution=int(round(2.0 / step)),
                        voxel_m=float(voxel),
                        simplified=simplified, seconds=seconds)
+
+
+def smooth_occupancy(values: np.ndarray, sigma: float) -> np.ndarray:
+    """The occupancy grid filtered by a Gaussian of ``sigma`` cells, as logits again.
+
+    The filter runs on the occupancy ``tanh(logit / 2)`` (twice the probability less one, so
+    the surface stays at 0 and saturated logits far out weigh no more than +-1), over the
+    box of cells that can change sign (the surface's cells grown by the filter's reach).
+
+    Args:
+        values: (X, Y, Z) float32 logits (> 0 inside). sigma: grid cells.
+
+    Returns:
+        (X, Y, Z) float32 logits; unchanged beyond the box.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    inside = values > 0
+    if not inside.any() or inside.all():
+        return values
+    reach = int(math.ceil(4.0 * sigma)) + 1
+    where = np.argwhere(inside)
+    box = tuple(slice(max(a - 2 * reach, 0), b + 2 * reach + 1)
+                for a, b in zip(where.min(axis=0), where.max(axis=0)))
+    occupancy = np.tanh(0.5 * values[box].astype(np.float64))
+    occupancy = gaussian_filter(occupancy, sigma, mode="nearest", truncate=4.0)
+    out = values.copy()
+    out[box] = (2.0 * np.arctanh(np.clip(occupancy, -0.9993, 0.9993))).astype(np.float32)
+    return out
 
 
 def _surface(values: np.ndarray, lo: np.ndarray, h: float, norm: Normaliser, max_faces: int,
