@@ -115,8 +115,17 @@ def main() -> int:
     base = with_settings(preset(args.preset), args.set)
     config = dataclasses.replace(base, render=dataclasses.replace(base.render, level="all"),
                                  plan=dataclasses.replace(base.plan, framing=args.framing))
+    import tempfile
+
+    from avatar.eval.metrics import crease_share
+    from avatar.eval.repose import glb_repose_stretch
+
     for photo in args.photos:
-        result = avatar.build(photo, None, config)
+        with tempfile.TemporaryDirectory() as tmp:
+            result = avatar.build(photo, tmp, dataclasses.replace(
+                config, export=dataclasses.replace(config.export, formats=("glb",))),
+                name="avatar")
+            repose = glb_repose_stretch(Path(tmp) / "avatar.glb")
         r = result.report
         rgb = load_image(photo).rgb
         tiles = [rgb] + [result.renders[k] for k in ("overlay", "front", "side", "back",
@@ -124,14 +133,18 @@ def main() -> int:
         row = np.concatenate([_fit(t, args.height) for t in tiles], axis=1)
         iou = r["verify"]["silhouette_iou"]
         net = r.get("body_network")
-        label = (f"{photo.name}: {r['plan']['framing']}, IoU {iou:.3f}, "
+        creases = crease_share(result.mesh.vertices, result.mesh.faces)["share"]
+        label = (f"{photo.name}: {r['plan']['framing']}, IoU {iou:.3f}, creases "
+                 f"{100 * creases:.1f}%, re-pose >2x {100 * repose['worst']['over_2x']:.2f}%, "
                  f"{'body network' if net else 'fitted body'}, {r['mesh']['faces']} faces, "
                  f"{r['timings_s']['total']:.1f} s")
         cv2.putText(row, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
         rows.append(row)
         summary[photo.name] = {"framing": r["plan"]["framing"], "silhouette_iou": iou,
                                "body_network": net, "mesh": r["mesh"],
-                               "keypoints": r["verify"]["keypoints"], "timings_s": r["timings_s"]}
+                               "keypoints": r["verify"]["keypoints"], "timings_s": r["timings_s"],
+                               "creases_60": creases,
+                               "repose_worst": repose["worst"]}
         print(label, flush=True)
     return _write(rows, summary, args)
 
