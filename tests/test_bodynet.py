@@ -182,6 +182,14 @@ def test_smoothing_removes_a_thin_sheet_and_keeps_a_ball():
     assert abs(radius - 0.5) < 2 * h  # the ball keeps its size
     far = (np.abs(ball) > 0.45) & (np.abs(idx[..., 1] - 0.75) > 0.3)  # far from both: as it was
     assert (np.sign(out[far]) == np.sign(values[far])).all()
+    # A network unsure just inside its surface (logit +0.2) and sure outside (-3): the filter
+    # alone shrinks the ball; keeping the volume does not.
+    shy = np.where(ball > 0, np.minimum(0.2 + 40.0 * ball, 8), -3.0).astype(np.float32)
+    r0 = (3 * (shy > 0).sum() * h ** 3 / (4 * np.pi)) ** (1 / 3)
+    for keep, low, high in ((True, -0.2 * h, 0.2 * h), (False, -3 * h, -0.3 * h)):
+        r = (3 * (smooth_occupancy(shy, 1.5, keep_volume=keep) > 0).sum() * h ** 3
+             / (4 * np.pi)) ** (1 / 3)
+        assert low < r - r0 < high, (keep, (r - r0) / h)
     same = smooth_occupancy(np.full((8, 8, 8), -8, np.float32), 1.5)
     np.testing.assert_array_equal(same, -8)  # nothing inside: nothing to filter
 

@@ -687,12 +687,15 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        simplified=simplified, seconds=seconds)
 
 
-def smooth_occupancy(values: np.ndarray, sigma: float) -> np.ndarray:
+def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = True) -> np.ndarray:
     """The occupancy grid filtered by a Gaussian of ``sigma`` cells, as logits again.
 
     The filter runs on the occupancy ``tanh(logit / 2)`` (twice the probability less one, so
     the surface stays at 0 and saturated logits far out weigh no more than +-1), over the
     box of cells that can change sign (the surface's cells grown by the filter's reach).
+
+    With ``keep_volume``, the surface is then the level of the filtered occupancy that holds
+    as many inside cells as before (bounded to +-0.5 in occupancy), not its zero.
 
     Args:
         values: (X, Y, Z) float32 logits (> 0 inside). sigma: grid cells.
@@ -710,9 +713,18 @@ def smooth_occupancy(values: np.ndarray, sigma: float) -> np.ndarray:
     box = tuple(slice(max(a - 2 * reach, 0), b + 2 * reach + 1)
                 for a, b in zip(where.min(axis=0), where.max(axis=0)))
     occupancy = np.tanh(0.5 * values[box].astype(np.float64))
-    occupancy = gaussian_filter(occupancy, sigma, mode="nearest", truncate=4.0)
+    smoothed = gaussian_filter(occupancy, sigma, mode="nearest", truncate=4.0)
+    if keep_volume:
+        # The network is less sure just inside its surface than just outside (logits of
+        # about +0.2 against -0.2 to -3 within two cells), so the filter alone moves the
+        # surface inwards (ryota: 2.8 mm median at 1.5 cells). The level that keeps the
+        # inside's volume puts it back; what thin fins held spreads over the whole surface.
+        n_inside = int((occupancy > 0).sum())
+        flat = smoothed.ravel()
+        level = np.partition(flat, flat.size - n_inside)[flat.size - n_inside]
+        smoothed = smoothed - min(max(level, -0.5), 0.5)
     out = values.copy()
-    out[box] = (2.0 * np.arctanh(np.clip(occupancy, -0.9993, 0.9993))).astype(np.float32)
+    out[box] = (2.0 * np.arctanh(np.clip(smoothed, -0.9993, 0.9993))).astype(np.float32)
     return out
 
 
