@@ -237,11 +237,12 @@ LIMB_PAIRS = ((2, 1), (3, 1), (2, 4), (3, 5), (4, 5))
 class LimbGaps:
     """Where clothing lies between two limbs of the fitted body that it must not join.
 
-    A point outside the naked body lies on the gap between limbs ``a`` and ``b`` (a pair of
-    :data:`LIMB_PAIRS`) when the nearest points of both are within ``reach``, lie on opposite
-    sides of it (the directions to them over 90 degrees apart: an arm by the side and the hip,
-    not the top of the shoulder, where both lie below the point), and are about as far from
-    it: ``|d_a - d_b| < width``. That is
+    A point outside the naked body lies on the gap between its nearest limb ``a`` and a limb
+    ``b`` that ``a`` pairs with in :data:`LIMB_PAIRS` (not between two limbs farther than a
+    third: the hip's clothing is the torso's) when the nearest points of both are within
+    ``reach``, lie on opposite sides of it (the directions to them over 90 degrees apart: an
+    arm by the side and the hip, not the top of the shoulder, where both lie below the point),
+    and are about as far from it: ``d_b - d_a < width``. That is
     a sheet ``width`` thick halfway between the two limbs; the surface carved along it parts
     the limbs, and re-posing one pulls no web from the other. The naked body itself is never
     carved, so the limbs stay joined where the body joins them.
@@ -263,14 +264,17 @@ class LimbGaps:
         v = np.asarray(vertices, np.float64)
         f = np.asarray(faces, np.int64)
         g = np.asarray(groups, np.int64)
-        # Each limb's surface sampled ~5 mm apart: its vertices and four points per face.
-        bary = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4]], np.float64)
+        # Each limb's surface sampled ~6 mm apart: its vertices and face centres.
+        bary = np.array([[1, 1, 1]], np.float64)
         bary /= bary.sum(axis=1, keepdims=True)
         pts = np.concatenate([v, np.einsum("kc,fcd->kfd", bary, v[f]).reshape(-1, 3)])
         labels = np.concatenate([g, np.tile(g[f[:, 0]], len(bary))])
-        used = {k for pair in LIMB_PAIRS for k in pair}
-        self.points = {k: pts[labels == k] for k in used if (labels == k).sum() > 10}
-        self.trees = {k: cKDTree(p) for k, p in self.points.items()}
+        used = np.isin(labels, [k for pair in LIMB_PAIRS for k in pair])
+        self.samples, self.labels = pts[used], labels[used]
+        self.tree = cKDTree(self.samples)  # every limb: the nearest limb of a point
+        self.points = {int(k): self.samples[self.labels == k] for k in np.unique(self.labels)
+                       if (self.labels == k).sum() > 10}
+        self.trees = {k: cKDTree(q) for k, q in self.points.items()}  # each limb alone
         self.width, self.reach, self.opposite = float(width), float(reach), float(opposite)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
@@ -279,23 +283,29 @@ class LimbGaps:
         out = np.zeros(len(p), bool)
         if not len(p):
             return out
-        near = {}
-        for k, tree in self.trees.items():
-            d, i = tree.query(p, distance_upper_bound=self.reach, workers=-1)
-            near[k] = (d, np.minimum(i, len(self.points[k]) - 1))
+        # The nearest limb first (one query); then only the limbs it pairs with, and only as
+        # far as that limb's distance plus the gap's width.
+        d1, i1 = self.tree.query(p, distance_upper_bound=self.reach, workers=-1)
+        found = np.isfinite(d1)
+        g1 = np.full(len(p), -1, np.int64)
+        g1[found] = self.labels[i1[found]]
         for a, b in LIMB_PAIRS:
-            if a not in near or b not in near:
-                continue
-            (da, ia), (db, ib) = near[a], near[b]
-            both = np.flatnonzero(np.isfinite(da) & np.isfinite(db))
-            both = both[np.abs(da[both] - db[both]) < self.width]
-            if not len(both):
-                continue
-            to_a = self.points[a][ia[both]] - p[both]
-            to_b = self.points[b][ib[both]] - p[both]
-            cos = (to_a * to_b).sum(axis=1) / np.maximum(
-                np.linalg.norm(to_a, axis=1) * np.linalg.norm(to_b, axis=1), 1e-12)
-            out[both[cos < self.opposite]] = True
+            for own, other in ((a, b), (b, a)):
+                sub = np.flatnonzero(g1 == own)
+                if not len(sub) or other not in self.trees:
+                    continue
+                bound = min(self.reach, float(d1[sub].max()) + self.width)
+                d2, i2 = self.trees[other].query(p[sub], distance_upper_bound=bound, workers=-1)
+                near = np.isfinite(d2)
+                near[near] = d2[near] - d1[sub[near]] < self.width
+                sub, i2 = sub[near], i2[near]
+                if not len(sub):
+                    continue
+                to_own = self.samples[i1[sub]] - p[sub]
+                to_other = self.points[other][i2] - p[sub]
+                cos = (to_own * to_other).sum(axis=1) / np.maximum(
+                    np.linalg.norm(to_own, axis=1) * np.linalg.norm(to_other, axis=1), 1e-12)
+                out[sub[cos < self.opposite]] = True
         return out
 
 
