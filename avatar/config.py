@@ -116,9 +116,6 @@ class BodyNetConfig:
     body_prior_reach_share: float = 0.0
     #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes
     smooth_cells: float = 0.0
-    #: keep a gap (this many grid cells wide; 0: off) where clothing would join two limbs of the
-    #: fitted body (an arm against the torso, the legs), so each can be re-posed alone
-    limb_gap_cells: float = 0.0
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 

@@ -213,67 +213,6 @@ def test_the_body_prior_keeps_the_surface_near_the_body():
     assert abs(r_held - 0.4467) < 0.006
 
 
-def _two_limbs():
-    """An 'arm' (group 2) and a 'torso' (group 1): upright cylinders of radius 5 cm, axes at
-    x = +-0.1 m, y in [-0.3, 0.3]."""
-    import trimesh
-
-    parts = []
-    for x in (0.1, -0.1):
-        c = trimesh.creation.cylinder(radius=0.05, height=0.6, sections=48)
-        c.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
-        c.apply_translation([x, 0.0, 0.0])
-        c = c.subdivide().subdivide()
-        parts.append(c)
-    v = np.concatenate([p.vertices for p in parts])
-    f = np.concatenate([parts[0].faces, parts[1].faces + len(parts[0].vertices)])
-    groups = np.concatenate([np.full(len(parts[0].vertices), 2),
-                             np.full(len(parts[1].vertices), 1)]).astype(np.int8)
-    return v, f, groups
-
-
-def test_limb_gaps_lie_halfway_between_two_limbs_and_not_above_them():
-    from avatar.stages.bodynet import LimbGaps
-
-    v, f, groups = _two_limbs()
-    gaps = LimbGaps(v, f, groups, width=0.01)
-    points = np.array([[0.0, 0.0, 0.0],     # halfway: on the gap
-                       [0.003, 0.1, 0.02],  # within half the width of halfway
-                       [0.03, 0.0, 0.0],    # 3 cm off halfway: nearer the arm
-                       [0.0, 0.40, 0.0],    # above both limbs: both nearest points below
-                       [0.0, 0.0, 0.2]])    # beyond reach of both
-    np.testing.assert_array_equal(gaps(points), [True, True, False, False, False])
-    lone = LimbGaps(v[groups == 2], f[:len(f) // 2], groups[groups == 2], width=0.01)
-    assert not lone(points).any()  # one limb alone has no gap
-
-
-def test_carving_parts_clothing_that_joins_two_limbs():
-    from avatar.stages.bodynet import LimbGaps, carve_limb_gaps
-
-    v, f, groups = _two_limbs()
-    field_ = BodyField(v, f, spacing=0.01)
-    norm = Normaliser(scale=100.0, cam_cx=50.0, cam_cy=50.0,
-                      frame=CropFrame(cx=50.0, cy=50.0, half=50.0, size=100), z_ref=0.0)
-    h = 0.01  # crop units: 1 cm cells
-    lo = np.array([-0.3, -0.5, -0.2])
-    shape = (61, 101, 41)
-    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
-    world = norm.to_world((lo + idx.reshape(-1, 3) * h))
-    sdf, _ = field_.query(world)
-    values = np.clip(-200.0 * (sdf - 0.06), -8, 8).astype(np.float32).reshape(shape)
-    assert values[30, 50, 20] > 0  # clothing 6 cm out joins the limbs halfway between them
-    carved, n = carve_limb_gaps(values, lo, h, norm, field_,
-                                LimbGaps(v, f, groups, width=0.02))
-    assert n > 0 and carved.dtype == np.float32
-    assert (carved[30, 25:76, 15:26] < 0).all()  # the plane x = 0 between them: outside
-    inside_body = (sdf.reshape(shape) < 0)
-    np.testing.assert_array_equal(carved[inside_body], values[inside_body])
-    assert (carved[values <= 0] == values[values <= 0]).all()
-    from scipy.ndimage import label
-
-    assert label(values > 0)[1] == 1 and label(carved > 0)[1] == 2  # one piece, then two
-
-
 def test_skin_weight_transfer_on_the_body_itself(body_model):
     m = body_model
     phen = torch.full((1, 6), 0.5)

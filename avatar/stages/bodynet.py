@@ -229,115 +229,6 @@ class GarmentReach:
         return self.limit[self.tree.query(np.asarray(points, np.float64), workers=-1)[1]]
 
 
-#: Pairs of limb groups (:data:`avatar.body.model.LIMB_GROUPS` indices) that clothing must not
-#: join: each arm and the torso, each arm and its leg (a hand on the thigh), the two legs.
-LIMB_PAIRS = ((2, 1), (3, 1), (2, 4), (3, 5), (4, 5))
-
-
-class LimbGaps:
-    """Where clothing lies between two limbs of the fitted body that it must not join.
-
-    A point outside the naked body lies on the gap between its nearest limb ``a`` and a limb
-    ``b`` that ``a`` pairs with in :data:`LIMB_PAIRS` (not between two limbs farther than a
-    third: the hip's clothing is the torso's) when the nearest points of both are within
-    ``reach``, lie on opposite sides of it (the directions to them over 90 degrees apart: an
-    arm by the side and the hip, not the top of the shoulder, where both lie below the point),
-    and are about as far from it: ``d_b - d_a < width``. That is
-    a sheet ``width`` thick halfway between the two limbs; the surface carved along it parts
-    the limbs, and re-posing one pulls no web from the other. The naked body itself is never
-    carved, so the limbs stay joined where the body joins them.
-
-    Args:
-        vertices: (V, 3) world metres, the fitted naked body; faces: (F, 3).
-        groups: (V,) limb group per vertex (:attr:`avatar.body.model.BodyModel.limb_groups`).
-        width: metres, the gap's width in distance difference (about the sheet's thickness).
-        reach: metres; limbs farther than this from a point do not count.
-        opposite: the cosine below which the two directions count as opposite sides (0 was
-            chosen on ryota: at -0.5 the gap stopped short of the clothing's surface and left a
-            bridge).
-    """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, groups: np.ndarray,
-                 width: float, reach: float = 0.12, opposite: float = 0.0):
-        from scipy.spatial import cKDTree
-
-        v = np.asarray(vertices, np.float64)
-        f = np.asarray(faces, np.int64)
-        g = np.asarray(groups, np.int64)
-        # Each limb's surface sampled ~6 mm apart: its vertices and face centres.
-        bary = np.array([[1, 1, 1]], np.float64)
-        bary /= bary.sum(axis=1, keepdims=True)
-        pts = np.concatenate([v, np.einsum("kc,fcd->kfd", bary, v[f]).reshape(-1, 3)])
-        labels = np.concatenate([g, np.tile(g[f[:, 0]], len(bary))])
-        used = np.isin(labels, [k for pair in LIMB_PAIRS for k in pair])
-        self.samples, self.labels = pts[used], labels[used]
-        self.tree = cKDTree(self.samples)  # every limb: the nearest limb of a point
-        self.points = {int(k): self.samples[self.labels == k] for k in np.unique(self.labels)
-                       if (self.labels == k).sum() > 10}
-        self.trees = {k: cKDTree(q) for k, q in self.points.items()}  # each limb alone
-        self.width, self.reach, self.opposite = float(width), float(reach), float(opposite)
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world metres (outside the naked body) -> (N,) bool: on a gap."""
-        p = np.asarray(points, np.float64)
-        out = np.zeros(len(p), bool)
-        if not len(p):
-            return out
-        # The nearest limb first (one query); then only the limbs it pairs with, and only as
-        # far as that limb's distance plus the gap's width.
-        d1, i1 = self.tree.query(p, distance_upper_bound=self.reach, workers=-1)
-        found = np.isfinite(d1)
-        g1 = np.full(len(p), -1, np.int64)
-        g1[found] = self.labels[i1[found]]
-        for a, b in LIMB_PAIRS:
-            for own, other in ((a, b), (b, a)):
-                sub = np.flatnonzero(g1 == own)
-                if not len(sub) or other not in self.trees:
-                    continue
-                bound = min(self.reach, float(d1[sub].max()) + self.width)
-                d2, i2 = self.trees[other].query(p[sub], distance_upper_bound=bound, workers=-1)
-                near = np.isfinite(d2)
-                near[near] = d2[near] - d1[sub[near]] < self.width
-                sub, i2 = sub[near], i2[near]
-                if not len(sub):
-                    continue
-                to_own = self.samples[i1[sub]] - p[sub]
-                to_other = self.points[other][i2] - p[sub]
-                cos = (to_own * to_other).sum(axis=1) / np.maximum(
-                    np.linalg.norm(to_own, axis=1) * np.linalg.norm(to_other, axis=1), 1e-12)
-                out[sub[cos < self.opposite]] = True
-        return out
-
-
-def carve_limb_gaps(values: np.ndarray, lo: np.ndarray, h: float, norm: "Normaliser",
-                    field_: BodyField, gaps: LimbGaps) -> tuple[np.ndarray, int]:
-    """The occupancy grid with the gaps between limbs set outside.
-
-    Every inside grid point (interpolated ones too: the octree does not refine the inside of
-    an arm pressed against the torso) that lies outside the naked body and on a gap
-    (:class:`LimbGaps`) takes :data:`OUTSIDE_LOGIT`.
-
-    Args:
-        values: (X, Y, Z) float32 logits over crop points ``lo + index * h``.
-        norm: the crop <-> world map; field_: the naked body's :class:`BodyField`.
-
-    Returns:
-        (the carved grid, the number of points carved).
-    """
-    idx = np.argwhere(values > 0)
-    if not len(idx):
-        return values, 0
-    world = norm.to_world(lo + idx * h)
-    sdf, _ = field_.query(world)
-    out_of = np.flatnonzero((sdf > 0) & (sdf < gaps.reach))
-    on_gap = out_of[gaps(world[out_of])]
-    if not len(on_gap):
-        return values, 0
-    carved = values.copy()
-    carved[tuple(idx[on_gap].T)] = OUTSIDE_LOGIT
-    return carved, int(len(on_gap))
-
-
 def body_point_features(field: BodyField, points_world: np.ndarray) -> np.ndarray:
     """(N, 4) float32: clipped signed distance / :data:`SDF_RANGE_M`, then the body normal."""
     return body_features(*field.query(points_world))
@@ -492,8 +383,6 @@ class BodySurface:
             edge-manifold component, outward normals).
         queries: network evaluations; grid_points: points of the equivalent dense grid;
         beyond_reach: queried points set outside because no garment reaches that far;
-        limb_gap_points: grid points set outside to keep two limbs apart (:class:`LimbGaps`):
-            where clothing would have joined them;
         levels: evaluations per octree level.
         resolution: grid cells across the crop of the grid meshed (half the configured one
             when decimation could not keep the full-resolution surface clean); voxel_m: its
@@ -512,12 +401,10 @@ class BodySurface:
     voxel_m: float
     simplified: bool
     seconds: dict = field(default_factory=dict)
-    limb_gap_points: int = 0
 
     def report(self) -> dict:
         return {"queries": self.queries,
-                "beyond_reach": self.beyond_reach, "limb_gap_points": self.limb_gap_points,
-                "grid_points": self.grid_points,
+                "beyond_reach": self.beyond_reach, "grid_points": self.grid_points,
                 "query_fraction": self.queries / max(self.grid_points, 1),
                 "levels": list(self.levels), "resolution": self.resolution,
                 "voxel_mm": 1000 * self.voxel_m, "faces": int(len(self.faces)),
@@ -676,13 +563,6 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         t = time.perf_counter()
         values = smooth_occupancy(values, float(config.smooth_cells))
         seconds["smooth"] = time.perf_counter() - t
-    carved = 0
-    if limb_groups is not None and config.limb_gap_cells > 0:
-        t = time.perf_counter()
-        gaps = LimbGaps(body_vertices, body_faces, limb_groups,
-                        width=float(config.limb_gap_cells) * h * norm.metres_per_unit)
-        values, carved = carve_limb_gaps(values, lo, h, norm, field_, gaps)
-        seconds["limb_gaps"] = time.perf_counter() - t
     v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
     if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
         raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
@@ -690,7 +570,6 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     voxel = step * norm.metres_per_unit
     # Queries of the final grid count once: the octree asks each point at most once.
     return BodySurface(vertices=v, faces=faces, queries=counter[0], beyond_reach=counter[1],
-                       limb_gap_points=carved,
                        grid_points=grid.points,
                        levels=grid.levels, resolution=int(round(2.0 / step)),
                        voxel_m=float(voxel),
