@@ -108,14 +108,19 @@ class BodyNetConfig:
     garment_reach: bool = True  #: nothing farther out than garments reach (GARMENT_REACH_M)
     #: the network's logit is lowered by this much per metre that a point lies farther than
     #: ``body_prior_free_m`` outside the fitted body (0: off): far from the body only a confident
-    #: network keeps surface there
-    body_prior_per_m: float = 0.0
+    #: network keeps surface there (the defaults of the prior and the filter were chosen on 5
+    #: synthetic subjects x 3 views, benchmarks/body/regularise)
+    body_prior_per_m: float = 60.0
     body_prior_free_m: float = 0.03  #: metres outside the body where the network alone decides
     #: ... or this share of the garment reach of the nearest limb (GARMENT_REACH_M), if more
     #: (skirts and long hair reach far from the legs and the head; sleeves do not)
-    body_prior_reach_share: float = 0.0
-    #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes
-    smooth_cells: float = 0.0
+    body_prior_reach_share: float = 0.3
+    #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes: terraces and
+    #: fins a few cells thick go; about 8 mm at every preset's resolution
+    smooth_cells: float = 1.5
+    #: after the filter, the level that keeps the inside's volume instead of the zero level (off:
+    #: it put back the fins' volume all over the surface; Chamfer 3.614 -> 3.715 measured)
+    smooth_keep_volume: bool = False
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 
@@ -262,7 +267,7 @@ PRESETS: dict[str, BuildConfig] = {
         preset="fast",
         fit=FitConfig(iterations_camera=25, iterations_full=50, silhouette_samples=500,
                       vertex_samples=1500),
-        body_network=BodyNetConfig(resolution=128, coarse=32, max_faces=15_000),
+        body_network=BodyNetConfig(resolution=128, coarse=32, max_faces=15_000, smooth_cells=0.75),
         texture=TextureConfig(size=512),
         render=RenderConfig(size=384),
     ),
@@ -271,7 +276,7 @@ PRESETS: dict[str, BuildConfig] = {
         preset="high",
         fit=FitConfig(iterations_camera=60, iterations_full=250, silhouette_size=256,
                       silhouette_samples=1500, vertex_samples=5000),
-        body_network=BodyNetConfig(resolution=512, coarse=64, max_faces=60_000),
+        body_network=BodyNetConfig(resolution=512, coarse=64, max_faces=60_000, smooth_cells=3.0),
         texture=TextureConfig(size=2048),
         render=RenderConfig(size=768),
     ),

@@ -561,7 +561,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     values = grid.values
     if config.smooth_cells > 0:
         t = time.perf_counter()
-        values = smooth_occupancy(values, float(config.smooth_cells))
+        values = smooth_occupancy(values, float(config.smooth_cells),
+                                  keep_volume=bool(config.smooth_keep_volume))
         seconds["smooth"] = time.perf_counter() - t
     v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
     if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
@@ -576,7 +577,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        simplified=simplified, seconds=seconds)
 
 
-def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = True) -> np.ndarray:
+def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False) -> np.ndarray:
     """The occupancy grid filtered by a Gaussian of ``sigma`` cells, as logits again.
 
     The filter runs on the occupancy ``tanh(logit / 2)`` (twice the probability less one, so
