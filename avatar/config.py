@@ -118,6 +118,9 @@ class BodyNetConfig:
     #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes: terraces and
     #: fins a few cells thick go; about 8 mm at every preset's resolution
     smooth_cells: float = 1.5
+    #: the filter's width across (crop x and depth) as a share of ``smooth_cells`` (along the
+    #: photo's vertical): wide across, it thins the silhouette's edges
+    smooth_sideways: float = 0.33
     #: after the filter, the level that keeps the inside's volume instead of the zero level (off:
     #: it put back the fins' volume all over the surface; Chamfer 3.614 -> 3.715 measured)
     smooth_keep_volume: bool = False

@@ -190,6 +190,13 @@ def test_smoothing_removes_a_thin_sheet_and_keeps_a_ball():
         r = (3 * (smooth_occupancy(shy, 1.5, keep_volume=keep) > 0).sum() * h ** 3
              / (4 * np.pi)) ** (1 / 3)
         assert low < r - r0 < high, (keep, (r - r0) / h)
+    # Along the vertical only, a fin one cell high goes while one cell wide (a thin edge of the
+    # silhouette, thin across) stays.
+    wall = (np.abs(idx[..., 0] - 0.75) < 0.5 * h) & (np.abs(idx[..., 1]) < 0.4)
+    both = values.copy()
+    both[wall] = 2.0
+    rows = smooth_occupancy(both, 1.5, sideways=0.0)
+    assert not (rows[sheet] > 0).any() and (rows[wall] > 0).mean() > 0.9
     same = smooth_occupancy(np.full((8, 8, 8), -8, np.float32), 1.5)
     np.testing.assert_array_equal(same, -8)  # nothing inside: nothing to filter
 
@@ -202,10 +209,12 @@ def test_the_body_prior_keeps_the_surface_near_the_body():
     rgb = np.zeros((400, 400, 3), np.uint8)
     far = _OffsetBody(0.08)  # a network that puts the surface 8 cm out
     loose = reconstruct_body(far, rgb, mask, _Cam(), v, f,
-                             BodyNetConfig(resolution=128, coarse=32, max_faces=8000))
+                             BodyNetConfig(resolution=128, coarse=32, max_faces=8000,
+                                           body_prior_per_m=0.0, smooth_cells=0.0))
     held = reconstruct_body(far, rgb, mask, _Cam(), v, f,
                             BodyNetConfig(resolution=128, coarse=32, max_faces=8000,
-                                          body_prior_per_m=400.0, body_prior_free_m=0.03))
+                                          body_prior_per_m=400.0, body_prior_free_m=0.03,
+                                          smooth_cells=0.0))
     r_loose = np.median(np.linalg.norm(loose.vertices, axis=1))
     r_held = np.median(np.linalg.norm(held.vertices, axis=1))
     assert abs(r_loose - 0.48) < 0.01

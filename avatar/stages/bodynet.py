@@ -562,7 +562,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     if config.smooth_cells > 0:
         t = time.perf_counter()
         values = smooth_occupancy(values, float(config.smooth_cells),
-                                  keep_volume=bool(config.smooth_keep_volume))
+                                  keep_volume=bool(config.smooth_keep_volume),
+                                  sideways=float(config.smooth_sideways))
         seconds["smooth"] = time.perf_counter() - t
     v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
     if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
@@ -577,8 +578,10 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        simplified=simplified, seconds=seconds)
 
 
-def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False) -> np.ndarray:
-    """The occupancy grid filtered by a Gaussian of ``sigma`` cells, as logits again.
+def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False,
+                     sideways: float = 1.0) -> np.ndarray:
+    """The occupancy grid filtered by a Gaussian of ``sigma`` cells along the photo's vertical
+    (crop y) and ``sideways * sigma`` across (crop x and depth), as logits again.
 
     The filter runs on the occupancy ``tanh(logit / 2)`` (twice the probability less one, so
     the surface stays at 0 and saturated logits far out weigh no more than +-1), over the
@@ -587,8 +590,12 @@ def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False
     With ``keep_volume``, the surface is then the level of the filtered occupancy that holds
     as many inside cells as before (bounded to +-0.5 in occupancy), not its zero.
 
+    The body network's artefacts are rows: terraces and fins a few cells high that stick out
+    in depth. Filtered as widely across, the silhouette's thin edges (an arm's side, a hand)
+    go too (ryota's silhouette IoU 0.942 -> 0.894 at 1.5 cells; 0.920 with a third across).
+
     Args:
-        values: (X, Y, Z) float32 logits (> 0 inside). sigma: grid cells.
+        values: (X, Y, Z) float32 logits (> 0 inside), crop axes. sigma: grid cells.
 
     Returns:
         (X, Y, Z) float32 logits; unchanged beyond the box.
@@ -598,12 +605,13 @@ def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False
     inside = values > 0
     if not inside.any() or inside.all():
         return values
-    reach = int(math.ceil(4.0 * sigma)) + 1
+    reach = int(math.ceil(4.0 * sigma * max(1.0, float(sideways)))) + 1
     where = np.argwhere(inside)
     box = tuple(slice(max(a - 2 * reach, 0), b + 2 * reach + 1)
                 for a, b in zip(where.min(axis=0), where.max(axis=0)))
     occupancy = np.tanh(0.5 * values[box].astype(np.float64))
-    smoothed = gaussian_filter(occupancy, sigma, mode="nearest", truncate=4.0)
+    across = sigma * float(sideways)
+    smoothed = gaussian_filter(occupancy, (across, sigma, across), mode="nearest", truncate=4.0)
     if keep_volume:
         # The network is less sure just inside its surface than just outside (logits of
         # about +0.2 against -0.2 to -3 within two cells), so the filter alone moves the
