@@ -605,13 +605,15 @@ def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False
     inside = values > 0
     if not inside.any() or inside.all():
         return values
-    reach = int(math.ceil(4.0 * sigma * max(1.0, float(sideways)))) + 1
-    where = np.argwhere(inside)
-    box = tuple(slice(max(a - 2 * reach, 0), b + 2 * reach + 1)
-                for a, b in zip(where.min(axis=0), where.max(axis=0)))
-    occupancy = np.tanh(0.5 * values[box].astype(np.float64))
+    reach = int(math.ceil(3.0 * sigma * max(1.0, float(sideways)))) + 1
+    box = []
+    for axis in range(3):
+        hit = np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != axis)))
+        box.append(slice(max(int(hit[0]) - 2 * reach, 0), int(hit[-1]) + 2 * reach + 1))
+    box = tuple(box)
+    occupancy = np.tanh(np.float32(0.5) * values[box].astype(np.float32))
     across = sigma * float(sideways)
-    smoothed = gaussian_filter(occupancy, (across, sigma, across), mode="nearest", truncate=4.0)
+    smoothed = gaussian_filter(occupancy, (across, sigma, across), mode="nearest", truncate=3.0)
     if keep_volume:
         # The network is less sure just inside its surface than just outside (logits of
         # about +0.2 against -0.2 to -3 within two cells), so the filter alone moves the
@@ -622,7 +624,8 @@ def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False
         level = np.partition(flat, flat.size - n_inside)[flat.size - n_inside]
         smoothed = smoothed - min(max(level, -0.5), 0.5)
     out = values.copy()
-    out[box] = (2.0 * np.arctanh(np.clip(smoothed, -0.9993, 0.9993))).astype(np.float32)
+    np.clip(smoothed, -0.9993, 0.9993, out=smoothed)
+    out[box] = np.log((1.0 + smoothed) / (1.0 - smoothed))  # 2 artanh, the logit again
     return out
 
 
