@@ -115,8 +115,6 @@ class BodyNetConfig:
     #: ... or this share of the garment reach of the nearest limb (GARMENT_REACH_M), if more
     #: (skirts and long hair reach far from the legs and the head; sleeves do not)
     body_prior_reach_share: float = 0.3
-    #: count the free distance from the fitted body with its clothing offsets, not the naked one
-    body_prior_over_offsets: bool = False
     #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes: terraces and
     #: fins a few cells thick go; about 8 mm at every preset's resolution
     smooth_cells: float = 1.5

@@ -220,17 +220,6 @@ def test_the_body_prior_keeps_the_surface_near_the_body():
     assert abs(r_loose - 0.48) < 0.01
     # logit 200 * (0.08 - d) - 400 * (d - 0.03) = 0 at d = (16 + 12) / 600 = 0.0467
     assert abs(r_held - 0.4467) < 0.006
-    # With the limbs known (all head here: reach 0.16 m), the free distance is 0.3 of the
-    # reach, 0.048 m: d = (16 + 19.2) / 600 = 0.0587; counted over 2 cm of clothing offsets,
-    # 0.068 m: d = (16 + 27.2) / 600 = 0.072.
-    groups = np.zeros(len(v), np.int8)
-    prior = dict(resolution=128, coarse=32, max_faces=8000, body_prior_per_m=400.0,
-                 body_prior_free_m=0.03, body_prior_reach_share=0.3, smooth_cells=0.0)
-    for over, offsets, expected in ((False, None, 0.4587), (True, np.full(len(v), 0.02), 0.472)):
-        surf = reconstruct_body(far, rgb, mask, _Cam(), v, f,
-                                BodyNetConfig(**prior, body_prior_over_offsets=over),
-                                limb_groups=groups, offsets=offsets)
-        assert abs(np.median(np.linalg.norm(surf.vertices, axis=1)) - expected) < 0.006
 
 
 def test_skin_weight_transfer_on_the_body_itself(body_model):

@@ -225,10 +225,8 @@ class GarmentReach:
         self.tree = cKDTree(np.asarray(vertices, np.float64))
         self.limit = np.asarray(GARMENT_REACH_M, np.float32)[np.asarray(groups, np.int64)]
 
-    def __call__(self, points: np.ndarray, with_index: bool = False):
-        """The reach (N,) metres; with ``with_index``, also the nearest vertex (N,)."""
-        index = self.tree.query(np.asarray(points, np.float64), workers=-1)[1]
-        return (self.limit[index], index) if with_index else self.limit[index]
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        return self.limit[self.tree.query(np.asarray(points, np.float64), workers=-1)[1]]
 
 
 def body_point_features(field: BodyField, points_world: np.ndarray) -> np.ndarray:
@@ -420,8 +418,7 @@ OUTSIDE_LOGIT = -8.0
 
 def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                      body_vertices: np.ndarray, body_faces: np.ndarray, config,
-                     blend=None, limb_groups: np.ndarray | None = None,
-                     offsets: np.ndarray | None = None) -> BodySurface:
+                     blend=None, limb_groups: np.ndarray | None = None) -> BodySurface:
     """The clothed surface of the person from the photo and the fitted body.
 
     Args:
@@ -437,9 +434,6 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         limb_groups: (V,) the fitted body's limb per vertex, or None: with it, no surface
             reaches farther from the body than clothing can (:class:`GarmentReach`,
             ``config.garment_reach``).
-        offsets: (V,) metres, the fit's clothing offsets per body vertex, or None: with
-            ``config.body_prior_over_offsets`` (and ``limb_groups``), the body prior's free
-            distance is counted from the body with its offsets.
 
     Returns:
         :class:`BodySurface`.
@@ -499,9 +493,6 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     reach = None
     if limb_groups is not None and config.garment_reach:
         reach = GarmentReach(body_vertices, limb_groups)
-    prior_offsets = None
-    if offsets is not None and config.body_prior_over_offsets and reach is not None:
-        prior_offsets = np.maximum(np.asarray(offsets, np.float32), 0.0)
     seconds["body_field"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -539,14 +530,11 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             if config.body_prior_per_m > 0 and config.body_prior_reach_share > 0:
                 near = min(near, free_m)
             ask_reach = np.flatnonzero(sdf > near) if reach is not None else np.zeros(0, int)
-            limit, nearest = (reach(wa[ask_reach], with_index=True) if len(ask_reach)
-                              else (np.zeros(0, np.float32), np.zeros(0, np.int64)))
+            limit = reach(wa[ask_reach]) if len(ask_reach) else np.zeros(0, np.float32)
             if config.body_prior_per_m > 0:
                 free = np.full(len(qa), free_m, np.float32)
                 if config.body_prior_reach_share > 0 and len(ask_reach):
                     free[ask_reach] = np.maximum(free_m, config.body_prior_reach_share * limit)
-                if prior_offsets is not None and len(ask_reach):
-                    free[ask_reach] += prior_offsets[nearest]
                 logits = logits - np.float32(config.body_prior_per_m) * np.maximum(
                     sdf - free, 0).astype(np.float32)
             if reach is not None:
@@ -723,7 +711,7 @@ def clothed_surface(network, rgb: np.ndarray, mask: np.ndarray, fit, faces: np.n
         BodyNetworkError: no surface, or not one clean component.
     """
     info = reconstruct_body(network, rgb, mask, fit.camera, fit.body_vertices, faces, config,
-                            blend=blend, limb_groups=limb_groups, offsets=fit.offsets)
+                            blend=blend, limb_groups=limb_groups)
     lift = np.array([0.0, -float(info.vertices[:, 1].min()), 0.0])
     return ClothedSurface(vertices=(info.vertices + lift).astype(np.float32), faces=info.faces,
                           lift=lift, info=info)
