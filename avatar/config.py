@@ -124,6 +124,8 @@ class BodyNetConfig:
     #: after the filter, the level that keeps the inside's volume instead of the zero level (off:
     #: it put back the fins' volume all over the surface; Chamfer 3.614 -> 3.715 measured)
     smooth_keep_volume: bool = False
+    #: Taubin smoothing of the extracted surface (iterations; 0: off)
+    surface_smooth_iterations: int = 0
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 

@@ -67,3 +67,20 @@ def test_split_nonmanifold_edges_separates_two_solids_sharing_an_edge():
     same_v, same_f = split_nonmanifold_edges(a, fa)
     np.testing.assert_array_equal(same_v, a)
     np.testing.assert_array_equal(same_f, fa)
+
+
+def test_taubin_smoothing_keeps_a_sphere_and_softens_a_cube():
+    import trimesh
+
+    from avatar.eval.metrics import crease_share
+    from avatar.geometry.mesh import taubin_smooth
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    v = taubin_smooth(s.vertices, s.faces, 30)
+    r = np.linalg.norm(v, axis=1)
+    assert abs(r.mean() - 0.5) < 0.005 and r.std() < 0.002  # no shrink, still round
+    np.testing.assert_array_equal(taubin_smooth(s.vertices, s.faces, 0), s.vertices)
+    box = trimesh.creation.box((1.0, 1.0, 1.0)).subdivide().subdivide().subdivide()
+    before = crease_share(box.vertices, box.faces)["share"]
+    after = crease_share(taubin_smooth(box.vertices, box.faces, 30), box.faces)["share"]
+    assert before > 0.05 and after < 0.5 * before

@@ -566,6 +566,15 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                                   sideways=float(config.smooth_sideways))
         seconds["smooth"] = time.perf_counter() - t
     v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
+    if config.surface_smooth_iterations > 0:
+        from avatar.geometry.mesh import taubin_smooth
+
+        t = time.perf_counter()
+        smoothed = taubin_smooth(v, faces, int(config.surface_smooth_iterations))
+        # The blended field's region (the fused face) keeps its shape.
+        keep = blend(v)[0][:, None] if blend is not None else 0.0
+        v = v + (1.0 - keep) * (smoothed - v)
+        seconds["surface_smooth"] = time.perf_counter() - t
     if not (is_clean(v, faces) and signed_volume(v, faces) > 0):
         raise BodyNetworkError("the body network's surface is not one watertight, edge-manifold "
                                "component; nothing was written")
