@@ -124,8 +124,9 @@ class BodyNetConfig:
     #: after the filter, the level that keeps the inside's volume instead of the zero level (off:
     #: it put back the fins' volume all over the surface; Chamfer 3.614 -> 3.715 measured)
     smooth_keep_volume: bool = False
-    #: Taubin smoothing of the extracted surface (iterations; 0: off)
-    surface_smooth_iterations: int = 0
+    #: Taubin smoothing of the extracted surface (iterations; 0: off): held-out synthetic
+    #: people's creases 2.3% -> 1.0%, normal error 0.236 -> 0.230, Chamfer 2.322 -> 2.349
+    surface_smooth_iterations: int = 30
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 
