@@ -165,6 +165,20 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
     }
 
 
+def neighbour_average(faces: np.ndarray, n: int, dtype=np.float64):
+    """(n, n) sparse CSR matrix that averages each vertex's edge neighbours (uniform weights;
+    rows of isolated vertices are zero). ``faces``: (F, 3) int."""
+    import scipy.sparse
+
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]))
+    e = np.concatenate((e, e[:, ::-1]))
+    adj = scipy.sparse.csr_matrix((np.ones(len(e), dtype), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj.data[:] = 1.0
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return (scipy.sparse.diags(1.0 / np.maximum(deg, 1)).astype(dtype) @ adj).tocsr()
+
+
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
                   lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
     """Taubin's lambda|mu smoothing: (V, 3) vertices after ``iterations`` pairs of uniform
@@ -172,19 +186,10 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
     sharp creases soften while the volume stays (a sphere keeps its radius within 1% at 30
     iterations). Topology is unchanged; faces (F, 3) only give the neighbours.
     """
-    import scipy.sparse
-
     v = np.asarray(vertices, np.float64).copy()
     if iterations <= 0:
         return v
-    f = np.asarray(faces, np.int64)
-    n = len(v)
-    e = np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]))
-    e = np.concatenate((e, e[:, ::-1]))
-    adj = scipy.sparse.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    adj.data[:] = 1.0
-    deg = np.asarray(adj.sum(axis=1)).ravel()
-    avg = scipy.sparse.diags(1.0 / np.maximum(deg, 1.0)) @ adj
+    avg = neighbour_average(faces, len(v))
     for _ in range(int(iterations)):
         v = v + lam * (avg @ v - v)
         v = v + mu * (avg @ v - v)

@@ -792,9 +792,8 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
     Returns:
         joints (V, k) uint16 indices, weights (V, k) float32 summing to 1.
     """
-    import scipy.sparse
-
     from avatar.body.rig import top_k_weights
+    from avatar.geometry.mesh import neighbour_average
 
     nb = len(body_vertices)
     dense = np.zeros((nb, n_joints), np.float32)
@@ -808,15 +807,7 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
         near, far = SKIN_PINNED_M
         free = np.clip((distance - near) / (far - near), 0.0, 1.0).astype(np.float32)[:, None]
         pinned = (1.0 - free) * w
-        n = len(vertices)
-        e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
-        e = np.concatenate((e, e[:, ::-1]))
-        adj = scipy.sparse.csr_matrix((np.ones(len(e), np.float32), (e[:, 0], e[:, 1])),
-                                      shape=(n, n))
-        adj.data[:] = 1.0
-        deg = np.asarray(adj.sum(axis=1)).ravel()
-        inv = scipy.sparse.diags(1.0 / np.maximum(deg, 1)).astype(np.float32)
-        avg = inv @ adj
+        avg = neighbour_average(faces, len(vertices), np.float32)
         for _ in range(smooth_iterations):
             w = pinned + free * (0.5 * w + 0.5 * (avg @ w))
     order = np.argsort(-w, axis=1)[:, :k]
