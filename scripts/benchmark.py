@@ -74,7 +74,8 @@ def main() -> int:
                 continue
             times.append(time.perf_counter() - t)
             pv = to_scan_frame(built.mesh.vertices.astype(np.float64),
-                               built.report["fit"]["camera"], angle, v @ rotation_y(angle).T)
+                               built.report["fit"]["camera"], angle, v @ rotation_y(angle).T,
+                               pred_faces=built.mesh.faces, gt_faces=f)
             errors.append(score(pv, built.mesh.faces, v, f, seed=int(angle)))
         ok = [e for e in errors if "error" not in e]
         rows.append({

@@ -65,7 +65,8 @@ def main() -> int:
             surf = reconstruct_body(network, rgba[..., :3], built.mask, fit.camera,
                                     fit.body_vertices, faces, cfg)
             wall = time.perf_counter() - t
-            pv = to_scan_frame(surf.vertices, built.report["fit"]["camera"], 0.0, v @ rotation_y(0).T)
+            pv = to_scan_frame(surf.vertices, built.report["fit"]["camera"], 0.0,
+                               v @ rotation_y(0).T, pred_faces=surf.faces, gt_faces=f)
             s = score(pv, surf.faces, v, f, seed=0)
             row = {"id": sid, "mode": mode, "seconds": wall, "queries": surf.queries,
                    "grid_points": surf.grid_points, "faces": len(surf.faces),

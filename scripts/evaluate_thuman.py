@@ -14,7 +14,8 @@ outwards and checked (pieces, holes, non-manifold edges: :mod:`avatar.eval.scans
 and built with ``avatar.build``. A view whose person is not found is retried with a margin
 round the render (25%, then 50%; MediaPipe misses some tightly framed views); every attempt is
 recorded. The prediction is brought into the scan's frame through the pixels (x and y through
-both cameras, depth by the mean depth, since an orthographic photo fixes none) and scored:
+both cameras; depth by the surfaces' area-weighted mean depth, since an orthographic photo
+fixes none, and a vertex mean would depend on the tessellation) and scored:
 
 * P2S / Chamfer over 1,000 area samples, in ICON units (cm with the subject at 1.8 m), raw and
   after rigid ICP; F-score at 1 cm; the normal error (4 views, 512x512, summed) with its
@@ -281,7 +282,7 @@ def evaluate_view(scan, angle: float, config, builder, baseline, body_faces,
     """One view of one subject: the render (made or read), the build, every method's scores."""
     from avatar.errors import RenderError
     from avatar.eval.icon_layout import LayoutError, read_calib, read_render, view_files
-    from avatar.eval.thuman import render_scan, rotation_y, view_from_pixels
+    from avatar.eval.thuman import render_scan, rotation_y, surface_mean, view_from_pixels
 
     out: dict = {}
     try:
@@ -311,12 +312,12 @@ def evaluate_view(scan, angle: float, config, builder, baseline, body_faces,
     camera = built.report["fit"]["camera"]
     size = (rgba.shape[1], rgba.shape[0])
     processed = _processed_size(built, detection["image_size"])
-    depth = float(frame.gt_view[:, 2].mean())
+    depth = float(surface_mean(frame.gt_view, scan.faces)[2])  # area-weighted, as below
     px = frame.px_per_unit if frame.projection is None else rgba.shape[1] / 2
     in_eval = {}  # method -> its vertices in the evaluation frame
     for method, (mv, mf, secs) in candidates.items():
         pv_view = view_from_pixels(mv, camera, size, tuple(detection["offset"]), px, depth,
-                                   processed_size=processed)
+                                   processed_size=processed, pred_faces=np.asarray(mf))
         in_eval[method] = frame.to_eval(pv_view)
         try:
             out[method] = dict(_score_all(in_eval[method], np.asarray(mf), scan, frame,

@@ -620,6 +620,29 @@ def test_view_from_pixels_undoes_the_camera_padding_and_downscaling():
     assert np.allclose(out, truth, atol=1e-9)
 
 
+def test_depth_is_placed_by_the_surface_not_its_tessellation():
+    """The same surface, one half tessellated 16 times as finely: the vertex mean moves toward
+    the fine half, the area mean does not, and view_from_pixels places both meshes alike."""
+    import trimesh
+
+    from avatar.eval.thuman import surface_mean, view_from_pixels
+
+    box = trimesh.creation.box(extents=(0.4, 1.6, 0.3))
+    v, f = np.asarray(box.vertices, np.float64), np.asarray(box.faces, np.int64)
+    front = v[f][:, :, 2].mean(axis=1) > 0.1  # the +z face's two triangles
+    fine = trimesh.Trimesh(v, f[front], process=False).subdivide().subdivide()
+    fv = np.concatenate((v, np.asarray(fine.vertices)))
+    ff = np.concatenate((f[~front], np.asarray(fine.faces) + len(v)))
+    np.testing.assert_allclose(surface_mean(v, f), 0.0, atol=1e-12)
+    np.testing.assert_allclose(surface_mean(fv, ff), 0.0, atol=1e-12)
+    assert surface_mean(fv)[2] > 0.05  # the vertex mean follows the fine half
+    cam = {"scale_px_per_m": 256.0, "cx": 256.0, "cy": 256.0}
+    coarse = view_from_pixels(v, cam, (512, 512), (0, 0), 256.0, 0.7, pred_faces=f)
+    dense = view_from_pixels(fv, cam, (512, 512), (0, 0), 256.0, 0.7, pred_faces=ff)
+    np.testing.assert_allclose(surface_mean(coarse, f)[2], 0.7, atol=1e-12)
+    np.testing.assert_allclose(dense[:len(v)], coarse, atol=1e-12)
+
+
 def test_the_benchmarks_scan_frame_is_the_view_frame_turned_back():
     """to_scan_frame (the benchmarks') is view_from_pixels on an unpadded 512-px render at 256
     px per metre, then the view's turn undone: written out by hand here."""

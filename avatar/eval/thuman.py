@@ -73,15 +73,19 @@ def render_view(v, f, colours, angle: float, seed: int) -> np.ndarray:
     return np.dstack((colour, np.where(mask, 255, 0).astype(np.uint8)))
 
 
-def to_scan_frame(pred_v: np.ndarray, camera: dict, angle: float, gt_rotated: np.ndarray):
+def to_scan_frame(pred_v: np.ndarray, camera: dict, angle: float, gt_rotated: np.ndarray,
+                  pred_faces: np.ndarray | None = None, gt_faces: np.ndarray | None = None):
     """Map predicted vertices (the build's world frame) into the scan's frame via the pixels.
 
     x, y go through the prediction's camera to pixels and back through the render camera;
     depth is scaled alike and shifted so the mean depths agree (an orthographic photo does not
-    fix depth); then the view rotation is undone.
+    fix depth; area-weighted means where the faces are given, :func:`surface_mean`); then the
+    view rotation is undone.
     """
     rotated = view_from_pixels(pred_v, camera, (RENDER_SIZE, RENDER_SIZE), (0, 0),
-                               RENDER_SIZE / (2 * VIEW_HALF_M), float(gt_rotated[:, 2].mean()))
+                               RENDER_SIZE / (2 * VIEW_HALF_M),
+                               float(surface_mean(gt_rotated, gt_faces)[2]),
+                               pred_faces=pred_faces)
     return rotated @ rotation_y(angle)  # undo the turn: R^T applied to row vectors
 
 
@@ -153,9 +157,28 @@ def detection_input(rgba: np.ndarray, pad: float) -> tuple[np.ndarray, tuple[int
     return out, (du, dv)
 
 
+def surface_mean(vertices: np.ndarray, faces: np.ndarray | None = None) -> np.ndarray:
+    """(3,) the area-weighted mean of a surface (its centroid as a shell), or the vertex mean
+    without ``faces``.
+
+    The depth an orthographic photo leaves free is placed by it: a vertex mean depends on how
+    the mesh is tessellated (the body model's dense face and hands pull it up to 11 cm toward
+    the face on the synthetic people), an area mean only on the surface.
+    """
+    v = np.asarray(vertices, np.float64)
+    if faces is None:
+        return v.mean(axis=0)
+    tri = v[np.asarray(faces, np.int64)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not area.sum() > 0:
+        return v.mean(axis=0)
+    return (tri.mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
+
+
 def view_from_pixels(pred_v: np.ndarray, camera, image_size: tuple[int, int],
                      offset: tuple[int, int], px_per_unit: float, reference_depth: float,
-                     processed_size: tuple[int, int] | None = None) -> np.ndarray:
+                     processed_size: tuple[int, int] | None = None,
+                     pred_faces: np.ndarray | None = None) -> np.ndarray:
     """Predicted vertices (the build's world frame) in a render's view frame, through pixels.
 
     The render's view frame has x right, y up, z toward the camera, its origin at the
@@ -164,7 +187,9 @@ def view_from_pixels(pred_v: np.ndarray, camera, image_size: tuple[int, int],
     the pixels of the image it was given (``processed_size`` is the size the build worked at,
     when it downscaled), minus ``offset`` (the render's place in a padded canvas), and back
     through the render's camera; depth is scaled alike and shifted so that the mean depth is
-    ``reference_depth`` (an orthographic photo fixes no depth).
+    ``reference_depth`` (an orthographic photo fixes no depth): the surface's area-weighted
+    mean with ``pred_faces`` (:func:`surface_mean`; pass the GT's area mean as
+    ``reference_depth``), else the vertex mean.
 
     Args:
         pred_v: (V, 3) metres, the build's world frame (+Y up, facing +Z).
@@ -176,6 +201,7 @@ def view_from_pixels(pred_v: np.ndarray, camera, image_size: tuple[int, int],
         reference_depth: the mean z to give the prediction (view-frame units).
         processed_size: (width, height) the build's camera refers to, when it is not the
             padded image's.
+        pred_faces: (F, 3) the prediction's faces, or None (see above).
 
     Returns:
         (V, 3) float64 in the view frame.
@@ -195,8 +221,9 @@ def view_from_pixels(pred_v: np.ndarray, camera, image_size: tuple[int, int],
     x = (u - w / 2) / px_per_unit
     y = (h / 2 - v) / px_per_unit
     z = pv[:, 2] * k * s_p / px_per_unit
-    z = z - z.mean() + reference_depth
-    return np.stack((x, y, z), axis=1)
+    out = np.stack((x, y, z), axis=1)
+    out[:, 2] += reference_depth - surface_mean(out, pred_faces)[2]
+    return out
 
 
 def render_scan(scan, angle: float) -> np.ndarray:
