@@ -115,6 +115,14 @@ class BodyNetConfig:
     #: ... or this share of the garment reach of the nearest limb (GARMENT_REACH_M), if more
     #: (skirts and long hair reach far from the legs and the head; sleeves do not)
     body_prior_reach_share: float = 0.3
+    #: the logit is pulled towards the fitted body with its clothing offsets: lowered by this
+    #: much per metre outside that surface, raised as much inside (0: off), ... (held-out
+    #: synthetic people, benchmarks/body/regularise: normal error 0.226 -> 0.199, stray surface
+    #: 10.5% -> 6.0%, Chamfer 2.32 -> 2.20, P2S 2.04 -> 2.24)
+    offsets_pull_per_m: float = 15.0
+    #: ... up to this distance from it (metres): the pull is at most
+    #: ``offsets_pull_per_m * offsets_pull_within_m``, and a confident network outweighs it
+    offsets_pull_within_m: float = 0.1
     #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes: terraces and
     #: fins a few cells thick go; about 8 mm at every preset's resolution
     smooth_cells: float = 1.5

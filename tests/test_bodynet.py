@@ -222,6 +222,28 @@ def test_the_body_prior_keeps_the_surface_near_the_body():
     assert abs(r_held - 0.4467) < 0.006
 
 
+def test_the_offsets_pull_draws_the_surface_to_the_dressed_body():
+    """A network putting the surface 8 cm out (logit 200 per metre) over a body of 0.40 m
+    dressed 2 cm thick: pulled at 200 per metre, 200 (0.08 - d) = 200 (d - 0.02) puts it at
+    d = 5 cm; with the pull capped at 1 cm (2 logits), 200 (0.08 - d) = 2 at d = 7 cm."""
+    v, f = _icosphere(0.4, subdivisions=4)
+    mask = np.zeros((400, 400), bool)
+    yy, xx = np.mgrid[:400, :400]
+    mask[(xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (0.5 * 200) ** 2] = True
+    rgb = np.zeros((400, 400, 3), np.uint8)
+    common = dict(resolution=128, coarse=32, max_faces=8000, body_prior_per_m=0.0,
+                  smooth_cells=0.0, surface_smooth_iterations=0, offsets_pull_per_m=200.0)
+    dressed = np.full(len(v), 0.02, np.float32)
+    for within, want in ((0.1, 0.45), (0.01, 0.47)):
+        surf = reconstruct_body(_OffsetBody(0.08), rgb, mask, _Cam(), v, f,
+                                BodyNetConfig(offsets_pull_within_m=within, **common),
+                                clothing_offsets=dressed)
+        r = np.median(np.linalg.norm(surf.vertices, axis=1))
+        assert abs(r - want) < 0.004, (within, r)
+    free = reconstruct_body(_OffsetBody(0.08), rgb, mask, _Cam(), v, f, BodyNetConfig(**common))
+    assert abs(np.median(np.linalg.norm(free.vertices, axis=1)) - 0.48) < 0.004  # no offsets
+
+
 def test_skin_weight_transfer_on_the_body_itself(body_model):
     m = body_model
     phen = torch.full((1, 6), 0.5)

@@ -57,8 +57,11 @@ def test_body_network_on_200_random_inputs(body_model):
                 outcomes[f"{name}: empty mask"] += 1
                 continue
             try:
+                # clothing offsets as a fit gives them (0-4 cm), so the pull towards the
+                # dressed body is exercised too
+                dressed = rng.uniform(0.0, 0.04, len(person.body_vertices)).astype(np.float32)
                 surf = reconstruct_body(net, rgb, mask, cam, person.body_vertices,
-                                        person.body_faces, config)
+                                        person.body_faces, config, clothing_offsets=dressed)
             except BodyNetworkError as exc:
                 assert str(exc)  # a reason, not a bare error
                 outcomes[f"{name}: error"] += 1

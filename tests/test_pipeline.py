@@ -98,18 +98,18 @@ def test_reposing_the_skeleton_moves_the_mesh(built):
 
 
 def test_reposing_ryota_stays_within_todays_stretch(built):
-    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.45% of edges
-    over 2x, 0.34% over 4x at the worst standard pose, the web under the left arm) must not
-    grow; the goal is in the next test."""
+    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.41% of edges
+    over 2x, 0.27% over 4x at the worst standard pose, the web where the left forearm meets
+    the waist) must not grow; the goal is in the next test."""
     from avatar.eval.repose import glb_repose_stretch
 
     _, out = built
     worst = glb_repose_stretch(out / "ryota.glb")["worst"]
-    assert worst["over_2x"] < 0.006 and worst["over_4x"] < 0.005
+    assert worst["over_2x"] < 0.005 and worst["over_4x"] < 0.004
 
 
-@pytest.mark.xfail(strict=True, reason="the web under ryota's left arm: 0.45% of edges over 2x, "
-                   "worst 73x at the shoulder +-90 degrees (issue #12)")
+@pytest.mark.xfail(strict=True, reason="the web where ryota's left forearm meets the waist: "
+                   "0.41% of edges over 2x, worst 76x at the shoulder +-90 degrees (issue #12)")
 def test_reposing_ryota_meets_the_goal(built):
     """The goal: turned at the shoulders, elbows and hips, at most 0.2% of edges stretched over
     2x and none over 4x."""

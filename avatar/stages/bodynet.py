@@ -418,7 +418,8 @@ OUTSIDE_LOGIT = -8.0
 
 def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                      body_vertices: np.ndarray, body_faces: np.ndarray, config,
-                     blend=None, limb_groups: np.ndarray | None = None) -> BodySurface:
+                     blend=None, limb_groups: np.ndarray | None = None,
+                     clothing_offsets: np.ndarray | None = None) -> BodySurface:
     """The clothed surface of the person from the photo and the fitted body.
 
     Args:
@@ -434,6 +435,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
         limb_groups: (V,) the fitted body's limb per vertex, or None: with it, no surface
             reaches farther from the body than clothing can (:class:`GarmentReach`,
             ``config.garment_reach``).
+        clothing_offsets: (V,) metres, the fit's clothing offsets (each body vertex's
+            displacement along its normal, ``BodyFit.offsets``), or None: with
+            ``config.offsets_pull_per_m``, the occupancy is pulled towards the body so dressed.
 
     Returns:
         :class:`BodySurface`.
@@ -490,6 +494,12 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             q = norm.to_crop(np.column_stack((xy, np.zeros(len(xy)))))
             return who_asks(q, reach)[1] | ~in_photo(q, pad)
     field_ = BodyField(body_vertices, body_faces, columns=columns)
+    offsets = None
+    if clothing_offsets is not None and config.offsets_pull_per_m > 0:
+        from scipy.spatial import cKDTree
+
+        offsets = (cKDTree(np.asarray(body_vertices, np.float64)),
+                   np.asarray(clothing_offsets, np.float32))
     reach = None
     if limb_groups is not None and config.garment_reach:
         reach = GarmentReach(body_vertices, limb_groups)
@@ -537,6 +547,13 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                     free[ask_reach] = np.maximum(free_m, config.body_prior_reach_share * limit)
                 logits = logits - np.float32(config.body_prior_per_m) * np.maximum(
                     sdf - free, 0).astype(np.float32)
+            if offsets is not None:
+                # The signed distance to the body with its offsets, through the nearest body
+                # vertex's offset; the pull is 0 on that surface, positive inside it.
+                near_v = offsets[0].query(wa, workers=-1)[1]
+                within = float(config.offsets_pull_within_m)
+                d_off = np.clip(sdf - offsets[1][near_v], -within, within).astype(np.float32)
+                logits = logits - np.float32(config.offsets_pull_per_m) * d_off
             if reach is not None:
                 far = np.zeros(len(qa), bool)
                 far[ask_reach] = sdf[ask_reach] > limit
@@ -720,7 +737,8 @@ def clothed_surface(network, rgb: np.ndarray, mask: np.ndarray, fit, faces: np.n
         BodyNetworkError: no surface, or not one clean component.
     """
     info = reconstruct_body(network, rgb, mask, fit.camera, fit.body_vertices, faces, config,
-                            blend=blend, limb_groups=limb_groups)
+                            blend=blend, limb_groups=limb_groups,
+                            clothing_offsets=fit.offsets)
     lift = np.array([0.0, -float(info.vertices[:, 1].min()), 0.0])
     return ClothedSurface(vertices=(info.vertices + lift).astype(np.float32), faces=info.faces,
                           lift=lift, info=info)
