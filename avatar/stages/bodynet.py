@@ -494,15 +494,20 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             q = norm.to_crop(np.column_stack((xy, np.zeros(len(xy)))))
             return who_asks(q, reach)[1] | ~in_photo(q, pad)
     field_ = BodyField(body_vertices, body_faces, columns=columns)
+    reach = None
+    if limb_groups is not None and config.garment_reach:
+        reach = GarmentReach(body_vertices, limb_groups)
     offsets = None
     if clothing_offsets is not None and config.offsets_pull_per_m > 0:
         from scipy.spatial import cKDTree
 
-        offsets = (cKDTree(np.asarray(body_vertices, np.float64)),
-                   np.asarray(clothing_offsets, np.float32))
-    reach = None
-    if limb_groups is not None and config.garment_reach:
-        reach = GarmentReach(body_vertices, limb_groups)
+        clothing_offsets = np.asarray(clothing_offsets, np.float32)
+        if clothing_offsets.shape != (len(body_vertices),):
+            raise ValueError(f"clothing_offsets has shape {clothing_offsets.shape}; one offset "
+                             f"per body vertex, ({len(body_vertices)},), was expected")
+        tree = reach.tree if reach is not None else cKDTree(np.asarray(body_vertices,
+                                                                        np.float64))
+        offsets = (tree, clothing_offsets)
     seconds["body_field"] = time.perf_counter() - t
 
     t = time.perf_counter()
