@@ -141,14 +141,19 @@ class _Cam:
     scale, cx, cy = 200.0, 200.0, 200.0
 
 
+def _sphere_photo(mask_radius: float):
+    """A body sphere of 0.4 m and a 400 px photo of a disc of ``mask_radius`` metres through
+    :class:`_Cam`: (vertices, faces, mask (400, 400) bool, black rgb)."""
+    v, f = _icosphere(0.4, subdivisions=4)
+    yy, xx = np.mgrid[:400, :400]
+    mask = (xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (mask_radius * 200) ** 2
+    return v, f, mask, np.zeros((400, 400, 3), np.uint8)
+
+
 def test_reconstruct_body_of_an_analytic_network_gives_the_offset_surface():
     from avatar.eval.metrics import chamfer
 
-    v, f = _icosphere(0.4, subdivisions=4)
-    mask = np.zeros((400, 400), bool)
-    yy, xx = np.mgrid[:400, :400]
-    mask[(xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (0.42 * 200) ** 2] = True
-    rgb = np.zeros((400, 400, 3), np.uint8)
+    v, f, mask, rgb = _sphere_photo(0.42)
     config = BodyNetConfig(resolution=128, coarse=32, max_faces=8000)
     surf = reconstruct_body(_OffsetBody(), rgb, mask, _Cam(), v, f, config)
     assert is_clean(surf.vertices, surf.faces)
@@ -202,11 +207,7 @@ def test_smoothing_removes_a_thin_sheet_and_keeps_a_ball():
 
 
 def test_the_body_prior_keeps_the_surface_near_the_body():
-    v, f = _icosphere(0.4, subdivisions=4)
-    mask = np.zeros((400, 400), bool)
-    yy, xx = np.mgrid[:400, :400]
-    mask[(xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (0.5 * 200) ** 2] = True
-    rgb = np.zeros((400, 400, 3), np.uint8)
+    v, f, mask, rgb = _sphere_photo(0.5)
     far = _OffsetBody(0.08)  # a network that puts the surface 8 cm out
     loose = reconstruct_body(far, rgb, mask, _Cam(), v, f,
                              BodyNetConfig(resolution=128, coarse=32, max_faces=8000,
@@ -226,11 +227,7 @@ def test_the_offsets_pull_draws_the_surface_to_the_dressed_body():
     """A network putting the surface 8 cm out (logit 200 per metre) over a body of 0.40 m
     dressed 2 cm thick: pulled at 200 per metre, 200 (0.08 - d) = 200 (d - 0.02) puts it at
     d = 5 cm; with the pull capped at 1 cm (2 logits), 200 (0.08 - d) = 2 at d = 7 cm."""
-    v, f = _icosphere(0.4, subdivisions=4)
-    mask = np.zeros((400, 400), bool)
-    yy, xx = np.mgrid[:400, :400]
-    mask[(xx + 0.5 - 200) ** 2 + (yy + 0.5 - 200) ** 2 < (0.5 * 200) ** 2] = True
-    rgb = np.zeros((400, 400, 3), np.uint8)
+    v, f, mask, rgb = _sphere_photo(0.5)
     common = dict(resolution=128, coarse=32, max_faces=8000, body_prior_per_m=0.0,
                   smooth_cells=0.0, surface_smooth_iterations=0, offsets_pull_per_m=200.0)
     dressed = np.full(len(v), 0.02, np.float32)

@@ -165,14 +165,16 @@ def surface_mean(vertices: np.ndarray, faces: np.ndarray | None = None) -> np.nd
     the mesh is tessellated (the body model's dense face and hands pull it up to 11 cm toward
     the face on the synthetic people), an area mean only on the surface.
     """
+    from avatar.geometry.mesh import face_areas
+
     v = np.asarray(vertices, np.float64)
     if faces is None:
         return v.mean(axis=0)
-    tri = v[np.asarray(faces, np.int64)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    f = np.asarray(faces, np.int64)
+    area = face_areas(v, f)
     if not area.sum() > 0:
         return v.mean(axis=0)
-    return (tri.mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
+    return (v[f].mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
 
 
 def view_from_pixels(pred_v: np.ndarray, camera, image_size: tuple[int, int],

@@ -545,7 +545,15 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             if config.body_prior_per_m > 0 and config.body_prior_reach_share > 0:
                 near = min(near, free_m)
             ask_reach = np.flatnonzero(sdf > near) if reach is not None else np.zeros(0, int)
-            limit = reach(wa[ask_reach]) if len(ask_reach) else np.zeros(0, np.float32)
+            # Each point's nearest body vertex, asked once for the pull and the reach (the
+            # pull's tree is the reach's when both are on).
+            nearest = offsets[0].query(wa, workers=-1)[1] if offsets is not None else None
+            if not len(ask_reach):
+                limit = np.zeros(0, np.float32)
+            elif nearest is not None:
+                limit = reach.limit[nearest[ask_reach]]
+            else:
+                limit = reach(wa[ask_reach])
             if config.body_prior_per_m > 0:
                 free = np.full(len(qa), free_m, np.float32)
                 if config.body_prior_reach_share > 0 and len(ask_reach):
@@ -555,9 +563,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             if offsets is not None:
                 # The signed distance to the body with its offsets, through the nearest body
                 # vertex's offset; the pull is 0 on that surface, positive inside it.
-                near_v = offsets[0].query(wa, workers=-1)[1]
                 within = float(config.offsets_pull_within_m)
-                d_off = np.clip(sdf - offsets[1][near_v], -within, within).astype(np.float32)
+                d_off = np.clip(sdf - offsets[1][nearest], -within, within).astype(np.float32)
                 logits = logits - np.float32(config.offsets_pull_per_m) * d_off
             if reach is not None:
                 far = np.zeros(len(qa), bool)
