@@ -135,6 +135,15 @@ class BodyNetConfig:
     #: Taubin smoothing of the extracted surface (iterations; 0: off): held-out synthetic
     #: people's creases 2.3% -> 1.0%, normal error 0.236 -> 0.230, Chamfer 2.322 -> 2.349
     surface_smooth_iterations: int = 30
+    #: part the surface where two body parts touch (a forearm on the waist, the thighs), each
+    #: side closed by its own cap, so re-posing them apart pulls no web
+    #: (:mod:`avatar.geometry.contact`)
+    part_contacts: bool = True
+    #: only surface vertices this near the fitted body (metres) can belong to a contact
+    contact_near_m: float = 0.06
+    #: a surface edge is a contact when its ends lie on body points farther apart than this
+    #: along the body (metres), though nearer in space
+    contact_span_m: float = 0.08
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 

@@ -266,7 +266,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                             fit.bone_transforms[model.bone("head"), :3, 3], config.face,
                             detail=plan.runs("face_detail"))
 
-    clothed = field = None
+    clothed = field = parting = None
     if plan.runs("body_network"):
         from avatar.stages.bodynet import clothed_surface, load_body_network, rigged_surface
         from avatar.stages.fuse import face_field
@@ -281,7 +281,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
             fit = translate_fit(fit, clothed.lift)
             face = None if face is None else face.translated(clothed.lift)
         with clock("rig"):
-            surface = rigged_surface(clothed.vertices, clothed.faces, fit, model)
+            surface, parting = rigged_surface(clothed.vertices, clothed.faces, fit, model,
+                                              config.body_network)
     else:
         surface = body_surface(fit, model)
 
@@ -318,6 +319,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
 
     report = _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion,
                      field, texture, verification, len(skeleton.names))
+    if report["body_network"] is not None:
+        report["body_network"]["contacts"] = parting
     report["bust"] = None if bust is None else bust.report()
     report["body_model"] = body_model_load
     with clock("export"):

@@ -4,7 +4,8 @@
 tiny (1/6 of the size), truncated (the lower 40% of the photo cut away) and degraded (noisy
 photo, eroded mask). Every input gives a clean surface (finite, one watertight edge-manifold
 component, inside the grid) or a BodyNetworkError that says why; never NaN, a crash or an
-empty mesh.
+empty mesh. Parted where body parts touch (the rig stage's first step), it stays one closed
+component.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import cv2
 import numpy as np
 import pytest
 
-from avatar.stages.bodynet import BodyNetworkError, available_networks, load_body_network, reconstruct_body
+from avatar.geometry.mesh import mesh_checks
+from avatar.stages.bodynet import (BodyNetworkError, available_networks, load_body_network,
+                                   parted_surface, reconstruct_body)
 from avatar.config import BodyNetConfig
 from avatar.geometry.camera import Camera
 from avatar.geometry.grid import is_clean
@@ -71,6 +74,14 @@ def test_body_network_on_200_random_inputs(body_model):
             assert len(surf.faces) > 100
             height = np.ptp(surf.vertices[:, 1])
             assert 0.2 < height < 3.0, (seed, name, height)
+            # parted where body parts touch: closed, one component, or left as it was
+            pv, pf, closest, loose, parted = parted_surface(
+                surf.vertices, surf.faces, person.body_vertices, person.body_faces,
+                body_model.limb_groups, BodyNetConfig())
+            checks = mesh_checks(pv, pf)
+            assert checks["watertight"] and checks["components"] == 1, (seed, name, parted)
+            assert len(closest[0]) == len(pv) and (loose is None) == (parted["caps"] == 0)
+            outcomes[f"{name}: parted"] += parted["caps"] > 0
             outcomes[f"{name}: ok"] += 1
     print(dict(outcomes))
     # Bounds on what matters, per variant of the 50 people: the photo as rendered and the

@@ -98,18 +98,19 @@ def test_reposing_the_skeleton_moves_the_mesh(built):
 
 
 def test_reposing_ryota_stays_within_todays_stretch(built):
-    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.41% of edges
-    over 2x, 0.27% over 4x at the worst standard pose, the web where the left forearm meets
-    the waist) must not grow; the goal is in the next test."""
+    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.20% of edges
+    over 2x, 0.06% over 4x at the worst standard pose, worst 12x, with the surface parted
+    where the left forearm meets the waist) must not grow; the goal is in the next test."""
     from avatar.eval.repose import glb_repose_stretch
 
     _, out = built
     worst = glb_repose_stretch(out / "ryota.glb")["worst"]
-    assert worst["over_2x"] < 0.005 and worst["over_4x"] < 0.004
+    assert worst["over_2x"] < 0.0025 and worst["over_4x"] < 0.001 and worst["max"] < 20
 
 
-@pytest.mark.xfail(strict=True, reason="the web where ryota's left forearm meets the waist: "
-                   "0.41% of edges over 2x, worst 76x at the shoulder +-90 degrees (issue #12)")
+@pytest.mark.xfail(strict=True, reason="0.06% of ryota's edges stretch over 4x (worst 12x at "
+                   "the left elbow and shoulder, where the closest body point jumps across a "
+                   "concave joint; issue #12)")
 def test_reposing_ryota_meets_the_goal(built):
     """The goal: turned at the shoulders, elbows and hips, at most 0.2% of edges stretched over
     2x and none over 4x."""

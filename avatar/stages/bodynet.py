@@ -756,24 +756,79 @@ def clothed_surface(network, rgb: np.ndarray, mask: np.ndarray, fit, faces: np.n
                           lift=lift, info=info)
 
 
-def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model) -> Surface:
-    """The rig stage of a new surface: skin weights, UVs and body parts carried over from the
-    fitted body (:func:`transfer_skin_weights`, :func:`transfer_surface_attributes`).
+def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model,
+                   config=None) -> tuple[Surface, dict]:
+    """The rig stage of a new surface: parted where two body parts touch
+    (:func:`avatar.geometry.contact.part_at_contacts`), then skin weights, UVs and body parts
+    carried over from the fitted body (:func:`transfer_skin_weights`,
+    :func:`transfer_surface_attributes`).
 
     Args:
         vertices: (V, 3) float32 world metres, faces: (F, 3) int64: the surface, in the same
-            pose and frame as ``fit.vertices``.
+            pose and frame as ``fit.vertices`` (closed, edge-manifold).
         fit: the :class:`~avatar.fitting.body.BodyFit`; model: its
             :class:`~avatar.body.model.BodyModel`.
+        config: :class:`~avatar.config.BodyNetConfig` (its ``part_contacts``,
+            ``contact_near_m`` and ``contact_span_m``), or None for the defaults.
+
+    Returns:
+        the :class:`~avatar.records.Surface` (closed, edge-manifold, one component) and a report
+        of the parting (``{"enabled": False}`` when off).
     """
-    joints, weights = transfer_skin_weights(vertices, faces, fit.vertices, model.faces,
+    from avatar.config import BodyNetConfig
+
+    config = BodyNetConfig() if config is None else config
+    body = np.asarray(fit.vertices, np.float64)
+    vertices, faces, closest, loose, report = parted_surface(
+        vertices, faces, body, model.faces, model.limb_groups, config)
+    joints, weights = transfer_skin_weights(vertices, faces, body, model.faces,
                                             model.skin_indices, model.skin_weights,
-                                            model.num_bones)
+                                            model.num_bones, loose=loose, closest=closest)
     uv, face_uv, face_part = transfer_surface_attributes(
-        vertices, faces, fit.vertices, model.faces, model.uv, model.face_uv,
+        vertices, faces, body, model.faces, model.uv, model.face_uv,
         model.vertex_bone[model.faces[:, 0]])
     return Surface(vertices=vertices, faces=faces, uv=uv, face_uv=face_uv, face_part=face_part,
-                   joints=joints, weights=weights)
+                   joints=joints, weights=weights), report
+
+
+def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
+                   body_faces: np.ndarray, limb_groups: np.ndarray, config):
+    """The surface parted where two body parts touch, ready for :func:`transfer_skin_weights`
+    (:func:`avatar.geometry.contact.part_at_contacts`; surface vertices more than
+    ``config.contact_near_m`` from the body take part in no contact).
+
+    Args:
+        vertices: (V, 3) float32 world metres, faces: (F, 3) int64: a closed surface.
+        body_vertices: (B, 3), body_faces: (G, 3): the fitted body, same frame and pose.
+        limb_groups: (B,) the body's limb per vertex (``BodyModel.limb_groups``).
+        config: :class:`~avatar.config.BodyNetConfig`.
+
+    Returns:
+        (vertices (V', 3) float32, faces (F', 3) int64, closest: the new surface's closest body
+        points as ``_closest(..., with_distance=True)`` gives them, loose: (V',) float32 with 1
+        at the caps' centres or None, report dict). Unparted, the surface comes back as it was.
+    """
+    from avatar.geometry.contact import part_at_contacts
+
+    closest = _closest(vertices, body_vertices, body_faces, with_distance=True)
+    report = {"enabled": bool(config.part_contacts)}
+    if not config.part_contacts:
+        return vertices, faces, closest, None, report
+    face, bary, distance = closest
+    nearest = np.asarray(body_faces)[face, bary.argmax(axis=1)]
+    parting, found = part_at_contacts(
+        vertices, faces, np.where(distance < config.contact_near_m, nearest, -1), body_vertices,
+        body_faces, groups=np.asarray(limb_groups)[nearest], bound=config.contact_span_m)
+    report.update(found)
+    if parting is None:
+        return vertices, faces, closest, None, report
+    out_v = parting.vertices.astype(np.float32)
+    kept = len(parting.kept)
+    caps = _closest(out_v[kept:], body_vertices, body_faces, with_distance=True)
+    closest = tuple(np.concatenate((c[parting.kept], d)) for c, d in zip(closest, caps))
+    loose = np.zeros(len(out_v), np.float32)
+    loose[kept:] = 1.0  # a cap's centre takes its side's weights, smoothed from its loop
+    return out_v, parting.faces, closest, loose, report
 
 
 # ----------------------------------------------------------------------------------------------
@@ -802,7 +857,7 @@ SKIN_PINNED_M = (0.05, 0.12)
 def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
                           body_faces: np.ndarray, skin_indices: np.ndarray,
                           skin_weights: np.ndarray, n_joints: int, smooth_iterations: int = 10,
-                          k: int = 4):
+                          k: int = 4, loose: np.ndarray | None = None, closest=None):
     """Skin weights of a new surface from the fitted body's.
 
     Each vertex takes the barycentric blend of the weights at its closest body point; the
@@ -818,6 +873,10 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
         body_vertices: (B, 3), body_faces: (G, 3): the fitted body (same pose and frame).
         skin_indices, skin_weights: (B, m) the body's joint indices and weights.
         n_joints: number of joints.
+        loose: (V,) float in [0, 1], or None: vertices also smoothed this much wherever they
+            lie (the ends of edges whose closest body points jump across the body, caps).
+        closest: the surface's closest body points, ``(face, bary, distance)`` of
+            ``_closest(vertices, body_vertices, body_faces, with_distance=True)``, if made.
 
     Returns:
         joints (V, k) uint16 indices, weights (V, k) float32 summing to 1.
@@ -830,12 +889,16 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
     rows = np.repeat(np.arange(nb), skin_indices.shape[1])
     np.add.at(dense, (rows, skin_indices.ravel().astype(np.int64)),
               skin_weights.ravel().astype(np.float32))
-    face, bary, distance = _closest(vertices, body_vertices, body_faces, with_distance=True)
+    face, bary, distance = (_closest(vertices, body_vertices, body_faces, with_distance=True)
+                            if closest is None else closest)
     corners = np.asarray(body_faces)[face]
     w = np.einsum("nc,ncj->nj", bary.astype(np.float32), dense[corners])
     if smooth_iterations > 0:
         near, far = SKIN_PINNED_M
-        free = np.clip((distance - near) / (far - near), 0.0, 1.0).astype(np.float32)[:, None]
+        free = np.clip((distance - near) / (far - near), 0.0, 1.0).astype(np.float32)
+        if loose is not None:
+            free = np.maximum(free, np.asarray(loose, np.float32))
+        free = free[:, None]
         pinned = (1.0 - free) * w
         avg = neighbour_average(faces, len(vertices), np.float32)
         for _ in range(smooth_iterations):

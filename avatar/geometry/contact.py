@@ -1,0 +1,326 @@
+"""Parting a reconstructed surface where two body parts touch (a forearm on the waist, a hand
+on the hip, the thighs).
+
+The body network's surface is one closed sheet: where the photo shows a forearm resting on the
+waist, the sheet runs from one to the other. Skinned as it is, re-posing the arm stretches that
+bridge into a web (tens of times its length), and no skin weights can mend it: any weighting
+stretches a bridge between parts that move apart. So the bridge is cut: its edges are found
+through the fitted body, the faces that hold them are removed, and each side's hole is closed
+with its own cap, which moves with its side.
+
+A surface edge is a *contact* when its two ends lie nearest body vertices that are far apart
+**along** the body (its mesh graph), though the edge itself is a few millimetres long: the
+forearm's and the waist's skin meet only through the shoulder, some 40 cm round. Concave
+joints (armpit, crotch, neck) join body vertices a few centimetres apart along the body and are
+kept: they are one surface that bends.
+
+Frames and units: whatever the vertices are in (the pipeline passes world metres); the
+geodesic bound is in the same unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from avatar.geometry.mesh import face_components, mesh_checks, unique_rows
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) int64 sorted vertex pairs of the edges of (F, 3) ``faces``, each once."""
+    f = np.asarray(faces, np.int64)
+    e = np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), axis=1)
+    return unique_rows(e)
+
+
+def body_graph(vertices: np.ndarray, faces: np.ndarray):
+    """(B, B) sparse CSR graph of a body mesh's edges, weighted by their lengths."""
+    import scipy.sparse
+
+    e = unique_edges(faces)
+    v = np.asarray(vertices, np.float64)
+    length = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    n = len(v)
+    return scipy.sparse.coo_matrix((np.r_[length, length], (np.r_[e[:, 0], e[:, 1]],
+                                                            np.r_[e[:, 1], e[:, 0]])),
+                                   shape=(n, n)).tocsr()
+
+
+def along_body(graph, source: np.ndarray, target: np.ndarray, bound: float,
+               chunk: int = 128) -> np.ndarray:
+    """(N,) distance along the body graph (:func:`body_graph`) from body vertex ``source[i]``
+    to ``target[i]``, inf where it exceeds ``bound``. Bounded Dijkstra from each distinct
+    source."""
+    from scipy.sparse.csgraph import dijkstra
+
+    source = np.asarray(source, np.int64)
+    target = np.asarray(target, np.int64)
+    out = np.full(len(source), np.inf)
+    if len(source) == 0:
+        return out
+    starts, which = np.unique(source, return_inverse=True)
+    for s in range(0, len(starts), chunk):
+        rows = starts[s:s + chunk]
+        dist = dijkstra(graph, indices=rows, limit=bound)
+        sel = np.flatnonzero((which >= s) & (which < s + len(rows)))
+        out[sel] = dist[which[sel] - s, target[sel]]
+    return out
+
+
+def contact_edges(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
+                  body_vertices: np.ndarray, body_faces: np.ndarray, bound: float = 0.08,
+                  graph=None) -> np.ndarray:
+    """The surface's edges that join parts of the body touching each other.
+
+    Args:
+        vertices: (V, 3), faces: (F, 3): the surface.
+        nearest: (V,) int the body vertex nearest each surface vertex (its closest point's
+            largest barycentric corner), or -1 for a vertex that takes part in no contact (too
+            far from the body to say which part it belongs to).
+        body_vertices: (B, 3), body_faces: (G, 3): the fitted body, same frame and pose.
+        bound: an edge is a contact when its ends' body vertices lie farther apart than this
+            along the body (its edge graph, :func:`body_graph`), while the edge itself and the
+            gap between those body vertices in space are shorter (same unit as the vertices).
+        graph: the body's :func:`body_graph`, when already made.
+
+    Returns:
+        (E, 2) int64 the contact edges (sorted pairs; E may be 0).
+    """
+    e = unique_edges(faces)
+    nearest = np.asarray(nearest, np.int64)
+    a, b = nearest[e[:, 0]], nearest[e[:, 1]]
+    cand = np.flatnonzero((a != b) & (a >= 0) & (b >= 0))
+    v = np.asarray(vertices, np.float64)
+    bv = np.asarray(body_vertices, np.float64)
+    short = np.linalg.norm(v[e[cand, 0]] - v[e[cand, 1]], axis=1) < bound
+    close = np.linalg.norm(bv[a[cand]] - bv[b[cand]], axis=1) < bound
+    cand = cand[short & close]
+    if graph is None:
+        graph = body_graph(bv, body_faces)
+    # Body vertices joined by k body edges each shorter than bound / k are nearer than the
+    # bound along the body: those pairs (most of them) need no search.
+    for k in (1, 2, 3):
+        if len(cand) == 0:
+            break
+        step = graph.tocsr(copy=True).astype(np.float32)
+        step.data = (step.data < bound / k).astype(np.float32)
+        step.eliminate_zeros()
+        reach = step
+        for _ in range(k - 1):
+            reach = reach + reach @ step
+        cand = cand[np.asarray(reach[a[cand], b[cand]]).ravel() == 0]
+    far = ~np.isfinite(along_body(graph, a[cand], b[cand], bound))
+    return e[cand[far]]
+
+
+@dataclass(frozen=True)
+class Parting:
+    """A surface parted at its contacts (:func:`part_contacts`).
+
+    Attributes:
+        vertices: (V', 3) the kept vertices of the surface, then one centre per cap.
+        faces: (F', 3) int64 (closed, edge-manifold, outward as the input's).
+        kept: (Vk,) int64 the input vertex of each of the first Vk vertices.
+        caps: list of (L,) int64 arrays: the loop (indices into ``vertices``) each cap closes;
+            cap ``i``'s centre is vertex ``Vk + i``.
+        cap_faces: (F',) bool: faces of the caps.
+        kept_faces: (F,) bool: the input faces kept (the first of ``faces``, in order).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    kept: np.ndarray
+    caps: list
+    cap_faces: np.ndarray
+    kept_faces: np.ndarray
+
+    def report(self) -> dict:
+        return {"caps": len(self.caps), "removed_faces": int((~self.kept_faces).sum()),
+                "cap_faces": int(self.cap_faces.sum())}
+
+
+def _boundary(faces: np.ndarray):
+    """Directed boundary half-edges (H, 2) of ``faces`` (those whose twin is missing)."""
+    half = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+    key = np.sort(half, axis=1)
+    _, inverse, counts = unique_rows(key, return_inverse=True, return_counts=True)
+    return half[counts[inverse] == 1]
+
+
+def _pinches(faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
+    """Vertices where the boundary is not a simple loop (more than one boundary half-edge
+    leaves them) or that some face touches with no edge of its own kept."""
+    if len(boundary) == 0:
+        return np.zeros(0, np.int64)
+    out = np.bincount(boundary[:, 0])
+    return np.flatnonzero(out > 1)
+
+
+def _sides(loop: np.ndarray, groups: np.ndarray | None) -> list:
+    """The polygons that close one hole: the loop itself, or, when it runs along two body
+    parts (exactly two runs of ``groups`` labels, the cut not all the way round), one polygon
+    per part, both closed by the same seam between the runs' first vertices."""
+    if groups is None:
+        return [loop]
+    change = np.flatnonzero(groups != np.roll(groups, 1))  # first vertex of each run
+    if len(change) != 2:
+        return [loop]
+    a, b = change
+    rolled = np.roll(loop, -a)  # run 1 is rolled[:b - a], run 2 the rest
+    k = b - a
+    first = np.concatenate((rolled[:k], rolled[k:k + 1]))
+    second = np.concatenate((rolled[k:], rolled[:1]))
+    return [first, second]
+
+
+def _unpinched(faces: np.ndarray, keep: np.ndarray, rounds: int) -> np.ndarray | None:
+    """``keep`` (F,) bool less the faces at pinched corners of its holes, until each hole is
+    a simple loop (None after ``rounds`` rounds)."""
+    keep = keep.copy()
+    for _ in range(rounds):
+        kf = faces[keep]
+        pinch = _pinches(kf, _boundary(kf))
+        if len(pinch) == 0:
+            return keep
+        keep &= ~np.isin(faces, pinch).any(axis=1)
+    return None
+
+
+def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
+                  groups: np.ndarray | None = None, min_share: float = 0.005,
+                  max_rounds: int = 8) -> Parting | None:
+    """Cut a closed surface at its contact edges and close each side with its own cap.
+
+    Every face holding a contact edge is removed; the holes' pinched corners (a vertex where
+    two holes meet) take their faces with them until each hole is a simple loop; pieces the
+    cut leaves loose below ``min_share`` of the faces are dropped; each loop is closed by a fan
+    around its centroid, wound as its side.
+
+    Args:
+        vertices: (V, 3), faces: (F, 3) a closed, edge-manifold surface.
+        contacts: (E, 2) its contact edges (:func:`contact_edges`).
+        groups: (V,) int the body part of each vertex (a limb), or None: a hole whose loop
+            runs along two parts is closed by one cap per part (:func:`_sides`).
+        min_share: pieces smaller than this share of the faces are dropped.
+        max_rounds: rounds of pinch removal before giving up.
+
+    Returns:
+        :class:`Parting`, or None when there is nothing to part or the cut would leave the
+        surface in more than one sizeable piece or with its holes not simple loops (the caller
+        keeps the surface as it was and says so).
+    """
+    f = np.asarray(faces, np.int64)
+    v = np.asarray(vertices, np.float64)
+    contacts = np.asarray(contacts, np.int64).reshape(-1, 2)
+    if len(contacts) == 0:
+        return None
+    n = len(v)
+    cut = _holds(f, np.sort(contacts, axis=1))
+    for _ in range(max_rounds):
+        keep = _unpinched(f, ~cut, max_rounds)
+        if keep is None:
+            return None
+        labels = np.full(len(f), -1)
+        labels[keep] = face_components(f[keep])
+        sizes = np.bincount(labels[keep])
+        main = int(sizes.argmax())
+        others = np.flatnonzero(sizes >= min_share * len(f))
+        others = others[others != main]
+        if len(others) == 0:
+            break
+        # A sizeable piece cut loose (held only by contacts): its bands go back.
+        loose = np.unique(f[np.isin(labels, others)])
+        removed = np.flatnonzero(~keep)
+        band = face_components(f[removed])
+        touch = np.isin(f[removed], loose).any(axis=1)
+        cut[removed[np.isin(band, band[touch])]] = False
+    else:
+        return None
+    keep &= labels == main
+    if keep.all():
+        return None
+    kf = f[keep]
+    boundary = _boundary(kf)
+    if len(_pinches(kf, boundary)):
+        return None
+    used = np.unique(kf)
+    remap = np.full(n, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    kf = remap[kf]
+    boundary = remap[boundary]
+    nxt = np.full(len(used), -1, np.int64)
+    nxt[boundary[:, 0]] = boundary[:, 1]
+    seen = np.zeros(len(used), bool)
+    loops, cap_faces, centres = [], [], []
+    base = len(used)
+    for start in boundary[:, 0]:
+        if seen[start]:
+            continue
+        loop = [start]
+        seen[start] = True
+        u = nxt[start]
+        while u != start:
+            if u < 0 or seen[u]:
+                return None
+            loop.append(u)
+            seen[u] = True
+            u = nxt[u]
+        loops.append(np.asarray(loop, np.int64))
+    kept_edges = set(map(tuple, unique_edges(kf).tolist()))
+    polygons = []
+    for loop in loops:
+        sides = _sides(loop, None if groups is None else np.asarray(groups)[used[loop]])
+        if len(sides) == 2:
+            seam = tuple(sorted((int(sides[0][0]), int(sides[0][-1]))))
+            if min(len(p) for p in sides) < 3 or seam in kept_edges:
+                sides = [loop]  # the seam would be an edge the surface already has
+        polygons += sides
+    for i, poly in enumerate(polygons):
+        # The kept faces run u -> next(u) along the hole; the cap runs it backwards.
+        cap_faces.append(np.stack((np.roll(poly, -1), poly, np.full(len(poly), base + i)),
+                                  axis=1))
+        centres.append(v[used[poly]].mean(axis=0))
+    out_v = np.concatenate((v[used], np.asarray(centres).reshape(-1, 3)))
+    out_f = np.concatenate([kf] + cap_faces) if cap_faces else kf
+    is_cap = np.zeros(len(out_f), bool)
+    is_cap[len(kf):] = True
+    checks = mesh_checks(out_v, out_f)
+    if not (checks["watertight"] and checks["components"] == 1):
+        return None
+    return Parting(vertices=out_v.astype(np.asarray(vertices).dtype), faces=out_f, kept=used,
+                   caps=polygons, cap_faces=is_cap, kept_faces=keep)
+
+
+def part_at_contacts(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
+                     body_vertices: np.ndarray, body_faces: np.ndarray,
+                     groups: np.ndarray | None = None, bound: float = 0.08,
+                     graph=None) -> tuple[Parting | None, dict]:
+    """Part a closed surface wherever two body parts touch (see the module docstring):
+    :func:`contact_edges`, then :func:`part_contacts`.
+
+    Args:
+        vertices: (V, 3), faces: (F, 3): a closed, edge-manifold surface.
+        nearest, body_vertices, body_faces, bound, graph: as :func:`contact_edges`.
+        groups: (V,) int the body part (limb) of each surface vertex, or None.
+
+    Returns:
+        (:class:`Parting`, or None when nothing was parted; a report dict: ``contacts``
+        (edges found), ``caps``, ``removed_faces``, and ``reason`` when nothing was parted).
+    """
+    contacts = contact_edges(vertices, faces, nearest, body_vertices, body_faces, bound, graph)
+    report = {"contacts": int(len(contacts)), "caps": 0, "removed_faces": 0}
+    if len(contacts) == 0:
+        return None, dict(report, reason="no contact")
+    parting = part_contacts(vertices, faces, contacts, groups=groups)
+    if parting is None:
+        return None, dict(report, reason="no cut leaves one closed surface with simple holes")
+    return parting, dict(report, **parting.report())
+
+
+def _holds(faces: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(F,) bool: does each face hold one of the (E, 2) sorted ``edges``?"""
+    n = int(max(faces.max(), edges.max())) + 1
+    key = np.sort(np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]])), axis=1)
+    hit = np.isin(key[:, 0] * n + key[:, 1], edges[:, 0] * n + edges[:, 1])
+    return hit.reshape(3, -1).any(axis=0)
