@@ -137,7 +137,9 @@ class BodyNetConfig:
     surface_smooth_iterations: int = 30
     #: part the surface where two body parts touch (a forearm on the waist, the thighs), each
     #: side closed by its own cap, so re-posing them apart pulls no web
-    #: (:mod:`avatar.geometry.contact`)
+    #: (:mod:`avatar.geometry.contact`; benchmarks/body/contacts: ryota's edges stretched over
+    #: 2x 0.41% -> 0.20%, worst 76x -> 15x; held-out synthetic 0.28% -> 0.19%; creases +0.3
+    #: points, geometry unchanged)
     part_contacts: bool = True
     #: only surface vertices this near the fitted body (metres) can belong to a contact
     contact_near_m: float = 0.06

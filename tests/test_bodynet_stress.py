@@ -75,12 +75,12 @@ def test_body_network_on_200_random_inputs(body_model):
             height = np.ptp(surf.vertices[:, 1])
             assert 0.2 < height < 3.0, (seed, name, height)
             # parted where body parts touch: closed, one component, or left as it was
-            pv, pf, closest, loose, parted = parted_surface(
+            pv, pf, closest, caps, parted = parted_surface(
                 surf.vertices, surf.faces, person.body_vertices, person.body_faces,
                 body_model.limb_groups, BodyNetConfig())
             checks = mesh_checks(pv, pf)
             assert checks["watertight"] and checks["components"] == 1, (seed, name, parted)
-            assert len(closest[0]) == len(pv) and (loose is None) == (parted["caps"] == 0)
+            assert len(closest[0]) == len(pv) and len(caps) == parted["caps"]
             outcomes[f"{name}: parted"] += parted["caps"] > 0
             outcomes[f"{name}: ok"] += 1
     print(dict(outcomes))

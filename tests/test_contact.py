@@ -47,9 +47,12 @@ def c_body():
 
 
 def _nearest(surface_v, body_v, body_f):
-    from avatar.stages.bodynet import _closest
+    """The body vertex nearest each surface vertex (its closest point's largest corner)."""
+    from avatar.geometry.barycentric import barycentric
+    from avatar.geometry.closest import closest_points
 
-    face, bary, distance = _closest(surface_v, body_v, body_f, with_distance=True)
+    distance, face, closest = closest_points(surface_v, body_v, body_f)
+    bary = barycentric(closest, np.asarray(body_v, np.float64)[np.asarray(body_f)[face]])
     return np.asarray(body_f)[face, bary.argmax(axis=1)], distance
 
 
@@ -89,8 +92,10 @@ def test_parting_cuts_the_ring_into_one_closed_surface_with_two_caps(c_body):
     for loop in parting.caps:
         y = parting.vertices[loop, 1]
         assert np.all(y > 0) or np.all(y < 0)
-    # The kept vertices are the input's, unmoved.
-    np.testing.assert_array_equal(parting.vertices[:len(parting.kept)], sv[parting.kept])
+    # The kept vertices are the input's; only those next to the caps moved (the rims rounded),
+    # by less than a centimetre.
+    moved = np.linalg.norm(parting.vertices[:len(parting.kept)] - sv[parting.kept], axis=1)
+    assert moved.max() < 0.01 and (moved > 0).mean() < 0.1
 
 
 def test_parting_pulls_no_web_when_the_ends_move_apart(c_body):
@@ -127,8 +132,6 @@ def test_parting_pulls_no_web_when_the_ends_move_apart(c_body):
 
 
 def test_nothing_to_part_is_said_so():
-    from avatar.stages.bodynet import _closest  # noqa: F401  (same helper as the pipeline)
-
     bv, bf = _c_field(TUBE_M, gap=0.08)  # ends 8 cm apart
     sv, sf = _c_field(TUBE_M + 0.01, gap=0.08)  # grown 1 cm: still apart
     nearest, _ = _nearest(sv, bv, bf)
@@ -139,11 +142,11 @@ def test_nothing_to_part_is_said_so():
 def test_a_hole_along_two_parts_gets_one_cap_per_part():
     """A square tube of 4 x 8 vertices parted along one ring where the vertices are labelled
     by two groups: the loop's two runs are closed by two caps that share one seam edge."""
-    from avatar.geometry.contact import _sides
+    from avatar.geometry.contact import cap_polygons
 
     loop = np.arange(10)
     groups = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1, 0])
-    polys = _sides(loop, groups)
+    polys = cap_polygons(loop, groups)
     assert len(polys) == 2
     first, second = polys
     np.testing.assert_array_equal(first, [4, 5, 6, 7, 8, 9])
@@ -154,8 +157,8 @@ def test_a_hole_along_two_parts_gets_one_cap_per_part():
     assert loop_edges <= set(edges)
     extra = set(edges) - loop_edges
     assert extra == {(9, 4), (4, 9)}
-    assert len(_sides(loop, np.zeros(10, int))) == 1  # one part: one cap
-    assert len(_sides(loop, np.array([0, 1] * 5))) == 1  # no two clean runs: one cap
+    assert len(cap_polygons(loop, np.zeros(10, int))) == 1  # one part: one cap
+    assert len(cap_polygons(loop, np.array([0, 1] * 5))) == 1  # no two clean runs: one cap
 
 
 def test_part_contacts_keeps_a_surface_whose_cut_would_cut_a_piece_loose():

@@ -99,7 +99,7 @@ def test_reposing_the_skeleton_moves_the_mesh(built):
 
 def test_reposing_ryota_stays_within_todays_stretch(built):
     """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.20% of edges
-    over 2x, 0.06% over 4x at the worst standard pose, worst 12x, with the surface parted
+    over 2x, 0.06% over 4x at the worst standard pose, worst 15x, with the surface parted
     where the left forearm meets the waist) must not grow; the goal is in the next test."""
     from avatar.eval.repose import glb_repose_stretch
 
@@ -108,9 +108,9 @@ def test_reposing_ryota_stays_within_todays_stretch(built):
     assert worst["over_2x"] < 0.0025 and worst["over_4x"] < 0.001 and worst["max"] < 20
 
 
-@pytest.mark.xfail(strict=True, reason="0.06% of ryota's edges stretch over 4x (worst 12x at "
-                   "the left elbow and shoulder, where the closest body point jumps across a "
-                   "concave joint; issue #12)")
+@pytest.mark.xfail(strict=True, reason="0.06% of ryota's edges stretch over 4x (worst 15x: the "
+                   "inner upper arm pressed on the chest, the body model's own weights at the "
+                   "top of the shoulder; issue #12, benchmarks/body/contacts)")
 def test_reposing_ryota_meets_the_goal(built):
     """The goal: turned at the shoulders, elbows and hips, at most 0.2% of edges stretched over
     2x and none over 4x."""

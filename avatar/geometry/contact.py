@@ -119,11 +119,12 @@ class Parting:
     """A surface parted at its contacts (:func:`part_contacts`).
 
     Attributes:
-        vertices: (V', 3) the kept vertices of the surface, then one centre per cap.
+        vertices: (V', 3) the kept vertices of the surface (those near a cap smoothed, see
+            :func:`part_contacts`), then one centre per cap.
         faces: (F', 3) int64 (closed, edge-manifold, outward as the input's).
         kept: (Vk,) int64 the input vertex of each of the first Vk vertices.
-        caps: list of (L,) int64 arrays: the loop (indices into ``vertices``) each cap closes;
-            cap ``i``'s centre is vertex ``Vk + i``.
+        caps: list of (L,) int64 arrays: the loop (indices into ``vertices``) each cap closes
+            with a fan round its centre, vertex ``Vk + i`` for cap ``i``.
         cap_faces: (F',) bool: faces of the caps.
         kept_faces: (F,) bool: the input faces kept (the first of ``faces``, in order).
     """
@@ -157,12 +158,31 @@ def _pinches(faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
     return np.flatnonzero(out > 1)
 
 
-def _sides(loop: np.ndarray, groups: np.ndarray | None) -> list:
+def _runs(groups: np.ndarray, shortest: int = 3) -> np.ndarray:
+    """The loop's labels with runs shorter than ``shortest`` taken into the run before them
+    (a vertex or two of a third part where a loop passes close by it), in loop order."""
+    g = np.asarray(groups).copy()
+    for _ in range(len(g)):
+        start = np.flatnonzero(g != np.roll(g, 1))
+        if len(start) <= 1:
+            break
+        length = np.diff(np.r_[start, start[0] + len(g)])
+        short = np.flatnonzero(length < shortest)
+        if len(short) == 0:
+            break
+        i = short[np.argmin(length[short])]
+        g[(start[i] + np.arange(length[i])) % len(g)] = g[start[i] - 1]
+    return g
+
+
+def cap_polygons(loop: np.ndarray, groups: np.ndarray | None) -> list:
     """The polygons that close one hole: the loop itself, or, when it runs along two body
-    parts (exactly two runs of ``groups`` labels, the cut not all the way round), one polygon
-    per part, both closed by the same seam between the runs' first vertices."""
+    parts (two runs of ``groups`` labels once runs of one or two vertices are absorbed, the cut
+    not all the way round), one polygon per part, both closed by the same seam between the
+    runs' first vertices."""
     if groups is None:
         return [loop]
+    groups = _runs(groups)
     change = np.flatnonzero(groups != np.roll(groups, 1))  # first vertex of each run
     if len(change) != 2:
         return [loop]
@@ -189,21 +209,25 @@ def _unpinched(faces: np.ndarray, keep: np.ndarray, rounds: int) -> np.ndarray |
 
 def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
                   groups: np.ndarray | None = None, min_share: float = 0.005,
-                  max_rounds: int = 8) -> Parting | None:
+                  max_rounds: int = 8, rim_rings: int = 2,
+                  rim_iterations: int = 10) -> Parting | None:
     """Cut a closed surface at its contact edges and close each side with its own cap.
 
     Every face holding a contact edge is removed; the holes' pinched corners (a vertex where
     two holes meet) take their faces with them until each hole is a simple loop; pieces the
     cut leaves loose below ``min_share`` of the faces are dropped; each loop is closed by a fan
-    around its centroid, wound as its side.
+    around its centroid, wound as its side, and the rims are rounded by a few Taubin steps
+    of the caps and the surface next to them (a cut tube's rim is a right angle).
 
     Args:
         vertices: (V, 3), faces: (F, 3) a closed, edge-manifold surface.
         contacts: (E, 2) its contact edges (:func:`contact_edges`).
         groups: (V,) int the body part of each vertex (a limb), or None: a hole whose loop
-            runs along two parts is closed by one cap per part (:func:`_sides`).
+            runs along two parts is closed by one cap per part (:func:`cap_polygons`).
         min_share: pieces smaller than this share of the faces are dropped.
         max_rounds: rounds of pinch removal before giving up.
+        rim_rings, rim_iterations: the caps and this many rings of the surface round their
+            loops are Taubin-smoothed this many times (the rest held), rounding the rims.
 
     Returns:
         :class:`Parting`, or None when there is nothing to part or the cut would leave the
@@ -252,8 +276,7 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
     nxt = np.full(len(used), -1, np.int64)
     nxt[boundary[:, 0]] = boundary[:, 1]
     seen = np.zeros(len(used), bool)
-    loops, cap_faces, centres = [], [], []
-    base = len(used)
+    loops, cap_faces = [], []
     for start in boundary[:, 0]:
         if seen[start]:
             continue
@@ -267,24 +290,39 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
             seen[u] = True
             u = nxt[u]
         loops.append(np.asarray(loop, np.int64))
-    kept_edges = set(map(tuple, unique_edges(kf).tolist()))
+    edges = unique_edges(kf)
+    codes = edges[:, 0] * len(used) + edges[:, 1]  # sorted, as unique_edges sorts its rows
     polygons = []
     for loop in loops:
-        sides = _sides(loop, None if groups is None else np.asarray(groups)[used[loop]])
+        sides = cap_polygons(loop, None if groups is None else np.asarray(groups)[used[loop]])
         if len(sides) == 2:
-            seam = tuple(sorted((int(sides[0][0]), int(sides[0][-1]))))
-            if min(len(p) for p in sides) < 3 or seam in kept_edges:
+            a, b = sorted((int(sides[0][0]), int(sides[0][-1])))
+            at = np.searchsorted(codes, a * len(used) + b)
+            known = at < len(codes) and codes[at] == a * len(used) + b
+            if min(len(p) for p in sides) < 3 or known:
                 sides = [loop]  # the seam would be an edge the surface already has
         polygons += sides
-    for i, poly in enumerate(polygons):
+    kv = v[used]
+    centres = len(used) + np.arange(len(polygons))
+    for poly, c in zip(polygons, centres):
         # The kept faces run u -> next(u) along the hole; the cap runs it backwards.
-        cap_faces.append(np.stack((np.roll(poly, -1), poly, np.full(len(poly), base + i)),
-                                  axis=1))
-        centres.append(v[used[poly]].mean(axis=0))
-    out_v = np.concatenate((v[used], np.asarray(centres).reshape(-1, 3)))
+        cap_faces.append(np.stack((np.roll(poly, -1), poly, np.full(len(poly), c)), axis=1))
+    out_v = np.concatenate((kv, np.array([kv[p].mean(axis=0) for p in polygons]).reshape(-1, 3)))
     out_f = np.concatenate([kf] + cap_faces) if cap_faces else kf
     is_cap = np.zeros(len(out_f), bool)
     is_cap[len(kf):] = True
+    if rim_iterations > 0:
+        from avatar.geometry.mesh import neighbour_average, taubin_smooth
+
+        movable = np.zeros(len(out_v), bool)
+        movable[np.unique(out_f[is_cap])] = True
+        avg = neighbour_average(out_f, len(out_v))
+        for _ in range(rim_rings):
+            movable |= (avg @ movable.astype(np.float64)) > 0
+        movable[centres] = False  # each centre is put back at its loop's centroid: a centre
+        # smoothed towards one corner of a small loop leaves a sliver
+        out_v = taubin_smooth(out_v, out_f, rim_iterations, movable=movable)
+        out_v[centres] = [out_v[poly].mean(axis=0) for poly in polygons]
     checks = mesh_checks(out_v, out_f)
     if not (checks["watertight"] and checks["components"] == 1):
         return None

@@ -180,17 +180,20 @@ def neighbour_average(faces: np.ndarray, n: int, dtype=np.float64):
 
 
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
-                  lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+                  lam: float = 0.5, mu: float = -0.53, movable: np.ndarray | None = None
+                  ) -> np.ndarray:
     """Taubin's lambda|mu smoothing: (V, 3) vertices after ``iterations`` pairs of uniform
     Laplacian steps, one shrinking by ``lam`` and one growing by ``mu`` (|mu| > lam), so
     sharp creases soften while the volume stays (a sphere keeps its radius within 1% at 30
-    iterations). Topology is unchanged; faces (F, 3) only give the neighbours.
+    iterations). Topology is unchanged; faces (F, 3) only give the neighbours. ``movable``:
+    (V,) bool, or None for all: only these vertices move, the rest hold them.
     """
     v = np.asarray(vertices, np.float64).copy()
     if iterations <= 0:
         return v
     avg = neighbour_average(faces, len(v))
+    step = 1.0 if movable is None else np.asarray(movable, np.float64)[:, None]
     for _ in range(int(iterations)):
-        v = v + lam * (avg @ v - v)
-        v = v + mu * (avg @ v - v)
+        v = v + step * lam * (avg @ v - v)
+        v = v + step * mu * (avg @ v - v)
     return v

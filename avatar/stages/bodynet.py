@@ -779,11 +779,12 @@ def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model,
 
     config = BodyNetConfig() if config is None else config
     body = np.asarray(fit.vertices, np.float64)
-    vertices, faces, closest, loose, report = parted_surface(
+    vertices, faces, closest, caps, report = parted_surface(
         vertices, faces, body, model.faces, model.limb_groups, config)
     joints, weights = transfer_skin_weights(vertices, faces, body, model.faces,
                                             model.skin_indices, model.skin_weights,
-                                            model.num_bones, loose=loose, closest=closest)
+                                            model.num_bones, closest=closest)
+    joints, weights = cap_weights(joints, weights, caps, model.num_bones)
     uv, face_uv, face_part = transfer_surface_attributes(
         vertices, faces, body, model.faces, model.uv, model.face_uv,
         model.vertex_bone[model.faces[:, 0]])
@@ -805,15 +806,17 @@ def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.nd
 
     Returns:
         (vertices (V', 3) float32, faces (F', 3) int64, closest: the new surface's closest body
-        points as ``_closest(..., with_distance=True)`` gives them, loose: (V',) float32 with 1
-        at the caps' centres or None, report dict). Unparted, the surface comes back as it was.
+        points as ``_closest(..., with_distance=True)`` gives them, caps: list of (loop (L,)
+        int64, centre int) per cap (empty when nothing was parted; :func:`cap_weights`),
+        report dict).
+        Unparted, the surface comes back as it was.
     """
     from avatar.geometry.contact import part_at_contacts
 
     closest = _closest(vertices, body_vertices, body_faces, with_distance=True)
     report = {"enabled": bool(config.part_contacts)}
     if not config.part_contacts:
-        return vertices, faces, closest, None, report
+        return vertices, faces, closest, [], report
     face, bary, distance = closest
     nearest = np.asarray(body_faces)[face, bary.argmax(axis=1)]
     parting, found = part_at_contacts(
@@ -821,14 +824,44 @@ def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.nd
         body_faces, groups=np.asarray(limb_groups)[nearest], bound=config.contact_span_m)
     report.update(found)
     if parting is None:
-        return vertices, faces, closest, None, report
+        return vertices, faces, closest, [], report
     out_v = parting.vertices.astype(np.float32)
     kept = len(parting.kept)
-    caps = _closest(out_v[kept:], body_vertices, body_faces, with_distance=True)
-    closest = tuple(np.concatenate((c[parting.kept], d)) for c, d in zip(closest, caps))
-    loose = np.zeros(len(out_v), np.float32)
-    loose[kept:] = 1.0  # a cap's centre takes its side's weights, smoothed from its loop
-    return out_v, parting.faces, closest, loose, report
+    # A cap's centre takes its loop's weights (cap_weights): its closest body point is its
+    # loop's first vertex's, a placeholder.
+    source = np.concatenate((parting.kept, parting.kept[[loop[0] for loop in parting.caps]]))
+    closest = tuple(c[source] for c in closest)
+    caps = [(loop, kept + i) for i, loop in enumerate(parting.caps)]
+    return out_v, parting.faces, closest, caps, report
+
+
+def cap_weights(joints: np.ndarray, weights: np.ndarray, caps: list, n_joints: int,
+                k: int = 4):
+    """Skin weights with each cap's centre given the mean weights of its loop, so a cap moves
+    with the side it closes (its centre lies between the two sides, where the closest body
+    point may be the other's).
+
+    Args:
+        joints (V, k) int, weights (V, k) float: the surface's skinning.
+        caps: (loop, centre) per cap (:func:`parted_surface`).
+        n_joints: number of joints.
+
+    Returns:
+        joints (V, k) uint16, weights (V, k) float32 summing to 1 (unchanged without caps).
+    """
+    if not caps:
+        return joints, weights
+    from avatar.body.rig import top_k_weights
+
+    joints = np.array(joints)
+    weights = np.array(weights, np.float32)
+    for loop, centre in caps:
+        dense = np.zeros(n_joints, np.float32)
+        np.add.at(dense, joints[loop].ravel().astype(np.int64), weights[loop].ravel())
+        order = np.argsort(-dense)[None, :k]
+        j, w = top_k_weights(order, dense[order], k)
+        joints[centre], weights[centre] = j[0], w[0]
+    return joints, weights
 
 
 # ----------------------------------------------------------------------------------------------
