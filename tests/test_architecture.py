@@ -131,3 +131,21 @@ def test_mediapipe_drawing_helpers_load_only_when_used():
             "assert mp.solutions.drawing_styles.get_default_pose_landmarks_style()\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_mediapipe_tasks_load_only_when_used():
+    """``import mediapipe`` runs its Tasks API (audio, text, GenAI: ~0.3 s on 2 cores) though
+    the detector uses only ``solutions``: it is deferred, and code that uses it still works,
+    through the attribute and through an import of one of its modules."""
+    code = ("import sys\n"
+            "from avatar.stages.detect import _import_mediapipe\n"
+            "solutions = _import_mediapipe()\n"
+            "assert solutions.pose.Pose and solutions.face_mesh.FaceMesh\n"
+            "loaded = [m for m in sys.modules if m.startswith('mediapipe.tasks.python.')]\n"
+            "assert not loaded, loaded\n"
+            "from mediapipe.tasks.python.vision import PoseLandmarker\n"
+            "import mediapipe as mp\n"
+            "assert mp.tasks.vision.PoseLandmarker is PoseLandmarker\n"
+            "assert mp.tasks.BaseOptions\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -150,8 +150,8 @@ def _boundary(faces: np.ndarray):
 
 
 def _pinches(faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
-    """Vertices where the boundary is not a simple loop (more than one boundary half-edge
-    leaves them) or that some face touches with no edge of its own kept."""
+    """Vertices where the boundary is not a simple loop: more than one of the (H, 2)
+    ``boundary`` half-edges leaves them (two holes meet there)."""
     if len(boundary) == 0:
         return np.zeros(0, np.int64)
     out = np.bincount(boundary[:, 0])
@@ -214,8 +214,9 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
     """Cut a closed surface at its contact edges and close each side with its own cap.
 
     Every face holding a contact edge is removed; the holes' pinched corners (a vertex where
-    two holes meet) take their faces with them until each hole is a simple loop; pieces the
-    cut leaves loose below ``min_share`` of the faces are dropped; each loop is closed by a fan
+    two holes meet) take their faces with them until each hole is a simple loop; a sizeable
+    piece the cut would leave loose gets its bands back, smaller ones (under ``min_share`` of
+    the faces) are dropped; each loop is closed by a fan
     around its centroid, wound as its side, and the rims are rounded by a few Taubin steps
     of the caps and the surface next to them (a cut tube's rim is a right angle).
 
@@ -243,7 +244,7 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
     cut = _holds(f, np.sort(contacts, axis=1))
     for _ in range(max_rounds):
         keep = _unpinched(f, ~cut, max_rounds)
-        if keep is None:
+        if keep is None or not keep.any():
             return None
         labels = np.full(len(f), -1)
         labels[keep] = face_components(f[keep])

@@ -167,6 +167,10 @@ def native_stderr_silenced():
 #: mediapipe modules its ``solutions`` package imports and the toolkit never uses: its drawing
 #: helpers, which import matplotlib.pyplot (~1 s of a build's start-up on 2 cores).
 UNUSED_MEDIAPIPE_MODULES = ("drawing_utils", "drawing_styles")
+#: ... and packages ``import mediapipe`` runs and the toolkit never uses (paths inside the
+#: package): the Tasks API with its audio, text and GenAI modules (~0.3 s on 2 cores); nothing
+#: in ``solutions`` imports it.
+UNUSED_MEDIAPIPE_PACKAGES = ("tasks/python",)
 
 
 class _DeferredModule(types.ModuleType):
@@ -186,12 +190,14 @@ class _DeferredModule(types.ModuleType):
 
 
 def _defer_unused_mediapipe_modules() -> dict:
-    """Register :data:`UNUSED_MEDIAPIPE_MODULES` as deferred modules before mediapipe loads.
+    """Register :data:`UNUSED_MEDIAPIPE_MODULES` and :data:`UNUSED_MEDIAPIPE_PACKAGES` as
+    deferred modules before mediapipe loads.
 
-    Each runs (and imports matplotlib) at the first use of one of its attributes
-    (:class:`_DeferredModule`), so code that draws with ``mediapipe.solutions.drawing_utils``
-    works as before. Returns {short name: module}; empty when mediapipe is already imported or
-    not installed (nothing is changed then).
+    Each runs (and imports what it imports: matplotlib, the Tasks API) at the first use of one
+    of its attributes (:class:`_DeferredModule`), so code that draws with
+    ``mediapipe.solutions.drawing_utils`` or calls ``mediapipe.tasks`` works as before. Returns
+    {short name: module} of the ``solutions`` modules; empty when mediapipe is already imported
+    or not installed (nothing is changed then).
     """
     import importlib.util
     from pathlib import Path
@@ -201,19 +207,39 @@ def _defer_unused_mediapipe_modules() -> dict:
     spec = importlib.util.find_spec("mediapipe")  # a top-level package: nothing is imported
     if spec is None or not spec.submodule_search_locations:
         return {}
-    folder = Path(list(spec.submodule_search_locations)[0]) / "python" / "solutions"
+    root = Path(list(spec.submodule_search_locations)[0])
     deferred = {}
-    for short in UNUSED_MEDIAPIPE_MODULES:
-        path = folder / f"{short}.py"
-        name = f"mediapipe.python.solutions.{short}"
+    wanted = [(f"mediapipe.python.solutions.{short}", root / "python" / "solutions" / f"{short}.py",
+               short) for short in UNUSED_MEDIAPIPE_MODULES]
+    wanted += [("mediapipe." + rel.replace("/", "."), root / rel / "__init__.py", None)
+               for rel in UNUSED_MEDIAPIPE_PACKAGES]
+    for name, path, short in wanted:
         if not path.is_file() or name in sys.modules:
             continue
-        module_spec = importlib.util.spec_from_file_location(name, path)
+        package = short is None
+        module_spec = importlib.util.spec_from_file_location(
+            name, path, submodule_search_locations=[str(path.parent)] if package else None)
         module = _DeferredModule(name)
         module.__spec__, module.__loader__ = module_spec, module_spec.loader
-        module.__file__, module.__package__ = str(path), module_spec.parent
+        module.__file__, module.__package__ = str(path), name if package else module_spec.parent
+        if package:  # its submodules still import, without running the package's own code
+            module.__path__ = [str(path.parent)]
+            # ``import mediapipe.tasks.python as tasks`` finds the module in sys.modules and
+            # imports no parent, then reads it as the parent's attribute: the parent package
+            # (mediapipe/tasks, a docstring) is made here and given it.
+            parent_name, _, child = name.rpartition(".")
+            parent_path = path.parent.parent / "__init__.py"
+            if parent_name not in sys.modules and parent_path.is_file():
+                parent_spec = importlib.util.spec_from_file_location(
+                    parent_name, parent_path, submodule_search_locations=[str(parent_path.parent)])
+                parent = importlib.util.module_from_spec(parent_spec)
+                parent_spec.loader.exec_module(parent)
+                sys.modules[parent_name] = parent
+            if parent_name in sys.modules:
+                setattr(sys.modules[parent_name], child, module)
         sys.modules[name] = module
-        deferred[short] = module
+        if short is not None:
+            deferred[short] = module
     return deferred
 
 
