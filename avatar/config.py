@@ -138,7 +138,7 @@ class BodyNetConfig:
     #: part the surface where two body parts touch (a forearm on the waist, the thighs), each
     #: side closed by its own cap, so re-posing them apart pulls no web
     #: (:mod:`avatar.geometry.contact`; benchmarks/body/contacts: ryota's edges stretched over
-    #: 2x 0.41% -> 0.20%, worst 76x -> 15x; held-out synthetic 0.28% -> 0.19%; creases +0.3
+    #: 2x 0.41% -> 0.17%, worst 76x -> 15x; held-out synthetic 0.28% -> 0.17%; creases +0.4
     #: points, geometry unchanged)
     part_contacts: bool = True
     #: only surface vertices this near the fitted body (metres) can belong to a contact
@@ -146,6 +146,9 @@ class BodyNetConfig:
     #: a surface edge is a contact when its ends lie on body points farther apart than this
     #: along the body (metres), though nearer in space
     contact_span_m: float = 0.08
+    #: ... or than this, for an edge whose ends lie on two limbs (an upper arm pressed on the
+    #: chest below the armpit: 3-7 cm round it along the body); joints keep their few cm
+    contact_across_m: float = 0.05
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 

@@ -192,3 +192,25 @@ def test_body_graph_lengths():
     g = body_graph(v, np.array([[0, 1, 2]]))
     assert g[0, 1] == 1 and g[1, 0] == 1 and g[0, 2] == 2
     assert g[1, 2] == pytest.approx(np.sqrt(5))
+
+
+def test_an_edge_between_two_limbs_is_a_contact_at_the_shorter_bound():
+    """A body strip folded into a U (1 cm steps: 3 cm along x, 1 cm up, 3 cm back; two rows 1
+    cm apart in z): its vertices 0 and 7 are 1 cm apart in space and 7 cm along the body. A
+    surface triangle whose corners lie on them is a contact at a bound of 5 cm, not at 8 cm;
+    at 8 cm with 5 cm across limbs, it is one when its ends lie on two limbs."""
+    path = np.array([[0, 0], [1, 0], [2, 0], [3, 0], [3, 1], [2, 1], [1, 1], [0, 1]]) * 0.01
+    n = len(path)
+    bv = np.concatenate((np.c_[path, np.zeros(n)], np.c_[path, np.full(n, 0.01)]))
+    bf = np.concatenate([[[i, i + 1, n + i], [i + 1, n + i + 1, n + i]] for i in range(n - 1)])
+    sv = np.array([[0.0, 0.004, 0.005], [0.0, 0.006, 0.005], [0.003, 0.005, 0.005]])
+    sf = np.array([[0, 1, 2]])
+    nearest = np.array([0, 7, 7])
+    assert len(contact_edges(sv, sf, nearest, bv, bf, bound=0.08)) == 0
+    assert len(contact_edges(sv, sf, nearest, bv, bf, bound=0.05)) == 2
+    one_limb = contact_edges(sv, sf, nearest, bv, bf, bound=0.08, groups=np.zeros(3, int),
+                             across=0.05)
+    two_limbs = contact_edges(sv, sf, nearest, bv, bf, bound=0.08,
+                              groups=np.array([2, 1, 1]), across=0.05)
+    assert len(one_limb) == 0
+    np.testing.assert_array_equal(two_limbs, [[0, 1], [0, 2]])

@@ -98,17 +98,17 @@ def test_reposing_the_skeleton_moves_the_mesh(built):
 
 
 def test_reposing_ryota_stays_within_todays_stretch(built):
-    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.20% of edges
-    over 2x, 0.06% over 4x at the worst standard pose, worst 15x, with the surface parted
+    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.17% of edges
+    over 2x, 0.04% over 4x at the worst standard pose, worst 15x, with the surface parted
     where the left forearm meets the waist) must not grow; the goal is in the next test."""
     from avatar.eval.repose import glb_repose_stretch
 
     _, out = built
     worst = glb_repose_stretch(out / "ryota.glb")["worst"]
-    assert worst["over_2x"] < 0.0025 and worst["over_4x"] < 0.001 and worst["max"] < 20
+    assert worst["over_2x"] < 0.0021 and worst["over_4x"] < 0.0007 and worst["max"] < 20
 
 
-@pytest.mark.xfail(strict=True, reason="0.06% of ryota's edges stretch over 4x (worst 15x: the "
+@pytest.mark.xfail(strict=True, reason="0.04% of ryota's edges stretch over 4x (worst 15x: the "
                    "inner upper arm pressed on the chest, the body model's own weights at the "
                    "top of the shoulder; issue #12, benchmarks/body/contacts)")
 def test_reposing_ryota_meets_the_goal(built):

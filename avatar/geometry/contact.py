@@ -70,7 +70,8 @@ def along_body(graph, source: np.ndarray, target: np.ndarray, bound: float,
 
 def contact_edges(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
                   body_vertices: np.ndarray, body_faces: np.ndarray, bound: float = 0.08,
-                  graph=None) -> np.ndarray:
+                  graph=None, groups: np.ndarray | None = None,
+                  across: float | None = None) -> np.ndarray:
     """The surface's edges that join parts of the body touching each other.
 
     Args:
@@ -83,6 +84,8 @@ def contact_edges(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
             along the body (its edge graph, :func:`body_graph`), while the edge itself and the
             gap between those body vertices in space are shorter (same unit as the vertices).
         graph: the body's :func:`body_graph`, when already made.
+        groups, across: (V,) int the body part of each surface vertex and a bound (<=
+            ``bound``) for edges whose ends lie on two parts, or None.
 
     Returns:
         (E, 2) int64 the contact edges (sorted pairs; E may be 0).
@@ -110,8 +113,12 @@ def contact_edges(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
         for _ in range(k - 1):
             reach = reach + reach @ step
         cand = cand[np.asarray(reach[a[cand], b[cand]]).ravel() == 0]
-    far = ~np.isfinite(along_body(graph, a[cand], b[cand], bound))
-    return e[cand[far]]
+    if groups is None or across is None:
+        far = ~np.isfinite(along_body(graph, a[cand], b[cand], bound))
+        return e[cand[far]]
+    g = np.asarray(groups)
+    limit = np.where(g[e[cand, 0]] != g[e[cand, 1]], min(across, bound), bound)
+    return e[cand[along_body(graph, a[cand], b[cand], bound) > limit]]
 
 
 @dataclass(frozen=True)
@@ -334,7 +341,7 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
 def part_at_contacts(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
                      body_vertices: np.ndarray, body_faces: np.ndarray,
                      groups: np.ndarray | None = None, bound: float = 0.08,
-                     graph=None) -> tuple[Parting | None, dict]:
+                     graph=None, across: float | None = None) -> tuple[Parting | None, dict]:
     """Part a closed surface wherever two body parts touch (see the module docstring):
     :func:`contact_edges`, then :func:`part_contacts`.
 
@@ -347,7 +354,8 @@ def part_at_contacts(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarra
         (:class:`Parting`, or None when nothing was parted; a report dict: ``contacts``
         (edges found), ``caps``, ``removed_faces``, and ``reason`` when nothing was parted).
     """
-    contacts = contact_edges(vertices, faces, nearest, body_vertices, body_faces, bound, graph)
+    contacts = contact_edges(vertices, faces, nearest, body_vertices, body_faces, bound, graph,
+                             groups=groups, across=across)
     report = {"contacts": int(len(contacts)), "caps": 0, "removed_faces": 0}
     if len(contacts) == 0:
         return None, dict(report, reason="no contact")

@@ -796,7 +796,9 @@ def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.nd
                    body_faces: np.ndarray, limb_groups: np.ndarray, config):
     """The surface parted where two body parts touch, ready for :func:`transfer_skin_weights`
     (:func:`avatar.geometry.contact.part_at_contacts`; surface vertices more than
-    ``config.contact_near_m`` from the body take part in no contact).
+    ``config.contact_near_m`` from the body take part in no contact; edges spanning more than
+    ``config.contact_span_m`` of body, or ``config.contact_across_m`` between two limbs, are
+    contacts).
 
     Args:
         vertices: (V, 3) float32 world metres, faces: (F, 3) int64: a closed surface.
@@ -821,7 +823,8 @@ def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.nd
     nearest = np.asarray(body_faces)[face, bary.argmax(axis=1)]
     parting, found = part_at_contacts(
         vertices, faces, np.where(distance < config.contact_near_m, nearest, -1), body_vertices,
-        body_faces, groups=np.asarray(limb_groups)[nearest], bound=config.contact_span_m)
+        body_faces, groups=np.asarray(limb_groups)[nearest], bound=config.contact_span_m,
+        across=config.contact_across_m)
     report.update(found)
     if parting is None:
         return vertices, faces, closest, [], report
