@@ -119,27 +119,31 @@ def test_importing_the_cli_and_the_pipeline_is_cheap():
     assert out == "", f"imported at start-up: {out}"
 
 
-def test_mediapipe_drawing_helpers_load_only_when_used():
-    """The detector does not pay for matplotlib (mediapipe's drawing helpers import it), and
-    code that draws with mediapipe still finds them."""
+def _after_the_detectors_import(checks: str) -> None:
+    """Run ``checks`` (Python source) in a fresh interpreter, after the detector's mediapipe
+    import (``solutions`` bound), and assert that it passes."""
     code = ("import sys\n"
             "from avatar.stages.detect import _import_mediapipe\n"
-            "solutions = _import_mediapipe()\n"
-            "assert 'matplotlib.pyplot' not in sys.modules, 'matplotlib imported'\n"
-            "import mediapipe as mp\n"
-            "assert mp.solutions.drawing_utils.DrawingSpec(thickness=2).thickness == 2\n"
-            "assert mp.solutions.drawing_styles.get_default_pose_landmarks_style()\n")
+            "solutions = _import_mediapipe()\n" + checks)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 
+def test_mediapipe_drawing_helpers_load_only_when_used():
+    """The detector does not pay for matplotlib (mediapipe's drawing helpers import it), and
+    code that draws with mediapipe still finds them."""
+    _after_the_detectors_import(
+            "assert 'matplotlib.pyplot' not in sys.modules, 'matplotlib imported'\n"
+            "import mediapipe as mp\n"
+            "assert mp.solutions.drawing_utils.DrawingSpec(thickness=2).thickness == 2\n"
+            "assert mp.solutions.drawing_styles.get_default_pose_landmarks_style()\n")
+
+
 def test_mediapipe_tasks_load_only_when_used():
-    """``import mediapipe`` runs its Tasks API (audio, text, GenAI: ~0.3 s on 2 cores) though
+    """``import mediapipe`` runs its Tasks API (audio, text, GenAI: 0.1 s on 2 cores) though
     the detector uses only ``solutions``: it is deferred, and code that uses it still works,
     through the attribute and through an import of one of its modules."""
-    code = ("import sys\n"
-            "from avatar.stages.detect import _import_mediapipe\n"
-            "solutions = _import_mediapipe()\n"
+    _after_the_detectors_import(
             "assert solutions.pose.Pose and solutions.face_mesh.FaceMesh\n"
             "loaded = [m for m in sys.modules if m.startswith('mediapipe.tasks.python.')]\n"
             "assert not loaded, loaded\n"
@@ -147,5 +151,3 @@ def test_mediapipe_tasks_load_only_when_used():
             "import mediapipe as mp\n"
             "assert mp.tasks.vision.PoseLandmarker is PoseLandmarker\n"
             "assert mp.tasks.BaseOptions\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-2000:]

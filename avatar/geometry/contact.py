@@ -347,8 +347,9 @@ def part_at_contacts(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarra
 
     Args:
         vertices: (V, 3), faces: (F, 3): a closed, edge-manifold surface.
-        nearest, body_vertices, body_faces, bound, graph: as :func:`contact_edges`.
-        groups: (V,) int the body part (limb) of each surface vertex, or None.
+        nearest, body_vertices, body_faces, bound, graph, across: as :func:`contact_edges`.
+        groups: (V,) int the body part (limb) of each surface vertex, or None: the bound
+            ``across`` limbs, and a hole along two limbs closed by one cap per limb.
 
     Returns:
         (:class:`Parting`, or None when nothing was parted; a report dict: ``contacts``

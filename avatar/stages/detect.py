@@ -168,8 +168,8 @@ def native_stderr_silenced():
 #: helpers, which import matplotlib.pyplot (~1 s of a build's start-up on 2 cores).
 UNUSED_MEDIAPIPE_MODULES = ("drawing_utils", "drawing_styles")
 #: ... and packages ``import mediapipe`` runs and the toolkit never uses (paths inside the
-#: package): the Tasks API with its audio, text and GenAI modules (~0.3 s on 2 cores); nothing
-#: in ``solutions`` imports it.
+#: package): the Tasks API with its audio, text and GenAI modules (importing mediapipe: 0.33 ->
+#: 0.23 s on 2 cores); nothing in ``solutions`` imports it.
 UNUSED_MEDIAPIPE_PACKAGES = ("tasks/python",)
 
 
