@@ -125,7 +125,7 @@ def test_parting_pulls_no_web_when_the_ends_move_apart(c_body):
     before = edge_stretch(sv, moved(sv, t), sf)[real(sv, sf)]
     assert before.max() > 4
     k = len(parting.kept)
-    caps = np.array([t[parting.kept[loop[loop < k]]].mean() for loop in parting.caps])
+    caps = np.array([t[parting.kept[loop]].mean() for loop in parting.caps])
     tp = np.r_[t[parting.kept], caps]
     after = edge_stretch(parting.vertices, moved(parting.vertices, tp), parting.faces)
     assert after[real(parting.vertices, parting.faces)].max() < 2
@@ -140,8 +140,8 @@ def test_nothing_to_part_is_said_so():
 
 
 def test_a_hole_along_two_parts_gets_one_cap_per_part():
-    """A square tube of 4 x 8 vertices parted along one ring where the vertices are labelled
-    by two groups: the loop's two runs are closed by two caps that share one seam edge."""
+    """A hole's loop of 10 vertices labelled by two groups: its two runs are closed by two
+    polygons that cover every loop edge once and share one seam edge, in opposite directions."""
     from avatar.geometry.contact import cap_polygons
 
     loop = np.arange(10)
@@ -153,10 +153,10 @@ def test_a_hole_along_two_parts_gets_one_cap_per_part():
     np.testing.assert_array_equal(second, [9, 0, 1, 2, 3, 4])
     # Every loop edge is covered once, and the seam (9, 4) twice in opposite directions.
     edges = [(p[i], p[(i + 1) % len(p)]) for p in polys for i in range(len(p))]
-    loop_edges = {(loop[i], loop[(i + 1) % 10]) for i in range(10)}
-    assert loop_edges <= set(edges)
-    extra = set(edges) - loop_edges
-    assert extra == {(9, 4), (4, 9)}
+    loop_edges = [(loop[i], loop[(i + 1) % 10]) for i in range(10)]
+    assert all(edges.count(e) == 1 for e in loop_edges)
+    extra = [e for e in edges if e not in loop_edges]
+    assert sorted(extra) == [(4, 9), (9, 4)]
     assert len(cap_polygons(loop, np.zeros(10, int))) == 1  # one part: one cap
     assert len(cap_polygons(loop, np.array([0, 1] * 5))) == 1  # no two clean runs: one cap
 
@@ -185,6 +185,8 @@ def test_part_contacts_keeps_a_surface_whose_cut_would_cut_a_piece_loose():
     contacts = contact_edges(sv, sf, nearest, bv, bf, bound=0.08)
     assert len(contacts) > 0  # the two spheres are not joined along the body at all
     assert part_contacts(sv, sf, contacts) is None
+    parting, report = part_at_contacts(sv, sf, nearest, bv, bf, bound=0.08)
+    assert parting is None and report["reason"].startswith("no cut leaves one closed surface")
 
 
 def test_body_graph_lengths():
@@ -213,4 +215,21 @@ def test_an_edge_between_two_limbs_is_a_contact_at_the_shorter_bound():
     two_limbs = contact_edges(sv, sf, nearest, bv, bf, bound=0.08,
                               groups=np.array([2, 1, 1]), across=0.05)
     assert len(one_limb) == 0
+    np.testing.assert_array_equal(two_limbs, [[0, 1], [0, 2]])
+
+
+def test_the_bound_across_limbs_holds_for_coarse_bodies_too():
+    """The same fold on a coarse strip (2.5 cm steps: vertices 0 and 3 are 2.5 cm apart in
+    space, 7.5 cm along three body edges): three edges each shorter than 8 / 3 cm put the pair
+    within 8 cm without a search, but not within the 5 cm across limbs, so the search decides."""
+    path = np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) * 0.025
+    n = len(path)
+    bv = np.concatenate((np.c_[path, np.zeros(n)], np.c_[path, np.full(n, 0.025)]))
+    bf = np.concatenate([[[i, i + 1, n + i], [i + 1, n + i + 1, n + i]] for i in range(n - 1)])
+    sv = np.array([[0.0, 0.011, 0.01], [0.0, 0.014, 0.01], [0.003, 0.012, 0.01]])
+    sf = np.array([[0, 1, 2]])
+    nearest = np.array([0, 3, 3])
+    assert len(contact_edges(sv, sf, nearest, bv, bf, bound=0.08)) == 0
+    two_limbs = contact_edges(sv, sf, nearest, bv, bf, bound=0.08,
+                              groups=np.array([2, 1, 1]), across=0.05)
     np.testing.assert_array_equal(two_limbs, [[0, 1], [0, 2]])

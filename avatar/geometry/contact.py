@@ -50,8 +50,8 @@ def body_graph(vertices: np.ndarray, faces: np.ndarray):
 def along_body(graph, source: np.ndarray, target: np.ndarray, bound: float,
                chunk: int = 128) -> np.ndarray:
     """(N,) distance along the body graph (:func:`body_graph`) from body vertex ``source[i]``
-    to ``target[i]``, inf where it exceeds ``bound``. Bounded Dijkstra from each distinct
-    source."""
+    to ``target[i]``, inf where it exceeds ``bound`` (and between vertices of two separate
+    components of the graph). Bounded Dijkstra from each distinct source."""
     from scipy.sparse.csgraph import dijkstra
 
     source = np.asarray(source, np.int64)
@@ -101,23 +101,26 @@ def contact_edges(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
     cand = cand[short & close]
     if graph is None:
         graph = body_graph(bv, body_faces)
-    # Body vertices joined by k body edges each shorter than bound / k are nearer than the
-    # bound along the body: those pairs (most of them) need no search.
-    for k in (1, 2, 3):
-        if len(cand) == 0:
-            break
-        step = graph.tocsr(copy=True).astype(np.float32)
-        step.data = (step.data < bound / k).astype(np.float32)
-        step.eliminate_zeros()
-        reach = step
-        for _ in range(k - 1):
-            reach = reach + reach @ step
-        cand = cand[np.asarray(reach[a[cand], b[cand]]).ravel() == 0]
-    if groups is None or across is None:
-        far = ~np.isfinite(along_body(graph, a[cand], b[cand], bound))
-        return e[cand[far]]
-    g = np.asarray(groups)
-    limit = np.where(g[e[cand, 0]] != g[e[cand, 1]], min(across, bound), bound)
+    limit = np.full(len(cand), bound)
+    if groups is not None and across is not None:
+        g = np.asarray(groups)
+        limit[g[e[cand, 0]] != g[e[cand, 1]]] = min(across, bound)
+    # Body vertices joined by k body edges each shorter than limit / k are nearer than the
+    # limit along the body: those pairs (most of them) need no search.
+    near = np.zeros(len(cand), bool)
+    for lim in np.unique(limit):
+        for k in (1, 2, 3):
+            todo = np.flatnonzero((limit == lim) & ~near)
+            if len(todo) == 0:
+                break
+            step = graph.tocsr(copy=True).astype(np.float32)
+            step.data = (step.data < lim / k).astype(np.float32)
+            step.eliminate_zeros()
+            reach = step
+            for _ in range(k - 1):
+                reach = reach + reach @ step
+            near[todo] = np.asarray(reach[a[cand[todo]], b[cand[todo]]]).ravel() > 0
+    cand, limit = cand[~near], limit[~near]
     return e[cand[along_body(graph, a[cand], b[cand], bound) > limit]]
 
 
