@@ -137,6 +137,8 @@ class Parting:
             with a fan round its centre, vertex ``Vk + i`` for cap ``i``.
         cap_faces: (F',) bool: faces of the caps.
         kept_faces: (F,) bool: the input faces kept (the first of ``faces``, in order).
+        dropped_faces: input faces of the small pieces the cut left loose, dropped (a
+            fingertip on the thigh, say); counted among the removed ones too.
     """
 
     vertices: np.ndarray
@@ -145,10 +147,11 @@ class Parting:
     caps: list
     cap_faces: np.ndarray
     kept_faces: np.ndarray
+    dropped_faces: int = 0
 
     def report(self) -> dict:
         return {"caps": len(self.caps), "removed_faces": int((~self.kept_faces).sum()),
-                "cap_faces": int(self.cap_faces.sum())}
+                "dropped_faces": int(self.dropped_faces), "cap_faces": int(self.cap_faces.sum())}
 
 
 def _boundary(faces: np.ndarray):
@@ -272,6 +275,7 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
         cut[removed[np.isin(band, band[touch])]] = False
     else:
         return None
+    dropped = int((keep & (labels != main)).sum())
     keep &= labels == main
     if keep.all():
         return None
@@ -335,10 +339,12 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
         out_v = taubin_smooth(out_v, out_f, rim_iterations, movable=movable)
         out_v[centres] = [out_v[poly].mean(axis=0) for poly in polygons]
     checks = mesh_checks(out_v, out_f)
-    if not (checks["watertight"] and checks["components"] == 1):
-        return None
+    degenerate = mesh_checks(v, f)["degenerate_faces"]
+    if not (checks["watertight"] and checks["components"] == 1
+            and checks["degenerate_faces"] <= degenerate):
+        return None  # the caps must add no triangle without area
     return Parting(vertices=out_v.astype(np.asarray(vertices).dtype), faces=out_f, kept=used,
-                   caps=polygons, cap_faces=is_cap, kept_faces=keep)
+                   caps=polygons, cap_faces=is_cap, kept_faces=keep, dropped_faces=dropped)
 
 
 def part_at_contacts(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarray,
@@ -356,16 +362,19 @@ def part_at_contacts(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarra
 
     Returns:
         (:class:`Parting`, or None when nothing was parted; a report dict: ``contacts``
-        (edges found), ``caps``, ``removed_faces``, and ``reason`` when nothing was parted).
+        (edges found), ``caps``, ``removed_faces``, ``dropped_faces``, ``cap_faces``, and
+        ``reason`` when nothing was parted).
     """
     contacts = contact_edges(vertices, faces, nearest, body_vertices, body_faces, bound, graph,
                              groups=groups, across=across)
-    report = {"contacts": int(len(contacts)), "caps": 0, "removed_faces": 0}
+    report = {"contacts": int(len(contacts)), "caps": 0, "removed_faces": 0,
+              "dropped_faces": 0}
     if len(contacts) == 0:
         return None, dict(report, reason="no contact")
     parting = part_contacts(vertices, faces, contacts, groups=groups)
     if parting is None:
-        return None, dict(report, reason="no cut leaves one closed surface with simple holes")
+        return None, dict(report, reason="no cut leaves one closed surface with simple holes "
+                                         "and caps with area")
     return parting, dict(report, **parting.report())
 
 
