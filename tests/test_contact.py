@@ -10,9 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avatar.geometry.contact import (body_graph, contact_edges, part_at_contacts,
-                                     part_contacts, unique_edges)
-from avatar.geometry.mesh import mesh_checks
+from avatar.geometry.contact import body_graph, contact_edges, part_at_contacts, part_contacts
+from avatar.geometry.mesh import mesh_checks, unique_edges
 
 RING_M, TUBE_M, GAP_M = 0.15, 0.03, 0.01
 
@@ -196,15 +195,22 @@ def test_body_graph_lengths():
     assert g[1, 2] == pytest.approx(np.sqrt(5))
 
 
+def _folded_strip(path: np.ndarray, width: float):
+    """A body strip along (P, 2) ``path`` points (the z = 0 row) and the same path ``width``
+    higher in z: (2P, 3) vertices, faces two per step."""
+    n = len(path)
+    bv = np.concatenate((np.c_[path, np.zeros(n)], np.c_[path, np.full(n, width)]))
+    bf = np.concatenate([[[i, i + 1, n + i], [i + 1, n + i + 1, n + i]] for i in range(n - 1)])
+    return bv, bf
+
+
 def test_an_edge_between_two_limbs_is_a_contact_at_the_shorter_bound():
     """A body strip folded into a U (1 cm steps: 3 cm along x, 1 cm up, 3 cm back; two rows 1
     cm apart in z): its vertices 0 and 7 are 1 cm apart in space and 7 cm along the body. A
     surface triangle whose corners lie on them is a contact at a bound of 5 cm, not at 8 cm;
     at 8 cm with 5 cm across limbs, it is one when its ends lie on two limbs."""
-    path = np.array([[0, 0], [1, 0], [2, 0], [3, 0], [3, 1], [2, 1], [1, 1], [0, 1]]) * 0.01
-    n = len(path)
-    bv = np.concatenate((np.c_[path, np.zeros(n)], np.c_[path, np.full(n, 0.01)]))
-    bf = np.concatenate([[[i, i + 1, n + i], [i + 1, n + i + 1, n + i]] for i in range(n - 1)])
+    bv, bf = _folded_strip(np.array([[0, 0], [1, 0], [2, 0], [3, 0], [3, 1], [2, 1], [1, 1],
+                                     [0, 1]]) * 0.01, 0.01)
     sv = np.array([[0.0, 0.004, 0.005], [0.0, 0.006, 0.005], [0.003, 0.005, 0.005]])
     sf = np.array([[0, 1, 2]])
     nearest = np.array([0, 7, 7])
@@ -222,10 +228,7 @@ def test_the_bound_across_limbs_holds_for_coarse_bodies_too():
     """The same fold on a coarse strip (2.5 cm steps: vertices 0 and 3 are 2.5 cm apart in
     space, 7.5 cm along three body edges): three edges each shorter than 8 / 3 cm put the pair
     within 8 cm without a search, but not within the 5 cm across limbs, so the search decides."""
-    path = np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) * 0.025
-    n = len(path)
-    bv = np.concatenate((np.c_[path, np.zeros(n)], np.c_[path, np.full(n, 0.025)]))
-    bf = np.concatenate([[[i, i + 1, n + i], [i + 1, n + i + 1, n + i]] for i in range(n - 1)])
+    bv, bf = _folded_strip(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) * 0.025, 0.025)
     sv = np.array([[0.0, 0.011, 0.01], [0.0, 0.014, 0.01], [0.003, 0.012, 0.01]])
     sf = np.array([[0, 1, 2]])
     nearest = np.array([0, 3, 3])

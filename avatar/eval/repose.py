@@ -78,9 +78,9 @@ def posed_vertices(vertices: np.ndarray, joints: np.ndarray, weights: np.ndarray
 
 def edge_stretch(rest: np.ndarray, posed: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(E,) posed / rest length of every unique edge of ``faces`` (zero-length edges: 1)."""
-    f = np.asarray(faces, np.int64)
-    e = np.unique(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), axis=1),
-                  axis=0)
+    from avatar.geometry.mesh import unique_edges
+
+    e = unique_edges(faces)
     r = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
     p = np.linalg.norm(posed[e[:, 0]] - posed[e[:, 1]], axis=1)
     return np.where(r > 1e-9, p / np.maximum(r, 1e-9), 1.0)

@@ -24,14 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avatar.geometry.mesh import face_components, mesh_checks, unique_rows
-
-
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """(E, 2) int64 sorted vertex pairs of the edges of (F, 3) ``faces``, each once."""
-    f = np.asarray(faces, np.int64)
-    e = np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), axis=1)
-    return unique_rows(e)
+from avatar.geometry.mesh import (boundary_half_edges, boundary_loops, degenerate_faces,
+                                  face_components, fan_faces, half_edges, mesh_checks,
+                                  neighbour_average, taubin_smooth, unique_edges)
 
 
 def body_graph(vertices: np.ndarray, faces: np.ndarray):
@@ -154,21 +149,11 @@ class Parting:
                 "dropped_faces": int(self.dropped_faces), "cap_faces": int(self.cap_faces.sum())}
 
 
-def _boundary(faces: np.ndarray):
-    """Directed boundary half-edges (H, 2) of ``faces`` (those whose twin is missing)."""
-    half = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
-    key = np.sort(half, axis=1)
-    _, inverse, counts = unique_rows(key, return_inverse=True, return_counts=True)
-    return half[counts[inverse] == 1]
-
-
-def _pinches(faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
-    """Vertices where the boundary is not a simple loop: more than one of the (H, 2)
-    ``boundary`` half-edges leaves them (two holes meet there)."""
-    if len(boundary) == 0:
-        return np.zeros(0, np.int64)
-    out = np.bincount(boundary[:, 0])
-    return np.flatnonzero(out > 1)
+def _pinches(faces: np.ndarray) -> np.ndarray:
+    """Vertices where the boundary of (F, 3) ``faces`` is not a simple loop: more than one
+    boundary half-edge leaves them (two holes meet there)."""
+    start = half_edges(faces)[boundary_half_edges(faces), 0]
+    return np.flatnonzero(np.bincount(start) > 1) if len(start) else np.zeros(0, np.int64)
 
 
 def _runs(groups: np.ndarray, shortest: int = 3) -> np.ndarray:
@@ -212,8 +197,7 @@ def _unpinched(faces: np.ndarray, keep: np.ndarray, rounds: int) -> np.ndarray |
     a simple loop (None after ``rounds`` rounds)."""
     keep = keep.copy()
     for _ in range(rounds):
-        kf = faces[keep]
-        pinch = _pinches(kf, _boundary(kf))
+        pinch = _pinches(faces[keep])
         if len(pinch) == 0:
             return keep
         keep &= ~np.isin(faces, pinch).any(axis=1)
@@ -280,55 +264,36 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
     if keep.all():
         return None
     kf = f[keep]
-    boundary = _boundary(kf)
-    if len(_pinches(kf, boundary)):
+    if len(_pinches(kf)):
         return None
     used = np.unique(kf)
     remap = np.full(n, -1, np.int64)
     remap[used] = np.arange(len(used))
     kf = remap[kf]
-    boundary = remap[boundary]
-    nxt = np.full(len(used), -1, np.int64)
-    nxt[boundary[:, 0]] = boundary[:, 1]
-    seen = np.zeros(len(used), bool)
-    loops, cap_faces = [], []
-    for start in boundary[:, 0]:
-        if seen[start]:
-            continue
-        loop = [start]
-        seen[start] = True
-        u = nxt[start]
-        while u != start:
-            if u < 0 or seen[u]:
-                return None
-            loop.append(u)
-            seen[u] = True
-            u = nxt[u]
-        loops.append(np.asarray(loop, np.int64))
+    walks, closed = boundary_loops(kf)
+    if not closed:
+        return None
+    corner = half_edges(kf)
+    loops = [corner[walk, 0] for walk in walks]
     edges = unique_edges(kf)
     codes = edges[:, 0] * len(used) + edges[:, 1]  # sorted, as unique_edges sorts its rows
     polygons = []
     for loop in loops:
         sides = cap_polygons(loop, None if groups is None else np.asarray(groups)[used[loop]])
-        if len(sides) == 2:
+        if len(sides) == 2:  # each polygon has >= 4 vertices (cap_polygons' runs are >= 3)
             a, b = sorted((int(sides[0][0]), int(sides[0][-1])))
             at = np.searchsorted(codes, a * len(used) + b)
-            known = at < len(codes) and codes[at] == a * len(used) + b
-            if min(len(p) for p in sides) < 3 or known:
+            if at < len(codes) and codes[at] == a * len(used) + b:
                 sides = [loop]  # the seam would be an edge the surface already has
         polygons += sides
     kv = v[used]
     centres = len(used) + np.arange(len(polygons))
-    for poly, c in zip(polygons, centres):
-        # The kept faces run u -> next(u) along the hole; the cap runs it backwards.
-        cap_faces.append(np.stack((np.roll(poly, -1), poly, np.full(len(poly), c)), axis=1))
+    cap_faces = [fan_faces(poly, c) for poly, c in zip(polygons, centres)]
     out_v = np.concatenate((kv, np.array([kv[p].mean(axis=0) for p in polygons]).reshape(-1, 3)))
     out_f = np.concatenate([kf] + cap_faces) if cap_faces else kf
     is_cap = np.zeros(len(out_f), bool)
     is_cap[len(kf):] = True
     if rim_iterations > 0:
-        from avatar.geometry.mesh import neighbour_average, taubin_smooth
-
         movable = np.zeros(len(out_v), bool)
         movable[np.unique(out_f[is_cap])] = True
         avg = neighbour_average(out_f, len(out_v))
@@ -339,9 +304,8 @@ def part_contacts(vertices: np.ndarray, faces: np.ndarray, contacts: np.ndarray,
         out_v = taubin_smooth(out_v, out_f, rim_iterations, movable=movable)
         out_v[centres] = [out_v[poly].mean(axis=0) for poly in polygons]
     checks = mesh_checks(out_v, out_f)
-    degenerate = mesh_checks(v, f)["degenerate_faces"]
     if not (checks["watertight"] and checks["components"] == 1
-            and checks["degenerate_faces"] <= degenerate):
+            and checks["degenerate_faces"] <= degenerate_faces(v, f)):
         return None  # the caps must add no triangle without area
     return Parting(vertices=out_v.astype(np.asarray(vertices).dtype), faces=out_f, kept=used,
                    caps=polygons, cap_faces=is_cap, kept_faces=keep, dropped_faces=dropped)

@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from avatar.errors import MeshError
-from avatar.geometry.mesh import signed_volume, unique_rows
+from avatar.geometry.mesh import signed_volume, unique_edges, unique_rows
 
 #: ``evaluate(indices (N, 3) int64 grid points) -> (N,) float values (> 0 inside)``.
 GridFunction = Callable[[np.ndarray], np.ndarray]
@@ -190,7 +190,7 @@ def collapse_short_edges(vertices, faces, min_length=1e-5, passes=5):
     micrometre edges, which loaders that weld vertices by rounded position would fuse)."""
     v, f = np.array(vertices, np.float64), np.asarray(faces, np.int64)
     for _ in range(passes):
-        e = unique_rows(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1))
+        e = unique_edges(f)
         short = e[np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) < min_length]
         if not len(short):
             break

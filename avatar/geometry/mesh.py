@@ -104,6 +104,77 @@ def unique_rows(rows: np.ndarray, return_inverse: bool = False, return_counts: b
     return result if len(result) > 1 else result[0]
 
 
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) int64 sorted vertex pairs of the edges of (F, 3) ``faces``, each once, in
+    lexicographic order."""
+    f = np.asarray(faces, np.int64)
+    return unique_rows(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1))
+
+
+def degenerate_faces(v: np.ndarray, f: np.ndarray) -> int:
+    """How many of (F, 3) faces have no area (twice the area under 1e-14, the mesh's unit)."""
+    t = np.asarray(v, np.float64)[np.asarray(f, np.int64)]
+    cross = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    return int((np.linalg.norm(cross, axis=1) < 1e-14).sum())
+
+
+def half_edges(faces: np.ndarray) -> np.ndarray:
+    """(3F, 2) int64 directed half-edges of (F, 3) faces, face by face: half-edge ``h`` runs
+    from corner ``h % 3`` of face ``h // 3`` to its next corner."""
+    f = np.asarray(faces, np.int64)
+    return np.stack((f, np.roll(f, -1, axis=1)), axis=2).reshape(-1, 2)
+
+
+def boundary_half_edges(faces: np.ndarray) -> np.ndarray:
+    """(H,) int64 indices into :func:`half_edges` of the half-edges whose twin (b -> a) is
+    not in ``faces``: the boundary of an open, consistently wound surface, in order."""
+    corner = half_edges(faces)
+    n = int(corner.max()) + 1 if len(corner) else 0
+    return np.flatnonzero(~np.isin(corner[:, 1] * n + corner[:, 0],
+                                   corner[:, 0] * n + corner[:, 1]))
+
+
+def boundary_loops(faces: np.ndarray) -> tuple[list, bool]:
+    """The boundary of (F, 3) faces walked into loops: each boundary half-edge is followed
+    by one that starts where it ends (the first such, in order), from the first half-edge not
+    yet walked.
+
+    Returns:
+        loops: list of (L,) int64 indices into :func:`half_edges`, in walk order (vertex
+        ``half_edges(faces)[loop, 0]`` is the loop's ring); closed: every walk ended where it
+        began (False: a boundary that is not a loop, the surface was not closed before).
+    """
+    corner = half_edges(faces)
+    boundary = boundary_half_edges(faces)
+    outgoing: dict[int, list[int]] = {}
+    for e in boundary:
+        outgoing.setdefault(int(corner[e, 0]), []).append(int(e))
+    loops, closed = [], True
+    for start in boundary:
+        start = int(start)
+        if start not in outgoing.get(int(corner[start, 0]), []):
+            continue  # already in a loop
+        loop, e = [], start
+        while True:
+            outgoing[int(corner[e, 0])].remove(e)
+            loop.append(e)
+            nxt = outgoing.get(int(corner[e, 1]), [])
+            if not nxt:
+                break
+            e = nxt[0]
+        closed &= bool(corner[loop[-1], 1] == corner[loop[0], 0])
+        loops.append(np.asarray(loop, np.int64))
+    return loops, closed
+
+
+def fan_faces(ring: np.ndarray, centre: int) -> np.ndarray:
+    """(L, 3) int64 faces closing a hole whose kept faces run ``ring[i] -> ring[i + 1]`` (a
+    boundary loop's vertices, :func:`boundary_loops`) with a fan round vertex ``centre``,
+    wound as the faces round it."""
+    ring = np.asarray(ring, np.int64)
+    return np.stack((np.roll(ring, -1), ring, np.full(len(ring), centre, np.int64)), axis=1)
+
+
 def face_components(faces: np.ndarray) -> np.ndarray:
     """Connected-component label of every face (faces sharing a vertex are connected).
 
@@ -152,8 +223,6 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
     _, dcounts = unique_rows(edges, return_counts=True)
     winding = bool((dcounts == 1).all()) and edge_manifold
     components = int(face_components(faces).max()) + 1 if len(faces) else 0
-    tri = v[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     volume = signed_volume(v, faces) if len(faces) else 0.0
     return {
         "vertices": int(len(v)), "faces": int(len(faces)),
@@ -161,7 +230,7 @@ def mesh_checks(vertices: np.ndarray, faces: np.ndarray) -> dict:
         "watertight": edge_manifold and winding and len(faces) > 0,
         "edge_manifold": edge_manifold, "winding_consistent": winding,
         "components": int(components), "volume_m3": volume,
-        "degenerate_faces": int((np.linalg.norm(cross, axis=1) < 1e-14).sum()),
+        "degenerate_faces": degenerate_faces(v, faces),
     }
 
 

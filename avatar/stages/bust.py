@@ -91,7 +91,7 @@ def cut_surface(surface: Surface, cut: BustCut) -> tuple[Surface, BustCut]:
     Raises:
         MeshError: nothing of the surface lies above the plane.
     """
-    from avatar.geometry.mesh import largest_component
+    from avatar.geometry.mesh import boundary_loops, fan_faces, half_edges, largest_component
 
     v = np.asarray(surface.vertices, np.float64)
     faces = np.asarray(surface.faces, np.int64)
@@ -107,42 +107,19 @@ def cut_surface(surface: Surface, cut: BustCut) -> tuple[Surface, BustCut]:
     kept = faces[face_idx]
 
     # Boundary half-edges: (a -> b) of a kept face whose twin (b -> a) is not in the mesh.
-    corner = np.stack((kept, np.roll(kept, -1, axis=1)), axis=2).reshape(-1, 2)
-    n = len(v)
-    key = corner[:, 0] * n + corner[:, 1]
-    twin = corner[:, 1] * n + corner[:, 0]
-    boundary = np.flatnonzero(~np.isin(twin, key))
+    corner = half_edges(kept)
+    loops, closed = boundary_loops(kept)
     v = v.copy()
-    bverts = np.unique(corner[boundary])
+    bverts = np.unique(corner[np.concatenate(loops)]) if loops else np.zeros(0, np.int64)
     v[bverts] -= np.outer((v[bverts] - cut.origin) @ cut.normal, cut.normal)
-
-    # Loops: follow each boundary half-edge's end to the next one starting there.
-    outgoing: dict[int, list[int]] = {}
-    for e in boundary:
-        outgoing.setdefault(int(corner[e, 0]), []).append(int(e))
-    loops = []
-    for start in boundary:
-        start = int(start)
-        if start not in outgoing.get(int(corner[start, 0]), []):
-            continue  # already in a loop
-        loop, e = [], start
-        while True:
-            outgoing[int(corner[e, 0])].remove(e)
-            loop.append(e)
-            nxt = outgoing.get(int(corner[e, 1]), [])
-            if not nxt:
-                break
-            e = nxt[0]
-        if corner[loop[-1], 1] != corner[loop[0], 0]:
-            raise MeshError("the bust's cut left an open boundary that is not a loop: the "
-                            "surface was not closed")
-        loops.append(loop)
+    if not closed:
+        raise MeshError("the bust's cut left an open boundary that is not a loop: the "
+                        "surface was not closed")
 
     new_faces, new_uv_idx, new_part = [], [], []
     centres, joint_rows, weight_rows = [], [], []
     for loop in loops:
         # Half-edge e is corner e % 3 of kept face e // 3, running to the next corner.
-        loop = np.asarray(loop, np.int64)
         ring = corner[loop, 0]
         centre = len(v) + len(centres)
         centres.append(v[ring].mean(axis=0))
@@ -151,7 +128,7 @@ def cut_surface(surface: Surface, cut: BustCut) -> tuple[Surface, BustCut]:
         corner_uv = surface.face_uv[face_idx[loop // 3]]
         ua = corner_uv[np.arange(len(loop)), loop % 3]
         ub = corner_uv[np.arange(len(loop)), (loop % 3 + 1) % 3]
-        new_faces.append(np.stack((corner[loop, 1], ring, np.full(len(loop), centre)), 1))
+        new_faces.append(fan_faces(ring, centre))
         new_uv_idx.append(np.stack((ub, ua, ua), 1))
         new_part.append(surface.face_part[face_idx[loop // 3]])
     vertices = np.concatenate((v, np.asarray(centres).reshape(-1, 3)))
