@@ -153,6 +153,14 @@ def _versions() -> dict:
     return out
 
 
+def _normal_network(body_network: str) -> dict:
+    """The report's entry for the normal network a body network reads (none: empty)."""
+    from avatar.registry import registry
+
+    name = registry().get(body_network, {}).get("config", {}).get("normal_maps")
+    return {"normal_network": name, "normal_network_sha256": _network_sha(name)} if name else {}
+
+
 def _network_sha(name: str) -> dict:
     from avatar.registry import registry
 
@@ -315,7 +323,8 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
             check_mask = person.mask.copy()
             check_mask[max(base_v, 0):] = False
         verification = verify(mesh, fit.camera, photo.rgb, check_mask,
-                              None if face is None else face.placed, config.render)
+                              None if face is None else face.placed, config.render,
+                              None if clothed is None else clothed.info.normal_maps)
 
     report = _report(name, config, photo, detections, person, plan, fit, clothed, face, fusion,
                      field, texture, verification, len(skeleton.names))
@@ -371,7 +380,8 @@ def _report(name, config, photo, detections, person, plan, fit, clothed, face, f
                 "seconds": {k: round(v, 4) for k, v in fit.stage_seconds.items()}},
         "body_network": None if clothed is None else dict(
             clothed.report(), network=config.body_network.network,
-            sha256=_network_sha(config.body_network.network)),
+            sha256=_network_sha(config.body_network.network),
+            **_normal_network(config.body_network.network)),
         "face": face_report,
         "texture": {"size": int(texture.image.shape[0]), "seen_fraction": texture.seen_fraction,
                     "back_fill": config.texture.back_fill,

@@ -1,6 +1,6 @@
 """The weights registry, ``models/registry.json``: every shipped network's files and checksums.
 
-Each entry (by name) has a ``kind`` ("body", "face", "face_detail"), ``files`` (role ->
+Each entry (by name) has a ``kind`` ("body", "face", "face_detail", "limb_lift", "normals"), ``files`` (role ->
 ``{"file", "sha256", "bytes"}``, paths relative to the ``avatar.models`` package folder), its
 ``config``, how it was trained (command, data seeds and counts) and its measured metrics. A file
 is only ever loaded after its sha256 matched; nothing is downloaded.
@@ -18,7 +18,8 @@ from avatar.system import sha256_file
 KINDS = {"body": ("body network", "scripts/train_body.py"),
          "face": ("face regressor", "scripts/train_face.py"),
          "face_detail": ("face detail network", "scripts/train_face_detail.py"),
-         "limb_lift": ("limb-direction network", "scripts/train_lift.py")}
+         "limb_lift": ("limb-direction network", "scripts/train_lift.py"),
+         "normals": ("normal network", "scripts/train_normals.py")}
 
 
 def models_dir() -> Path:

@@ -37,6 +37,10 @@ class PifuConfig:
         widths: encoder channels at 1/2, 1/4, 1/8 and 1/16 of the crop.
         half_channels, quarter_channels: channels of the two sampled feature maps.
         mlp: hidden widths of the occupancy MLP.
+        normal_maps: name of the normal network (:mod:`avatar.models.normals`) whose
+            predicted front and back normal maps the encoder reads, with the fitted body's back
+            normal map (9 more input channels: body back, front, back; the predicted maps
+            repeated 2x2 to the crop's resolution); "" for none. Needs ``body_features``.
     """
 
     input_size: int = 256
@@ -45,11 +49,17 @@ class PifuConfig:
     half_channels: int = 24
     quarter_channels: int = 48
     mlp: tuple = (128, 96, 64)
+    normal_maps: str = ""
+
+    def __post_init__(self):
+        if self.normal_maps and not self.body_features:
+            raise ValueError("normal_maps needs body_features: the normal network reads the "
+                             "fitted body's normal maps")
 
     @property
     def image_channels(self) -> int:
-        """RGB + mask (+ body normal map)."""
-        return 7 if self.body_features else 4
+        """RGB + mask (+ body normal map (+ body back, predicted front and back normals))."""
+        return (7 + (9 if self.normal_maps else 0)) if self.body_features else 4
 
     @property
     def body_channels(self) -> int:
@@ -68,7 +78,8 @@ class PifuConfig:
         return cls(**d)
 
 
-def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
+def conv_block(cin: int, cout: int, stride: int) -> nn.Sequential:
+    """Two 3x3 convolutions (the first with ``stride``), each with group norm and ReLU."""
     return nn.Sequential(
         nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
         nn.GroupNorm(8, cout), nn.ReLU(inplace=True),
@@ -82,12 +93,12 @@ class Encoder(nn.Module):
     def __init__(self, config: PifuConfig):
         super().__init__()
         w1, w2, w3, w4 = config.widths
-        self.down1 = _block(config.image_channels, w1, 2)  # 1/2
-        self.down2 = _block(w1, w2, 2)  # 1/4
-        self.down3 = _block(w2, w3, 2)  # 1/8
-        self.down4 = _block(w3, w4, 2)  # 1/16
-        self.up3 = _block(w4 + w3, w3, 1)
-        self.up2 = _block(w3 + w2, config.quarter_channels, 1)
+        self.down1 = conv_block(config.image_channels, w1, 2)  # 1/2
+        self.down2 = conv_block(w1, w2, 2)  # 1/4
+        self.down3 = conv_block(w2, w3, 2)  # 1/8
+        self.down4 = conv_block(w3, w4, 2)  # 1/16
+        self.up3 = conv_block(w4 + w3, w3, 1)
+        self.up2 = conv_block(w3 + w2, config.quarter_channels, 1)
         self.up1 = nn.Sequential(nn.Conv2d(config.quarter_channels + w1, config.half_channels, 3,
                                            padding=1), nn.ReLU(inplace=True))
 

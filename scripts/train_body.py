@@ -98,7 +98,8 @@ def make_sample(person, model, seed: int, angle: float, proxy=None) -> dict:
     """
     import igl
 
-    from avatar.stages.bodynet import BodyField, body_point_features, make_normaliser, network_image
+    from avatar.stages.bodynet import (BodyField, body_normal_image, body_point_features,
+                                       make_normaliser, network_image)
     from avatar.config import FitConfig
     from avatar.fitting.body import fit_body
     from avatar.synth.people import occupancy_samples, render_sample, rotated_person
@@ -132,9 +133,17 @@ def make_sample(person, model, seed: int, angle: float, proxy=None) -> dict:
                                      turned.faces.astype(np.int64), world) > 0.5
     q = norm_gt.to_crop(world)
     field = BodyField(body_v, model.faces)
+
+    def normals8(v, f, norm, side):
+        return np.round(body_normal_image(v, f, norm, side) * 127).astype(np.int8)
+
     return {
         "rgbm": np.round(image[:4].transpose(1, 2, 0) * 255).astype(np.uint8),
         "body_normal": np.round(image[4:].transpose(1, 2, 0) * 127).astype(np.int8),
+        # the normal networks' input (the fitted body's back) and targets (the clothed person)
+        "body_normal_back": normals8(body_v, model.faces, norm_fit, "back"),
+        "normal_front": normals8(turned.vertices, turned.faces, norm_gt, "front"),
+        "normal_back": normals8(turned.vertices, turned.faces, norm_gt, "back"),
         "points": q, "body": body_point_features(field, norm_fit.to_world(q)).astype(np.float16),
         "inside": inside, "seed": seed, "angle": angle,
         "metres_per_unit": norm_gt.metres_per_unit,
@@ -200,10 +209,14 @@ def prepare(args) -> int:
 
 
 KEYS = ("rgbm", "body_normal", "points", "body", "inside")
+#: What the network that reads normal maps needs besides (``train_normals.py predict`` adds
+#: ``pred_normals``).
+NORMAL_KEYS = ("body_normal_back", "pred_normals")
 
 
-def load_samples(folders) -> dict:
+def load_samples(folders, normal_maps: bool = False) -> dict:
     """The samples of one or more prepared folders (a path, or paths joined by commas)."""
+    keys = KEYS + (NORMAL_KEYS if normal_maps else ())
     parts = []
     for folder in str(folders).split(","):
         files = sorted(Path(folder).glob("[0-9]*.npz"))
@@ -211,8 +224,12 @@ def load_samples(folders) -> dict:
             raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
         for f in files:
             with np.load(f) as z:
-                parts.append({k: z[k] for k in KEYS})
-    return {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
+                missing = [k for k in keys if k not in z.files]
+                if missing:
+                    raise SystemExit(f"{f} has no {', '.join(missing)}: prepare it again, then "
+                                     "run `train_normals.py predict` on it")
+                parts.append({k: z[k] for k in keys})
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
 def _data_meta(folders) -> list:
@@ -223,13 +240,21 @@ def _data_meta(folders) -> list:
     return out
 
 
-def to_tensors(data: dict, idx, n_points: int, rng, body_features: bool):
+def to_tensors(data: dict, idx, n_points: int, rng, body_features: bool,
+               normal_maps: bool = False):
     import torch
 
     rgbm = torch.from_numpy(data["rgbm"][idx]).float().div_(255).permute(0, 3, 1, 2)
     if body_features:
         bn = torch.from_numpy(data["body_normal"][idx]).float().div_(127).permute(0, 3, 1, 2)
         image = torch.cat((rgbm, bn), 1)
+        if normal_maps:
+            from avatar.stages.bodynet import repeat2
+
+            back = data["body_normal_back"][idx]
+            pred = repeat2(data["pred_normals"][idx], axes=(1, 2))
+            extra = torch.from_numpy(np.concatenate((back, pred), -1)).float().div_(127)
+            image = torch.cat((image, extra.permute(0, 3, 1, 2)), 1)
     else:
         image = rgbm
     total = data["points"].shape[1]
@@ -244,7 +269,8 @@ def to_tensors(data: dict, idx, n_points: int, rng, body_features: bool):
     return image, points, body, inside
 
 
-def evaluate_points(net, data, body_features: bool, batch: int = 8) -> dict:
+def evaluate_points(net, data, body_features: bool, batch: int = 8,
+                    normal_maps: bool = False) -> dict:
     """Point IoU and accuracy of the occupancy on every stored point of ``data``."""
     import torch
 
@@ -253,7 +279,8 @@ def evaluate_points(net, data, body_features: bool, batch: int = 8) -> dict:
     with torch.no_grad():
         for s in range(0, len(data["rgbm"]), batch):
             idx = list(range(s, min(s + batch, len(data["rgbm"]))))
-            image, points, body, inside = to_tensors(data, idx, 10**9, rng, body_features)
+            image, points, body, inside = to_tensors(data, idx, 10**9, rng, body_features,
+                                                     normal_maps)
             pred = net(image, points, body) > 0
             gt = inside > 0.5
             inter += int((pred & gt).sum())
@@ -270,9 +297,10 @@ def train(args) -> int:
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
     rng, out = start_run(args.seed, args.threads, args.out)
-    data = load_samples(args.data)
-    val = load_samples(args.val) if args.val else None
-    config = PifuConfig(body_features=args.variant == "full")
+    maps = bool(args.normal_maps)
+    data = load_samples(args.data, maps)
+    val = load_samples(args.val, maps) if args.val else None
+    config = PifuConfig(body_features=args.variant == "full", normal_maps=args.normal_maps)
     net = PixelAlignedOccupancy(config)
     params = sum(p.numel() for p in net.parameters())
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
@@ -286,12 +314,14 @@ def train(args) -> int:
         elapsed = time.perf_counter() - start
         if elapsed > budget or (args.steps and step >= args.steps):
             break
-        frac = min(1.0, elapsed / budget)
+        # The schedule runs over the step budget when one is set, else over the time.
+        frac = min(1.0, step / args.steps if args.steps else elapsed / budget)
         lr = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
         for group in opt.param_groups:
             group["lr"] = lr
         idx = rng.choice(n, args.batch, replace=False)
-        image, points, body, inside = to_tensors(data, idx, args.points, rng, config.body_features)
+        image, points, body, inside = to_tensors(data, idx, args.points, rng, config.body_features,
+                                                 maps)
         if rng.random() < 0.5:  # colour jitter: the photo's exposure and white balance
             image = image.clone()
             image[:, :3] = (image[:, :3] * torch.from_numpy(
@@ -307,7 +337,7 @@ def train(args) -> int:
                      "loss": float(loss.detach()), "lr": lr}
             if val is not None and step % args.val_every == 0:
                 net.eval()
-                entry["val"] = evaluate_points(net, val, config.body_features)
+                entry["val"] = evaluate_points(net, val, config.body_features, normal_maps=maps)
                 net.train()
             log.append(entry)
             print(json.dumps(entry), flush=True)
@@ -316,9 +346,9 @@ def train(args) -> int:
     net.eval()
     final = {"steps": step, "seconds": time.perf_counter() - start,
              "train_subset": evaluate_points(net, {k: v[:32] for k, v in data.items()},
-                                             config.body_features)}
+                                             config.body_features, normal_maps=maps)}
     if val is not None:
-        final["val"] = evaluate_points(net, val, config.body_features)
+        final["val"] = evaluate_points(net, val, config.body_features, normal_maps=maps)
     torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
                out / "checkpoint.pt")
     meta = {"variant": args.variant, "config": config.to_dict(), "parameters": params,
@@ -366,7 +396,8 @@ def export(args) -> int:
         "metrics": meta["final"],
         "command": "python scripts/train_body.py train " + " ".join(
             f"--{k} {meta[k]}" for k in ("data", "val", "variant", "minutes", "batch", "points",
-                                         "lr", "seed", "threads")),
+                                         "lr", "seed", "threads"))
+        + (f" --normal-maps {config.normal_maps}" if config.normal_maps else ""),
     }
     reg_path.write_text(json.dumps(registry, indent=2) + "\n")
     print(json.dumps(registry[args.name], indent=2))
@@ -398,6 +429,9 @@ def main() -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--val-every", type=int, default=500)
+    t.add_argument("--normal-maps", default="", metavar="NAME",
+                   help="read the normal network NAME's predicted maps (the samples' "
+                        "pred_normals, from `train_normals.py predict`)")
     e = sub.add_parser("export", help="ONNX export and registry entry")
     e.add_argument("--run", required=True)
     e.add_argument("--name", required=True)

@@ -241,15 +241,23 @@ def body_features(sdf: np.ndarray, normal: np.ndarray) -> np.ndarray:
                           axis=1).astype(np.float32)
 
 
-def body_normal_image(vertices: np.ndarray, faces: np.ndarray, norm: Normaliser) -> np.ndarray:
-    """(S, S, 3) float32 world normals of the fitted body as the crop sees it (0 elsewhere)."""
+def body_normal_image(vertices: np.ndarray, faces: np.ndarray, norm: Normaliser,
+                      side: str = "front") -> np.ndarray:
+    """(S, S, 3) float32 world normals of a mesh as the crop sees it (0 elsewhere).
+
+    ``side="front"``: the surface nearest the camera at each pixel (what the photo shows);
+    ``"back"``: the farthest one (the person's back, its normals pointing away from the camera).
+    """
     from avatar.geometry.mesh import vertex_normals
     from avatar.geometry.raster import rasterize
 
+    if side not in ("front", "back"):
+        raise ValueError(f"side must be 'front' or 'back', got {side!r}")
     s = norm.frame.size
     q = norm.to_crop(vertices)
     px = (q[:, :2] + 1.0) * (0.5 * s)
-    order = np.argsort(q[faces, 2].mean(axis=1))  # far first (z_n grows towards the camera)
+    depth = q[faces, 2].mean(axis=1)  # z_n grows towards the camera
+    order = np.argsort(depth if side == "front" else -depth)  # the kept side drawn last
     pixel, face, bary = rasterize(px[faces], s, s, order)
     vn = vertex_normals(vertices, faces)
     n = np.einsum("ij,ijk->ik", bary, vn[faces[face]])
@@ -259,17 +267,35 @@ def body_normal_image(vertices: np.ndarray, faces: np.ndarray, norm: Normaliser)
     return out.reshape(s, s, 3)
 
 
+def repeat2(a: np.ndarray, axes: tuple = (0, 1)) -> np.ndarray:
+    """Each pixel of a map repeated 2x2 along two axes (the predicted normal maps, at half
+    the crop's resolution, brought to it; the same in training and at run time)."""
+    return np.repeat(np.repeat(a, 2, axis=axes[0]), 2, axis=axes[1])
+
+
 def network_image(rgb: np.ndarray, mask: np.ndarray, norm: Normaliser,
-                  body_vertices: np.ndarray | None, body_faces: np.ndarray | None) -> np.ndarray:
+                  body_vertices: np.ndarray | None, body_faces: np.ndarray | None,
+                  normals=None) -> np.ndarray:
     """(C, S, S) float32 network input: RGB and mask in [0, 1] (+ body normals in [-1, 1]).
 
     ``body_vertices`` None: the 4-channel input of the network without body features.
+    ``normals`` (an :class:`OnnxNormalNetwork`, needs the body): 9 more channels, the body's
+    back normal map and the predicted front and back normal maps of the clothed person.
     """
     crop_rgb = crop_image(rgb, norm.frame).astype(np.float32) / 255.0
     crop_mask = crop_image(mask.astype(np.uint8) * 255, norm.frame).astype(np.float32) / 255.0
     channels = [crop_rgb.transpose(2, 0, 1), crop_mask[None]]
     if body_vertices is not None:
         channels.append(body_normal_image(body_vertices, body_faces, norm).transpose(2, 0, 1))
+        if normals is not None:
+            back = body_normal_image(body_vertices, body_faces, norm, "back").transpose(2, 0, 1)
+            # As stored for training: int8 at 1/127 (the maps' own precision there).
+            quant = [np.round(c * 127) / 127 for c in channels[2:] + [back]]
+            base = np.concatenate([channels[0], channels[1]] + quant, axis=0)
+            pred = np.round(normals.predict(np.ascontiguousarray(base, np.float32)) * 127) / 127
+            channels += [back, repeat2(pred, axes=(1, 2))]
+    elif normals is not None:
+        raise ValueError("the normal maps need the fitted body (body_vertices)")
     return np.ascontiguousarray(np.concatenate(channels, axis=0), np.float32)
 
 
@@ -293,9 +319,17 @@ class OnnxBodyNetwork:
         encoder_path, query_path: the ONNX files.
         config: the :class:`avatar.models.pifu.PifuConfig` they were exported with (as a dict).
         threads: onnxruntime intra-op threads.
+        normals: the normal network whose maps the encoder reads (the config's
+            ``normal_maps``), or None when it reads none.
     """
 
-    def __init__(self, encoder_path, query_path, config: dict, threads: int = 2):
+    def __init__(self, encoder_path, query_path, config: dict, threads: int = 2,
+                 normals: "OnnxNormalNetwork | None" = None):
+        if bool(config.get("normal_maps")) != (normals is not None):
+            raise ValueError(f"the body network's config asks for normal maps "
+                             f"{config.get('normal_maps')!r}; pass the normal network that "
+                             "makes them (and only then)")
+        self.normals = normals
         self.encoder = onnx_session(encoder_path, threads)
         self.head = onnx_session(query_path, threads)
         self.head_inputs = {i.name for i in self.head.get_inputs()}
@@ -326,7 +360,11 @@ class TorchBodyNetwork:
     """The same interface as :class:`OnnxBodyNetwork` over a torch
     :class:`avatar.models.pifu.PixelAlignedOccupancy` (training checks, parity tests)."""
 
-    def __init__(self, net):
+    def __init__(self, net, normals: "TorchNormalNetwork | None" = None):
+        if bool(net.config.normal_maps) != (normals is not None):
+            raise ValueError("pass the normal network exactly when the body network's config "
+                             "names one (normal_maps)")
+        self.normals = normals
         self.net = net.eval()
         self.config = net.config.to_dict()
         self.body_features = bool(net.config.body_features)
@@ -353,16 +391,53 @@ class TorchBodyNetwork:
         return out
 
 
+class OnnxNormalNetwork:
+    """The normal network's ONNX graph (:mod:`avatar.models.normals`) in onnxruntime."""
+
+    def __init__(self, path, threads: int = 2):
+        self.session = onnx_session(path, threads)
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        """(10, S, S) float32 input -> (6, S/2, S/2) front and back unit normals."""
+        return self.session.run(None, {"image": image[None]})[0][0]
+
+
+class TorchNormalNetwork:
+    """The same interface over a torch :class:`avatar.models.normals.NormalNet`."""
+
+    def __init__(self, net):
+        self.net = net.eval()
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            return self.net(torch.from_numpy(image[None]))[0].numpy()
+
+
+@functools.lru_cache(maxsize=4)
+def load_normal_network(name: str, threads: int = 2) -> OnnxNormalNetwork:
+    """The shipped normal network ``name``, checked against its sha256.
+
+    Raises:
+        DependencyError: not in the registry, the file missing, or a checksum mismatch.
+    """
+    return OnnxNormalNetwork(checked_file(name, "normals", "onnx")[0], threads)
+
+
 @functools.lru_cache(maxsize=4)
 def load_body_network(name: str = "body_pifu", threads: int = 2) -> OnnxBodyNetwork:
-    """The shipped body network ``name`` from the registry, checked against its sha256.
+    """The shipped body network ``name`` from the registry, checked against its sha256 (and
+    the normal network its config names, ``normal_maps``).
 
     Raises:
         DependencyError: not in the registry, a file missing, or a checksum mismatch.
     """
     paths = {role: checked_file(name, "body", role)[0] for role in ("encoder", "query")}
-    return OnnxBodyNetwork(paths["encoder"], paths["query"], entry(name, "body")["config"],
-                           threads)
+    config = entry(name, "body")["config"]
+    normals = load_normal_network(config["normal_maps"], threads) \
+        if config.get("normal_maps") else None
+    return OnnxBodyNetwork(paths["encoder"], paths["query"], config, threads, normals)
 
 
 def available_networks() -> frozenset[str]:
@@ -389,6 +464,8 @@ class BodySurface:
             spacing, metres.
         simplified: whether the surface was decimated to the face budget.
         seconds: wall time per step (encode, body_field, grid, surface, simplify).
+        normal_maps: (6, S/2, S/2) float32, the predicted front (0-2) and back (3-5) world
+            normals of the clothed person in the crop, when the network reads them; else None.
     """
 
     vertices: np.ndarray
@@ -401,6 +478,7 @@ class BodySurface:
     voxel_m: float
     simplified: bool
     seconds: dict = field(default_factory=dict)
+    normal_maps: np.ndarray | None = None
 
     def report(self) -> dict:
         return {"queries": self.queries,
@@ -452,9 +530,10 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     t = time.perf_counter()
     norm = make_normaliser(mask, camera, body_vertices, network.input_size)
     use_body = network.body_features
-    image = network_image(rgb, mask, norm, body_vertices if use_body else None, body_faces)
+    image = network_image(rgb, mask, norm, body_vertices if use_body else None, body_faces,
+                          getattr(network, "normals", None))
     feats = network.encode(image)
-    seconds["encode"] = time.perf_counter() - t
+    seconds["encode"] = time.perf_counter() - t  # with the normal maps, when the network reads them
     t = time.perf_counter()
     s = norm.frame.size
     f = norm.frame
@@ -613,7 +692,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        grid_points=grid.points,
                        levels=grid.levels, resolution=int(round(2.0 / step)),
                        voxel_m=float(voxel),
-                       simplified=simplified, seconds=seconds)
+                       simplified=simplified, seconds=seconds,
+                       normal_maps=image[10:16, ::2, ::2] if len(image) == 16 else None)
 
 
 def smooth_occupancy(values: np.ndarray, sigma: float, keep_volume: bool = False,

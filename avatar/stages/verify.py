@@ -41,7 +41,8 @@ class Verification:
 
 
 def verify(mesh: AvatarMesh, camera, rgb: np.ndarray, mask: np.ndarray, placed_face=None,
-           config: RenderConfig = RenderConfig()) -> Verification:
+           config: RenderConfig = RenderConfig(),
+           normal_maps: np.ndarray | None = None) -> Verification:
     """Check the avatar and render it.
 
     Args:
@@ -49,6 +50,8 @@ def verify(mesh: AvatarMesh, camera, rgb: np.ndarray, mask: np.ndarray, placed_f
         rgb: (H, W, 3) uint8 the processed photo; mask: (H, W) bool the person's mask.
         placed_face: the :class:`~avatar.stages.fuse.PlacedFace` (face renders), or None.
         config: :class:`~avatar.config.RenderConfig`.
+        normal_maps: (6, h, w) the body network's predicted front and back normal maps, or
+            None; at level "all" drawn as ``normal_maps`` (:func:`normal_maps_render`).
 
     Raises:
         MeshError: the mesh is not finite, closed and non-empty (nothing may be written).
@@ -67,6 +70,8 @@ def verify(mesh: AvatarMesh, camera, rgb: np.ndarray, mask: np.ndarray, placed_f
     renders, front_mask = _renders(mesh, camera, rgb, config.size)
     if placed_face is not None:
         renders.update(_face_renders(mesh, placed_face, config.size))
+    if normal_maps is not None:
+        renders["normal_maps"] = normal_maps_render(normal_maps)
     return Verification(checks=checks, renders=renders,
                         silhouette_iou=silhouette_iou(front_mask, mask))
 
@@ -139,3 +144,23 @@ def _face_renders(mesh: AvatarMesh, placed, size: int) -> dict:
             r.render_views(opened, mesh.faces, views[:1], flat=False)
         out["face_jaw_open"] = np.concatenate([p[0] for p in pair], axis=1)
     return out
+
+
+def normal_maps_render(maps: np.ndarray, scale: int = 2) -> np.ndarray:
+    """The body network's predicted normal maps as one picture: front | back.
+
+    Args:
+        maps: (6, h, w) float32 world normals, front (0-2) and back (3-5); zero where none.
+        scale: each map pixel drawn ``scale`` x ``scale``.
+
+    Returns:
+        (h * scale, 2 * w * scale, 3) uint8, RGB = (n + 1) / 2 (so +X red, +Y green, +Z blue;
+        mid-grey where the maps are empty).
+    """
+    maps = np.asarray(maps, np.float32)
+    if maps.ndim != 3 or maps.shape[0] != 6:
+        raise ValueError(f"normal maps of shape (6, h, w) expected, got {maps.shape}")
+    pair = np.concatenate((maps[:3], maps[3:]), axis=2).transpose(1, 2, 0)
+    img = np.clip(np.round((pair + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    return np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
+
