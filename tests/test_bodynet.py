@@ -297,8 +297,11 @@ def test_shipped_network_matches_its_torch_weights():
         ckpt = torch.load(_models_dir() / entry["files"]["torch"]["file"], map_location="cpu")
         net = PixelAlignedOccupancy(PifuConfig.from_dict(ckpt["config"]))
         net.load_state_dict(ckpt["state_dict"])
-        onnx_net, torch_net = load_body_network(name, 1), TorchBodyNetwork(net)
+        onnx_net = load_body_network(name, 1)
+        # The encoder is compared on a random input; the normal network has its own test.
+        torch_net = TorchBodyNetwork(net, onnx_net.normals)
         assert onnx_net.body_features == (name == "body_pifu")
+        assert (onnx_net.normals is not None) == (name == "body_pifu")
         rng = np.random.default_rng(1)
         c = net.config.image_channels
         image = rng.random((c, 256, 256)).astype(np.float32)

@@ -113,3 +113,24 @@ def test_normal_maps_render():
     assert img[0, 0].tolist() == [128, 128, 255] and img[0, 10].tolist() == [128, 128, 0]
     with pytest.raises(ValueError, match=r"normal maps of shape \(6, h, w\) expected"):
         normal_maps_render(maps[:3])
+
+
+def test_shipped_normal_network_matches_its_torch_weights():
+    from avatar.models.normals import NormalNet, NormalNetConfig
+    from avatar.registry import models_dir, registry
+    from avatar.stages.bodynet import load_normal_network
+
+    entry = registry()["body_normals"]
+    assert entry["kind"] == "normals"
+    ckpt = torch.load(models_dir() / entry["files"]["torch"]["file"], map_location="cpu")
+    net = NormalNet(NormalNetConfig.from_dict(ckpt["config"]))
+    net.load_state_dict(ckpt["state_dict"])
+    rng = np.random.default_rng(2)
+    image = rng.random((IN_CHANNELS, 256, 256)).astype(np.float32)
+    image[3] = (image[3] > 0.3).astype(np.float32)
+    a = load_normal_network("body_normals", 1).predict(image)
+    b = TorchNormalNetwork(net).predict(image)
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    # Unit normals inside the mask, zero outside.
+    length = np.linalg.norm(a.reshape(2, 3, 128, 128), axis=1)
+    assert np.all((np.abs(length - 1) < 1e-3) | (length == 0))
