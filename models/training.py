@@ -1,7 +1,8 @@
-"""What every training script does first: seeds, threads, the run folder."""
+"""What every training script shares: seeds, threads, the run folder, the schedule, colour jitter."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -20,3 +21,29 @@ def start_run(seed: int, threads: int, out: str | Path) -> tuple[np.random.Gener
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     return np.random.default_rng(seed), folder
+
+
+def run_fraction(step: int, elapsed_s: float, steps: int, budget_s: float) -> float | None:
+    """How much of a run is done, in [0, 1]: over the step budget when ``steps`` is set (> 0),
+    else over the time budget; None once either budget is spent (the run stops)."""
+    if elapsed_s > budget_s or (steps and step >= steps):
+        return None
+    return min(1.0, step / steps if steps else elapsed_s / budget_s)
+
+
+def set_cosine_lr(opt, base_lr: float, frac: float) -> float:
+    """Set every parameter group's learning rate on a cosine from ``base_lr`` at ``frac`` 0
+    down to 5% of it at 1; returns the rate."""
+    lr = base_lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+    for group in opt.param_groups:
+        group["lr"] = lr
+    return lr
+
+
+def colour_jitter(image: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """(B, C, H, W) with RGB in channels 0-2: a copy with each image's channels scaled by
+    U(0.75, 1.25) and clipped to [0, 1] (the photo's exposure and white balance)."""
+    image = image.clone()
+    gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(image), 3, 1, 1))).float()
+    image[:, :3] = (image[:, :3] * gain).clamp_(0, 1)
+    return image

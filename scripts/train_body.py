@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -293,7 +292,7 @@ def evaluate_points(net, data, body_features: bool, batch: int = 8,
 def train(args) -> int:
     import torch
 
-    from avatar.models.training import start_run
+    from avatar.models.training import colour_jitter, run_fraction, set_cosine_lr, start_run
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
     rng, out = start_run(args.seed, args.threads, args.out)
@@ -311,21 +310,15 @@ def train(args) -> int:
     budget = args.minutes * 60.0
     step = 0
     while True:
-        elapsed = time.perf_counter() - start
-        if elapsed > budget or (args.steps and step >= args.steps):
+        frac = run_fraction(step, time.perf_counter() - start, args.steps, budget)
+        if frac is None:
             break
-        # The schedule runs over the step budget when one is set, else over the time.
-        frac = min(1.0, step / args.steps if args.steps else elapsed / budget)
-        lr = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
-        for group in opt.param_groups:
-            group["lr"] = lr
+        lr = set_cosine_lr(opt, args.lr, frac)
         idx = rng.choice(n, args.batch, replace=False)
         image, points, body, inside = to_tensors(data, idx, args.points, rng, config.body_features,
                                                  maps)
-        if rng.random() < 0.5:  # colour jitter: the photo's exposure and white balance
-            image = image.clone()
-            image[:, :3] = (image[:, :3] * torch.from_numpy(
-                rng.uniform(0.75, 1.25, (args.batch, 3, 1, 1))).float()).clamp_(0, 1)
+        if rng.random() < 0.5:
+            image = colour_jitter(image, rng)
         logits = net(image, points, body)
         loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, inside)
         opt.zero_grad()

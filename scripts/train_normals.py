@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -136,7 +135,7 @@ def train(args) -> int:
     import torch
 
     from avatar.models.normals import NormalNet, NormalNetConfig
-    from avatar.models.training import start_run
+    from avatar.models.training import colour_jitter, run_fraction, set_cosine_lr, start_run
 
     rng, out = start_run(args.seed, args.threads, args.out)
     data = load(args.data)
@@ -150,22 +149,17 @@ def train(args) -> int:
     log, start, step = [], time.perf_counter(), 0
     budget = args.minutes * 60.0
     while True:
-        elapsed = time.perf_counter() - start
-        if elapsed > budget or (args.steps and step >= args.steps):
+        frac = run_fraction(step, time.perf_counter() - start, args.steps, budget)
+        if frac is None:
             break
-        # The schedule runs over the step budget when one is set, else over the time.
-        frac = min(1.0, step / args.steps if args.steps else elapsed / budget)
-        lr = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
-        for group in opt.param_groups:
-            group["lr"] = lr
+        lr = set_cosine_lr(opt, args.lr, frac)
         idx = rng.choice(n, args.batch, replace=False)
         image = net_input(data, idx)
         gt, weight = targets(data, idx)
         if rng.random() < 0.5:
             image, gt, weight = flip(image, gt, weight)
-        if rng.random() < 0.5:  # colour jitter: the photo's exposure and white balance
-            image[:, :3] = (image[:, :3] * torch.from_numpy(
-                rng.uniform(0.75, 1.25, (args.batch, 3, 1, 1))).float()).clamp_(0, 1)
+        if rng.random() < 0.5:
+            image = colour_jitter(image, rng)
         pred = net(image)
         w = weight * (pred[:, :3].abs().sum(1, keepdim=True) > 0).float()
         loss = ((pred - gt).abs() * w).sum() / (w.sum() * 6 + 1.0)
