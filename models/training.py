@@ -47,3 +47,37 @@ def colour_jitter(image: torch.Tensor, rng: np.random.Generator) -> torch.Tensor
     gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(image), 3, 1, 1))).float()
     image[:, :3] = (image[:, :3] * gain).clamp_(0, 1)
     return image
+
+
+def register_weights(models: Path, name: str, entry: dict, files: dict) -> dict:
+    """Add (or replace) ``name`` in ``models/registry.json``: ``entry`` with a ``files`` table
+    of each role's file (relative to ``models``), sha256 and size; written atomically.
+
+    Args:
+        models: the ``models/`` folder; name: the registry name; entry: its other fields
+            (kind, description, config, training, metrics, command).
+        files: role -> path of a file under ``models``.
+
+    Returns:
+        the entry as registered.
+    """
+    import hashlib
+    import json
+    import os
+
+    def item(path: Path) -> dict:
+        path = Path(path)
+        return {"file": path.relative_to(models).as_posix(),
+                "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                "bytes": path.stat().st_size}
+
+    reg_path = models / "registry.json"
+    registry = json.loads(reg_path.read_text()) if reg_path.exists() else {}
+    kind = entry.get("kind")
+    registry[name] = {"kind": kind, "description": entry.get("description"),
+                      "files": {role: item(p) for role, p in files.items()},
+                      **{k: v for k, v in entry.items() if k not in ("kind", "description")}}
+    tmp = reg_path.with_name(reg_path.name + ".part")
+    tmp.write_text(json.dumps(registry, indent=2) + "\n")
+    os.replace(tmp, reg_path)
+    return registry[name]

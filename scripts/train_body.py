@@ -355,11 +355,10 @@ def train(args) -> int:
 
 
 def export(args) -> int:
-    import hashlib
-
     import torch
 
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy, export_onnx
+    from avatar.models.training import register_weights
 
     run = Path(args.run)
     ckpt = torch.load(run / "checkpoint.pt", map_location="cpu")
@@ -373,16 +372,11 @@ def export(args) -> int:
     pt = weights / f"{args.name}.pt"
     torch.save({"config": config.to_dict(), "state_dict": net.state_dict()}, pt)
     meta = json.loads((run / "train.json").read_text())
-    sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
-    reg_path = ROOT / "models" / "registry.json"
-    registry = json.loads(reg_path.read_text()) if reg_path.exists() else {}
-    registry[args.name] = {
+    entry = register_weights(ROOT / "models", args.name, {
         "kind": "body",
         "description": "pixel-aligned implicit body network"
                        + (" conditioned on the fitted body" if config.body_features
                           else " without body features (baseline)"),
-        "files": {role: {"file": f"weights/{p.name}", "sha256": sha(p), "bytes": p.stat().st_size}
-                  for role, p in (("encoder", enc), ("query", qry), ("torch", pt))},
         "config": config.to_dict(),
         "training": {k: meta[k] for k in ("variant", "parameters", "seed", "batch", "points", "lr",
                                           "minutes", "threads", "data_meta")},
@@ -391,9 +385,8 @@ def export(args) -> int:
             f"--{k} {meta[k]}" for k in ("data", "val", "variant", "minutes", "batch", "points",
                                          "lr", "seed", "threads"))
         + (f" --normal-maps {config.normal_maps}" if config.normal_maps else ""),
-    }
-    reg_path.write_text(json.dumps(registry, indent=2) + "\n")
-    print(json.dumps(registry[args.name], indent=2))
+    }, {"encoder": enc, "query": qry, "torch": pt})
+    print(json.dumps(entry, indent=2))
     return 0
 
 

@@ -230,11 +230,10 @@ def predict(args) -> int:
 
 
 def export(args) -> int:
-    import hashlib
-
     import torch
 
     from avatar.models.normals import export_onnx
+    from avatar.models.training import register_weights
 
     run = Path(args.run)
     net, config = _load_net(run)
@@ -244,15 +243,10 @@ def export(args) -> int:
     export_onnx(net, onnx_path)
     torch.save({"config": config.to_dict(), "state_dict": net.state_dict()}, pt)
     meta = json.loads((run / "train.json").read_text())
-    sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
-    reg_path = ROOT / "models" / "registry.json"
-    registry = json.loads(reg_path.read_text()) if reg_path.exists() else {}
-    registry[args.name] = {
+    entry = register_weights(ROOT / "models", args.name, {
         "kind": "normals",
         "description": "front and back normal maps of the clothed person, a residual over the "
                        "fitted body's",
-        "files": {role: {"file": f"weights/{p.name}", "sha256": sha(p), "bytes": p.stat().st_size}
-                  for role, p in (("onnx", onnx_path), ("torch", pt))},
         "config": config.to_dict(),
         "training": {k: meta[k] for k in ("parameters", "seed", "batch", "lr", "minutes",
                                           "threads", "data_meta")},
@@ -260,9 +254,8 @@ def export(args) -> int:
         "command": "python scripts/train_normals.py train " + " ".join(
             f"--{k} {meta[k]}" for k in ("data", "val", "minutes", "batch", "lr", "seed",
                                          "threads")),
-    }
-    reg_path.write_text(json.dumps(registry, indent=2) + "\n")
-    print(json.dumps(registry[args.name], indent=2))
+    }, {"onnx": onnx_path, "torch": pt})
+    print(json.dumps(entry, indent=2))
     return 0
 
 
