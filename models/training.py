@@ -81,3 +81,54 @@ def register_weights(models: Path, name: str, entry: dict, files: dict) -> dict:
     tmp.write_text(json.dumps(registry, indent=2) + "\n")
     os.replace(tmp, reg_path)
     return registry[name]
+
+
+def sample_files(folders) -> list[Path]:
+    """The sample files (``[0-9]*.npz``, sorted) of one or more prepared folders (a path, or
+    paths joined by commas).
+
+    Raises:
+        SystemExit: a folder holds none (it says which, and the command that makes them).
+    """
+    files = []
+    for folder in str(folders).split(","):
+        found = sorted(Path(folder).glob("[0-9]*.npz"))
+        if not found:
+            raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
+        files += found
+    return files
+
+
+def load_samples(folders, keys: tuple, missing_hint: str) -> dict:
+    """The arrays ``keys`` of every sample file of ``folders``, concatenated along the first
+    axis (file by file, in :func:`sample_files` order).
+
+    Raises:
+        SystemExit: no samples, or a file lacks a key (the message names it and ends with
+            ``missing_hint``, what to run).
+    """
+    parts = []
+    for f in sample_files(folders):
+        with np.load(f) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise SystemExit(f"{f} has no {', '.join(missing)}: {missing_hint}")
+            parts.append({k: z[k] for k in keys})
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+
+
+def data_meta(folders) -> list:
+    """Each prepared folder's ``meta.json`` (empty when absent), with its ``folder``."""
+    import json
+
+    out = []
+    for folder in str(folders).split(","):
+        meta = Path(folder) / "meta.json"
+        out.append(dict(json.loads(meta.read_text()) if meta.exists() else {}, folder=folder))
+    return out
+
+
+def save_checkpoint(out: Path, config, net, step: int) -> None:
+    """``out/checkpoint.pt``: the network's config (``config.to_dict()``), weights and step."""
+    torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
+               Path(out) / "checkpoint.pt")

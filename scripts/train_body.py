@@ -215,28 +215,10 @@ NORMAL_KEYS = ("body_normal_back", "pred_normals")
 
 def load_samples(folders, normal_maps: bool = False) -> dict:
     """The samples of one or more prepared folders (a path, or paths joined by commas)."""
-    keys = KEYS + (NORMAL_KEYS if normal_maps else ())
-    parts = []
-    for folder in str(folders).split(","):
-        files = sorted(Path(folder).glob("[0-9]*.npz"))
-        if not files:
-            raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
-        for f in files:
-            with np.load(f) as z:
-                missing = [k for k in keys if k not in z.files]
-                if missing:
-                    raise SystemExit(f"{f} has no {', '.join(missing)}: prepare it again, then "
-                                     "run `train_normals.py predict` on it")
-                parts.append({k: z[k] for k in keys})
-    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    from avatar.models.training import load_samples as load
 
-
-def _data_meta(folders) -> list:
-    out = []
-    for folder in str(folders).split(","):
-        meta = Path(folder) / "meta.json"
-        out.append(dict(json.loads(meta.read_text()) if meta.exists() else {}, folder=folder))
-    return out
+    return load(folders, KEYS + (NORMAL_KEYS if normal_maps else ()),
+                "prepare it again, then run `train_normals.py predict` on it")
 
 
 def to_tensors(data: dict, idx, n_points: int, rng, body_features: bool,
@@ -292,7 +274,8 @@ def evaluate_points(net, data, body_features: bool, batch: int = 8,
 def train(args) -> int:
     import torch
 
-    from avatar.models.training import colour_jitter, run_fraction, set_cosine_lr, start_run
+    from avatar.models.training import (colour_jitter, data_meta, run_fraction,
+                                        save_checkpoint, set_cosine_lr, start_run)
     from avatar.models.pifu import PifuConfig, PixelAlignedOccupancy
 
     rng, out = start_run(args.seed, args.threads, args.out)
@@ -334,18 +317,16 @@ def train(args) -> int:
                 net.train()
             log.append(entry)
             print(json.dumps(entry), flush=True)
-            torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
-                       out / "checkpoint.pt")
+            save_checkpoint(out, config, net, step)
     net.eval()
     final = {"steps": step, "seconds": time.perf_counter() - start,
              "train_subset": evaluate_points(net, {k: v[:32] for k, v in data.items()},
                                              config.body_features, normal_maps=maps)}
     if val is not None:
         final["val"] = evaluate_points(net, val, config.body_features, normal_maps=maps)
-    torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
-               out / "checkpoint.pt")
+    save_checkpoint(out, config, net, step)
     meta = {"variant": args.variant, "config": config.to_dict(), "parameters": params,
-            "data": str(args.data), "data_meta": _data_meta(args.data),
+            "data": str(args.data), "data_meta": data_meta(args.data),
             "val": str(args.val), "seed": args.seed, "batch": args.batch, "points": args.points,
             "lr": args.lr, "minutes": args.minutes, "threads": args.threads, "final": final,
             "log": log}

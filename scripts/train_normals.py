@@ -32,27 +32,11 @@ ROOT = Path(__file__).resolve().parents[1]
 KEYS = ("rgbm", "body_normal", "body_normal_back", "normal_front", "normal_back")
 
 
-def sample_files(folders) -> list[Path]:
-    """The sample files of one or more prepared folders (paths joined by commas)."""
-    files = []
-    for folder in str(folders).split(","):
-        found = sorted(Path(folder).glob("[0-9]*.npz"))
-        if not found:
-            raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
-        files += found
-    return files
-
-
 def load(folders) -> dict:
-    parts = []
-    for f in sample_files(folders):
-        with np.load(f) as z:
-            missing = [k for k in KEYS if k not in z.files]
-            if missing:
-                raise SystemExit(f"{f} has no {', '.join(missing)}: prepare it again with "
-                                 "this version of scripts/train_body.py")
-            parts.append({k: z[k] for k in KEYS})
-    return {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
+    from avatar.models.training import load_samples
+
+    return load_samples(folders, KEYS,
+                        "prepare it again with this version of scripts/train_body.py")
 
 
 def net_input(data: dict, idx):
@@ -81,11 +65,11 @@ def targets(data: dict, idx):
 
 def flip(image, gt, weight):
     """Mirror left-right: the pixels and every normal's x."""
+    import torch
+
     sign = [1.0] * image.shape[1]
     for c in (4, 7):
         sign[c] = -1.0
-    import torch
-
     s_img = torch.tensor(sign)[None, :, None, None]
     s_gt = torch.tensor([-1.0, 1, 1, -1, 1, 1])[None, :, None, None]
     return image.flip(-1) * s_img, gt.flip(-1) * s_gt, weight.flip(-1)
@@ -135,7 +119,8 @@ def train(args) -> int:
     import torch
 
     from avatar.models.normals import NormalNet, NormalNetConfig
-    from avatar.models.training import colour_jitter, run_fraction, set_cosine_lr, start_run
+    from avatar.models.training import (colour_jitter, data_meta, run_fraction,
+                                        save_checkpoint, set_cosine_lr, start_run)
 
     rng, out = start_run(args.seed, args.threads, args.out)
     data = load(args.data)
@@ -176,19 +161,15 @@ def train(args) -> int:
                 net.train()
             log.append(entry)
             print(json.dumps(entry), flush=True)
-            torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
-                       out / "checkpoint.pt")
+            save_checkpoint(out, config, net, step)
     net.eval()
     final = {"steps": step, "seconds": time.perf_counter() - start,
              "train_subset": evaluate(net, {k: v[:32] for k, v in data.items()})}
     if val is not None:
         final["val"] = evaluate(net, val)
-    torch.save({"config": config.to_dict(), "state_dict": net.state_dict(), "step": step},
-               out / "checkpoint.pt")
+    save_checkpoint(out, config, net, step)
     meta = {"config": config.to_dict(), "parameters": params, "data": str(args.data),
-            "data_meta": [dict(json.loads((Path(f) / "meta.json").read_text())
-                               if (Path(f) / "meta.json").exists() else {}, folder=f)
-                          for f in str(args.data).split(",")],
+            "data_meta": data_meta(args.data),
             "val": str(args.val), "seed": args.seed, "batch": args.batch, "lr": args.lr,
             "minutes": args.minutes, "threads": args.threads, "final": final, "log": log}
     (out / "train.json").write_text(json.dumps(meta, indent=2))
@@ -214,6 +195,8 @@ def predict(args) -> int:
 
     torch.set_num_threads(args.threads)
     net, _ = _load_net(Path(args.run))
+    from avatar.models.training import sample_files
+
     files = sample_files(args.data)
     for i, f in enumerate(files):
         with np.load(f) as z:
