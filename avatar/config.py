@@ -84,6 +84,9 @@ class FitConfig:
     world_min_visibility: float = 0.3  #: limbs whose ends are less visible are left out
     world_depth_only: bool = False  #: compare only each limb direction's depth component
     world_final: float = 0.1  #: the term's weight at the fit's last step, a fraction of its start
+    #: the shape network whose phenotype estimate starts the fit and centres its shape prior
+    #: (registry name; None: the population's middle, 0.5 each)
+    shape_network: str | None = None
     w_face_head: float = 0.0  #: the face mesh's orientation on the head bone (0: unused)
     iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
     max_offset: float = 0.06  #: metres outwards

@@ -1,9 +1,10 @@
 """The weights registry, ``models/registry.json``: every shipped network's files and checksums.
 
-Each entry (by name) has a ``kind`` ("body", "face", "face_detail", "limb_lift", "normals"), ``files`` (role ->
-``{"file", "sha256", "bytes"}``, paths relative to the ``avatar.models`` package folder), its
-``config``, how it was trained (command, data seeds and counts) and its measured metrics. A file
-is only ever loaded after its sha256 matched; nothing is downloaded.
+Each entry (by name) has a ``kind`` ("body", "body_shape", "face", "face_detail", "limb_lift",
+"normals"), ``files`` (role -> ``{"file", "sha256", "bytes"}``, paths relative to the
+``avatar.models`` package folder), its ``config``, how it was trained (command, data seeds and
+counts) and its measured metrics. A file is only ever loaded after its sha256 matched; nothing
+is downloaded.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from avatar.system import sha256_file
 
 #: What each kind of network is called in messages, and the script that trains it.
 KINDS = {"body": ("body network", "scripts/train_body.py"),
+         "body_shape": ("shape network", "scripts/train_shape.py"),
          "face": ("face regressor", "scripts/train_face.py"),
          "face_detail": ("face detail network", "scripts/train_face_detail.py"),
          "limb_lift": ("limb-direction network", "scripts/train_lift.py"),

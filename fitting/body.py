@@ -197,7 +197,8 @@ class _Silhouette:
 
 def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
              config: FitConfig = FitConfig(), limb_directions: np.ndarray | None = None,
-             face_landmarks: np.ndarray | None = None) -> BodyFit:
+             face_landmarks: np.ndarray | None = None,
+             phenotypes: np.ndarray | None = None) -> BodyFit:
     """Fit the body model to one detected person.
 
     Args:
@@ -211,6 +212,10 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             They set the start's yaw and each limb's direction in depth (the world term).
         face_landmarks: (478, 3) face-mesh landmarks in pixels, or None: they set the head's
             orientation (the face-orientation term).
+        phenotypes: (6,) values in [0, 1] (:data:`~avatar.body.model.PHENOTYPES` order), e.g.
+            the shape network's estimate (:func:`avatar.body.shape.estimate_phenotypes`), or
+            None: the fit starts from them and its shape prior pulls towards them instead of
+            the population's middle (0.5). Non-finite entries take 0.5.
 
     Returns:
         :class:`BodyFit`.
@@ -221,7 +226,7 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
     """
     with torch_threads(config.threads):
         return _fit_body(model, keypoints, visibility, mask, config, limb_directions,
-                         face_landmarks)
+                         face_landmarks, phenotypes)
 
 
 def _world_limbs(labels, limb_directions, visibility, config: FitConfig):
@@ -276,7 +281,8 @@ def face_rotation(face_landmarks: np.ndarray | None) -> np.ndarray | None:
 
 
 def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
-              config: FitConfig, limb_directions=None, face_landmarks=None) -> BodyFit:
+              config: FitConfig, limb_directions=None, face_landmarks=None,
+              phenotypes=None) -> BodyFit:
     """The fit itself, run under :func:`torch_threads`."""
     start = time.perf_counter()
     h, w = mask.shape
@@ -322,7 +328,16 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     axis_w = torch.tensor([1.0, 1.0, 1.0]) + torch.tensor([config.depth_prior_factor - 1, 0, 0]) \
         * (~hinge).float()[:, None]
 
-    phen_raw = torch.zeros(1, len(PHENOTYPES), requires_grad=True)
+    centre = np.full(len(PHENOTYPES), 0.5)
+    if phenotypes is not None:
+        given = np.asarray(phenotypes, np.float64).reshape(-1)
+        if given.shape != centre.shape:
+            raise ValueError(f"phenotypes has {given.size} values; one per phenotype "
+                             f"({', '.join(PHENOTYPES)}) was expected")
+        centre = np.where(np.isfinite(given), np.clip(given, 0.02, 0.98), 0.5)
+        cues.append("phenotypes")
+    shape_centre = torch.tensor(centre[None], dtype=torch.float32)
+    phen_raw = torch.logit(shape_centre).clone().requires_grad_(True)
     root = torch.tensor([[0.0, 0.0, yaw]], requires_grad=True)  # yaw about the vertical axis
     joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
 
@@ -401,7 +416,8 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
                 prior_w[:, None] * axis_w * rv.pow(2)).sum()
             terms["hinge"] = 10.0 * config.w_pose_prior * (
                 rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
-            terms["shape_prior"] = config.w_shape_prior * (torch.sigmoid(phen_raw) - 0.5).pow(2).sum()
+            terms["shape_prior"] = config.w_shape_prior * (
+                torch.sigmoid(phen_raw) - shape_centre).pow(2).sum()
         if world is not None:
             pairs, dirs, lw = world
             if not full:  # the limbs are not fitted yet: the torso sets the orientation

@@ -248,6 +248,7 @@ def _variant(name: str):
 def run(data: Path, variants: list[str], out: Path | None, limit: int | None) -> int:
     from avatar.body.lift import limb_directions
     from avatar.body.model import load_body_model
+    from avatar.body.shape import estimate_phenotypes
     from avatar.errors import FitError
     from avatar.fitting.body import fit_body
     from avatar.system import cpu_model
@@ -263,9 +264,13 @@ def run(data: Path, variants: list[str], out: Path | None, limit: int | None) ->
             directions, _ = limb_directions(p["keypoints"], p["visibility"],
                                             p["world_landmarks"], config.lift_network,
                                             config.world_depth_scale)
+            phenotypes = estimate_phenotypes(p["keypoints"], p["visibility"],
+                                             p["world_landmarks"], p["mask"],
+                                             config.shape_network)
             try:
                 fit = fit_body(model, p["keypoints"], p["visibility"], p["mask"], config,
-                               limb_directions=directions, face_landmarks=p.get("face_landmarks"))
+                               limb_directions=directions, face_landmarks=p.get("face_landmarks"),
+                               phenotypes=phenotypes)
             except FitError as exc:
                 failed += 1
                 print(f"{name} {r['seed']}: FitError {exc}", file=sys.stderr)

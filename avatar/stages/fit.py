@@ -30,12 +30,15 @@ def fit_person(model: BodyModel, person: Person, config: FitConfig = FitConfig()
         FitError: the fit diverged.
     """
     from avatar.body.lift import limb_directions
+    from avatar.body.shape import estimate_phenotypes
 
     face = None if person.face is None else person.face.landmarks
     directions, _ = limb_directions(person.keypoints, person.visibility, person.world_landmarks,
                                     config.lift_network, config.world_depth_scale)
+    phenotypes = estimate_phenotypes(person.keypoints, person.visibility, person.world_landmarks,
+                                     person.mask, config.shape_network)
     fit = fit_body(model, person.keypoints, person.visibility, person.mask, config,
-                   limb_directions=directions, face_landmarks=face)
+                   limb_directions=directions, face_landmarks=face, phenotypes=phenotypes)
     pelvis = fit.bone_transforms[0, :3, 3]
     return translate_fit(fit, np.array([-pelvis[0], -fit.vertices[:, 1].min(), -pelvis[2]]))
 
