@@ -85,8 +85,10 @@ class FitConfig:
     world_depth_only: bool = False  #: compare only each limb direction's depth component
     world_final: float = 0.1  #: the term's weight at the fit's last step, a fraction of its start
     #: the shape network whose phenotype estimate starts the fit and centres its shape prior
-    #: (registry name; None: the population's middle, 0.5 each)
+    #: (registry name; None: the population's middle, 0.5 each). Off: on held-out people its
+    #: better phenotypes (error 0.218 against 0.267) gave no closer body (benchmarks/fit)
     shape_network: str | None = None
+    w_shape_estimate: float = 0.1  #: the shape prior's weight when it pulls to that estimate
     w_face_head: float = 0.0  #: the face mesh's orientation on the head bone (0: unused)
     iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
     max_offset: float = 0.06  #: metres outwards

@@ -168,6 +168,20 @@ def _network_sha(name: str) -> dict:
     return {role: item["sha256"] for role, item in files.items() if role != "torch"}
 
 
+def _fit_networks(fit, config) -> dict:
+    """The report's networks of the fit: for the limb directions and the phenotype start, the
+    network's registry name and checksums, or None where that cue came from none."""
+    from avatar.body.lift import lift_available
+
+    def entry(name):
+        return None if name is None else {"name": name, "sha256": _network_sha(name)}
+
+    lift = config.lift_network
+    return {"limb_lift": entry(lift if "world_landmarks" in fit.cues and lift is not None
+                               and lift_available(lift) else None),
+            "body_shape": entry(config.shape_network if "phenotypes" in fit.cues else None)}
+
+
 class _StageClock:
     """Wall time per stage, in the order they ran; ``progress(stage, seconds)`` after each."""
 
@@ -202,19 +216,43 @@ def _load_body_model():
                    "made_cache": bool(loaded and model.made_cache)}
 
 
+_PRELOAD: list = []  # the body-model future of preload_body_model, taken by the next build
+
+
+def preload_body_model() -> None:
+    """Start loading the body model (torch's and anny's imports, the model) on a thread now,
+    for the next :func:`build` of this process to take: a command-line build calls it first
+    thing, so that torch's import overlaps the rest of the start-up as well as detection.
+    Calling it again while a load is pending does nothing."""
+    if _PRELOAD:
+        return
+    import threading
+    from concurrent.futures import Future
+
+    future: Future = Future()
+
+    def target():
+        try:
+            future.set_result(_load_body_model())
+        except BaseException as exc:  # noqa: BLE001 - handed to the build, which raises it
+            future.set_exception(exc)
+
+    _PRELOAD.append(future)
+    threading.Thread(target=target, name="avatar-body-model", daemon=True).start()
+
+
 def _detect(photo, config: BuildConfig):
-    """Detections of the photo, while the body model loads on a thread. Returns (detections,
-    body model, the report's ``body_model`` entry).
+    """Detections of the photo, while the body model loads on a thread (started here, or
+    earlier by :func:`preload_body_model`). Returns (detections, body model, the report's
+    ``body_model`` entry).
 
     torch is imported on that thread, not here: its imports (Python) overlap with the
     detectors' inference (native code, without the GIL). Nothing on this thread may import
     torch before the detections are made, or it waits for the loader's import."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avatar-body-model") as loader:
-        body_model = loader.submit(_load_body_model)
-        detections = get_detector(config.detect).detect(photo.rgb, photo.alpha)
-        return (detections, *body_model.result())
+    preload_body_model()
+    body_model = _PRELOAD.pop()
+    detections = get_detector(config.detect).detect(photo.rgb, photo.alpha)
+    return (detections, *body_model.result())
 
 
 def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESETS["balanced"],
@@ -377,6 +415,7 @@ def _report(name, config, photo, detections, person, plan, fit, clothed, face, f
                 "camera": {"model": "orthographic", "scale_px_per_m": fit.camera.scale,
                            "cx": fit.camera.cx, "cy": fit.camera.cy},
                 "losses": fit.losses, "iterations": fit.iterations, "cues": list(fit.cues),
+                "networks": _fit_networks(fit, config.fit),
                 "seconds": {k: round(v, 4) for k, v in fit.stage_seconds.items()}},
         "body_network": None if clothed is None else dict(
             clothed.report(), network=config.body_network.network,

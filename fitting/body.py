@@ -214,8 +214,9 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
             orientation (the face-orientation term).
         phenotypes: (6,) values in [0, 1] (:data:`~avatar.body.model.PHENOTYPES` order), e.g.
             the shape network's estimate (:func:`avatar.body.shape.estimate_phenotypes`), or
-            None: the fit starts from them and its shape prior pulls towards them instead of
-            the population's middle (0.5). Non-finite entries take 0.5.
+            None: the fit starts from them and its shape prior pulls towards them
+            (``config.w_shape_estimate``) instead of the population's middle (0.5,
+            ``config.w_shape_prior``). Non-finite entries take 0.5.
 
     Returns:
         :class:`BodyFit`.
@@ -337,6 +338,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         centre = np.where(np.isfinite(given), np.clip(given, 0.02, 0.98), 0.5)
         cues.append("phenotypes")
     shape_centre = torch.tensor(centre[None], dtype=torch.float32)
+    shape_weight = config.w_shape_prior if phenotypes is None else config.w_shape_estimate
     phen_raw = torch.logit(shape_centre).clone().requires_grad_(True)
     root = torch.tensor([[0.0, 0.0, yaw]], requires_grad=True)  # yaw about the vertical axis
     joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
@@ -416,7 +418,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
                 prior_w[:, None] * axis_w * rv.pow(2)).sum()
             terms["hinge"] = 10.0 * config.w_pose_prior * (
                 rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
-            terms["shape_prior"] = config.w_shape_prior * (
+            terms["shape_prior"] = shape_weight * (
                 torch.sigmoid(phen_raw) - shape_centre).pow(2).sum()
         if world is not None:
             pairs, dirs, lw = world

@@ -33,9 +33,7 @@ class LiftConfig:
     dropout: float = 0.1
 
 
-class ResidualBlock(nn.Module):
-    """x + two (Linear, LayerNorm, ReLU, Dropout) layers of the same width."""
-
+class _Block(nn.Module):
     def __init__(self, width: int, dropout: float):
         super().__init__()
         self.body = nn.Sequential(nn.Linear(width, width), nn.LayerNorm(width), nn.ReLU(),
@@ -53,7 +51,7 @@ class LimbLift(nn.Module):
         super().__init__()
         self.config = config
         self.stem = nn.Sequential(nn.Linear(config.inputs, config.hidden), nn.ReLU())
-        self.blocks = nn.Sequential(*[ResidualBlock(config.hidden, config.dropout)
+        self.blocks = nn.Sequential(*[_Block(config.hidden, config.dropout)
                                       for _ in range(config.blocks)])
         self.head = nn.Linear(config.hidden, config.limbs * 3)
         nn.init.zeros_(self.head.weight)  # starts as MediaPipe's own directions

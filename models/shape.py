@@ -1,10 +1,13 @@
 """The shape network: MediaPipe's pose landmarks and the silhouette's widths -> the body's six
 phenotypes (the body fit's start and shape-prior centre, :mod:`avatar.body.shape`).
 
-A residual MLP like the limb-direction network's (:mod:`avatar.models.lift`): the input is
-:func:`avatar.body.shape.network_input` (the lift network's pose input, then the silhouette's
-widths across the torso and the limbs in torso lengths); the output is a sigmoid, so each
-phenotype lies in (0, 1), and starts at 0.5, the fit's start without the network. Trained by
+A small MLP: the input is :func:`avatar.body.shape.network_input` (the silhouette's widths
+across the torso and the limbs in torso lengths, the limbs' lengths in the world landmarks and
+in the photo), standardised by the training set's mean and spread (kept in the network); the
+output is a sigmoid, so each phenotype lies in (0, 1), and starts at 0.5, the fit's start
+without the network. With a few thousand samples a wider input (the 2D and world landmarks
+themselves, as the limb-direction network reads) only overfits: validation phenotype error
+0.207 against 0.192. Trained by
 ``scripts/train_shape.py`` on synthetic people seen by MediaPipe; inference runs through
 onnxruntime.
 
@@ -19,21 +22,19 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from avatar.models.lift import INPUTS as POSE_INPUTS, ResidualBlock
-
-#: :data:`avatar.body.shape.SILHOUETTE_FEATURES` (kept here so the model imports no numpy code)
-SILHOUETTE_INPUTS = 41
+#: :data:`avatar.body.shape.SILHOUETTE_FEATURES` + 28 limb lengths
+INPUTS = 41 + 28
 
 
 @dataclass(frozen=True)
 class ShapeConfig:
     """Architecture of :class:`ShapeNet`."""
 
-    inputs: int = POSE_INPUTS + SILHOUETTE_INPUTS
+    inputs: int = INPUTS
     phenotypes: int = 6
-    hidden: int = 256
-    blocks: int = 2
-    dropout: float = 0.1
+    hidden: int = 128
+    layers: int = 2
+    dropout: float = 0.3
 
 
 class ShapeNet(nn.Module):
@@ -42,15 +43,24 @@ class ShapeNet(nn.Module):
     def __init__(self, config: ShapeConfig = ShapeConfig()):
         super().__init__()
         self.config = config
-        self.stem = nn.Sequential(nn.Linear(config.inputs, config.hidden), nn.ReLU())
-        self.blocks = nn.Sequential(*[ResidualBlock(config.hidden, config.dropout)
-                                      for _ in range(config.blocks)])
-        self.head = nn.Linear(config.hidden, config.phenotypes)
+        self.register_buffer("mean", torch.zeros(config.inputs))
+        self.register_buffer("std", torch.ones(config.inputs))
+        layers, width = [], config.inputs
+        for _ in range(config.layers):
+            layers += [nn.Linear(width, config.hidden), nn.ReLU(), nn.Dropout(config.dropout)]
+            width = config.hidden
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(width, config.phenotypes)
         nn.init.zeros_(self.head.weight)  # starts at 0.5 each: the fit's start without it
         nn.init.zeros_(self.head.bias)
 
+    def set_standardisation(self, x: torch.Tensor) -> None:
+        """Standardise inputs by the mean and spread of ``x`` (N, inputs), the training set."""
+        self.mean.copy_(x.mean(dim=0))
+        self.std.copy_(x.std(dim=0).clamp_min(1e-6))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.head(self.blocks(self.stem(x))))
+        return torch.sigmoid(self.head(self.body((x - self.mean) / self.std)))
 
 
 def export_onnx(net: ShapeNet, path, opset: int = 17) -> None:

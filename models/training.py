@@ -83,37 +83,42 @@ def register_weights(models: Path, name: str, entry: dict, files: dict) -> dict:
     return registry[name]
 
 
-def sample_files(folders) -> list[Path]:
-    """The sample files (``[0-9]*.npz``, sorted) of one or more prepared folders (a path, or
-    paths joined by commas).
+def sample_files(folders, script: str = "train_body.py") -> list[Path]:
+    """The sample files (``[0-9]*.npz``, sorted; shards being written, ``*.tmp.npz``, left
+    out) of one or more prepared folders (a path, or paths joined by commas).
 
     Raises:
-        SystemExit: a folder holds none (it says which, and the command that makes them).
+        SystemExit: a folder holds none (it says which, and the command that makes them:
+            ``script prepare``).
     """
     files = []
     for folder in str(folders).split(","):
-        found = sorted(Path(folder).glob("[0-9]*.npz"))
+        found = sorted(p for p in Path(folder).glob("[0-9]*.npz") if ".tmp" not in p.name)
         if not found:
-            raise SystemExit(f"no samples in {folder}: run `train_body.py prepare --out {folder}`")
+            raise SystemExit(f"no samples in {folder}: run `{script} prepare --out {folder}`")
         files += found
     return files
 
 
-def load_samples(folders, keys: tuple, missing_hint: str) -> dict:
+def load_samples(folders, keys: tuple, missing_hint: str, script: str = "train_body.py"
+                 ) -> dict:
     """The arrays ``keys`` of every sample file of ``folders``, concatenated along the first
-    axis (file by file, in :func:`sample_files` order).
+    axis (file by file, in :func:`sample_files` order; a file with no samples is skipped).
 
     Raises:
         SystemExit: no samples, or a file lacks a key (the message names it and ends with
             ``missing_hint``, what to run).
     """
     parts = []
-    for f in sample_files(folders):
+    for f in sample_files(folders, script):
         with np.load(f) as z:
             missing = [k for k in keys if k not in z.files]
             if missing:
                 raise SystemExit(f"{f} has no {', '.join(missing)}: {missing_hint}")
-            parts.append({k: z[k] for k in keys})
+            if len(z[keys[0]]):
+                parts.append({k: z[k] for k in keys})
+    if not parts:
+        raise SystemExit(f"the sample files of {folders} hold no samples: {missing_hint}")
     return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 

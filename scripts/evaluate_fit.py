@@ -11,6 +11,7 @@ scores the fitted naked body against the true one:
   then the mean distance between corresponding vertices once both centroids coincide;
 * PA-MPJPE (mm): the body keypoints (COCO 17 + 6 foot) after a similarity Procrustes;
 * rigid Chamfer (cm): both naked surfaces, after rigid ICP;
+* phenotype error: the mean absolute difference of the six phenotypes from the truth's;
 * depth order: the share of limb joints (elbows, wrists, knees, ankles) lying more than 5 cm
   in front of or behind the torso whose side the fit gets wrong;
 * the MediaPipe world landmarks themselves (``landmarks``): each limb's direction error and
@@ -203,7 +204,12 @@ def score(record: dict, fit) -> dict:
         if abs(dt) > 0.05:
             checked += 1
             wrong += np.sign(dt) != np.sign(df)
+    from avatar.body.model import PHENOTYPES
+
+    true_phen = np.asarray(record["spec"]["phenotypes"], np.float64)
+    fit_phen = np.array([fit.phenotypes[n] for n in PHENOTYPES])
     return {"seed": record["seed"], "vertex_cm": 100 * float(verr.mean()),
+            "phenotype_mae": float(np.abs(fit_phen - true_phen).mean()),
             "pa_mpjpe_mm": 1000 * float(pa.mean()),
             "chamfer_cm_icp": float(shapes["chamfer_cm_icp"]),
             "depth_checked": int(checked), "depth_wrong": int(wrong),
@@ -223,7 +229,8 @@ def _variant(name: str):
         overrides = {}
         for item in extra.split(";"):
             key, _, value = item.partition("=")
-            kind = type(getattr(FitConfig(), key))
+            default = getattr(FitConfig(), key)
+            kind = str if default is None else type(default)  # an optional name: a string
             if value == "None":
                 overrides[key] = None
             elif kind is bool:
@@ -287,6 +294,7 @@ def run(data: Path, variants: list[str], out: Path | None, limit: int | None) ->
             "depth_order_wrong": sum(x["depth_wrong"] for x in rows) / max(checked, 1),
             "fit_s_median": statistics.median(x["fit_s"] for x in rows),
             "keypoint_px_median": statistics.median(x["keypoint_px"] for x in rows),
+            "phenotype_mae_mean": statistics.fmean(x["phenotype_mae"] for x in rows),
         }
         results[name] = {"summary": summary, "subjects": rows}
         print(f"{name:<12} " + "  ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"

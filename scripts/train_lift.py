@@ -93,15 +93,10 @@ def prepare(args) -> int:
 
 
 def load(folder: str) -> dict:
-    files = sorted(p for p in Path(folder).glob("[0-9]*.npz") if ".tmp" not in p.name)
-    if not files:
-        raise SystemExit(f"no samples in {folder}: run `train_lift.py prepare --out {folder}`")
-    parts = []
-    for f in files:
-        with np.load(f) as z:
-            if len(z["mp_kp"]):
-                parts.append({k: z[k] for k in KEYS})
-    return {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
+    from avatar.models.training import load_samples
+
+    return load_samples(folder, KEYS, f"run `train_lift.py prepare --out {folder}`",
+                        script="train_lift.py")
 
 
 def mirrored(data: dict) -> dict:

@@ -2,9 +2,9 @@
 
 The fit reads a body's shape from one clothed silhouette, where a loose top and a heavier
 body look alike; its shape prior pulls to the population's middle. The network reads what the
-detector gave a build (the 33 2D landmarks, their visibility, the 33 world landmarks and the
-silhouette's widths across the torso and the limbs, :func:`avatar.body.shape.network_input`)
-and estimates the six phenotypes of the body under the clothes; the fit starts there.
+detector gave a build that speaks of the body's build (the silhouette's widths across the
+torso and the limbs, the limbs' lengths in the world landmarks and in the photo,
+:func:`avatar.body.shape.network_input`) and estimates the six phenotypes of the body under the clothes; the fit starts there.
 
     # 1. samples: synthetic people (clothed, photo-like backdrops), 2 views each, MediaPipe on
     #    every render; shards of 50 subjects, resumable; the MediaPipe mask kept (bit-packed)
@@ -90,16 +90,10 @@ def prepare(args) -> int:
 def load(folder: str) -> dict:
     """The samples of a prepared folder, with their silhouette features computed."""
     from avatar.body.shape import silhouette_features
+    from avatar.models.training import load_samples
 
-    files = sorted(p for p in Path(folder).glob("[0-9]*.npz") if ".tmp" not in p.name)
-    if not files:
-        raise SystemExit(f"no samples in {folder}: run `train_shape.py prepare --out {folder}`")
-    parts = []
-    for f in files:
-        with np.load(f) as z:
-            if len(z["seed"]):
-                parts.append({k: z[k] for k in KEYS})
-    data = {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
+    data = load_samples(folder, KEYS, f"run `train_shape.py prepare --out {folder}`",
+                        script="train_shape.py")
     feats = []
     for kp, vis, bits, hw in zip(data["mp_kp"], data["mp_vis"], data["mask_bits"],
                                  data["image_hw"]):
@@ -135,7 +129,7 @@ def tensors(d: dict):
 
     from avatar.body.shape import network_input
 
-    x = network_input(d["mp_kp"], d["mp_vis"], d["mp_world"], d["silhouette"])
+    x = network_input(d["mp_kp"], d["mp_world"], d["silhouette"])
     return torch.from_numpy(x), torch.from_numpy(d["phenotypes"].astype(np.float32))
 
 
@@ -154,6 +148,7 @@ def train(args) -> int:
     xv, yv = tensors(val)
     config = ShapeConfig(dropout=args.dropout)
     net = ShapeNet(config)
+    net.set_standardisation(x)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.steps)
     start = time.perf_counter()
@@ -214,7 +209,7 @@ def export(args) -> int:
         "description": "MediaPipe's 2D + world landmarks and the silhouette's widths -> the six "
                        "body phenotypes, the body fit's start (models/shape.py)",
         "config": ckpt["config"],
-        "input": "avatar.body.shape.network_input: (N, 33*2 + 33 + 33*3 + 14*3 + 41) float32",
+        "input": "avatar.body.shape.network_input: (N, 41 + 28) float32",
         "training": {"command": "scripts/train_shape.py", "args": report["args"],
                      "train_samples": report["train_samples"],
                      "val_samples": report["val_samples"]},
@@ -237,11 +232,11 @@ def main(argv=None) -> int:
     t.add_argument("--data", required=True)
     t.add_argument("--val", required=True)
     t.add_argument("--out", required=True)
-    t.add_argument("--steps", type=int, default=6000)
+    t.add_argument("--steps", type=int, default=3000)
     t.add_argument("--batch", type=int, default=256)
     t.add_argument("--lr", type=float, default=2e-3)
-    t.add_argument("--weight-decay", type=float, default=1e-3)
-    t.add_argument("--dropout", type=float, default=0.1)
+    t.add_argument("--weight-decay", type=float, default=1e-2)
+    t.add_argument("--dropout", type=float, default=0.3)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--mirror", type=int, default=1, help="add mirror images of the samples")

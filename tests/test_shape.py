@@ -90,11 +90,19 @@ def test_network_input_layout():
     mask = np.zeros((500, 400), bool)
     mask[90:211, 170:231] = True
     f = silhouette_features(kp, vis, mask)
-    x = network_input(kp[None], vis[None], np.zeros((1, 33, 3)), f[None])
+    world = np.zeros((33, 3))
+    world[11], world[13] = (0.2, 0.5, 0.0), (0.2, 0.2, 0.4)  # the left upper arm: 0.5 m
+    x = network_input(kp[None], world[None], f[None])
+    from avatar.body.lift import LIMB_LANDMARKS
     from avatar.models.shape import ShapeConfig
 
     assert x.shape == (1, ShapeConfig().inputs) and x.dtype == np.float32
-    np.testing.assert_array_equal(x[0, -SILHOUETTE_FEATURES:], f)
+    np.testing.assert_array_equal(x[0, :SILHOUETTE_FEATURES], f)
+    lengths = x[0, SILHOUETTE_FEATURES:]
+    arm = LIMB_LANDMARKS.index((11, 13))
+    assert lengths[arm] == pytest.approx(0.5)
+    # in the photo the upper arm runs from (160, 100) to (140, 160): over a 100 px torso
+    assert lengths[len(LIMB_LANDMARKS) + arm] == pytest.approx(np.hypot(20, 60) / 100.0)
 
 
 def test_no_estimate_without_network_or_world_landmarks():
@@ -115,6 +123,7 @@ def test_onnx_matches_torch(tmp_path):
     torch.manual_seed(0)
     net = ShapeNet(ShapeConfig())
     torch.nn.init.normal_(net.head.weight, std=0.1)
+    net.set_standardisation(torch.randn(50, ShapeConfig().inputs) * 3 + 1)
     net.eval()
     export_onnx(net, tmp_path / "s.onnx")
     x = np.random.default_rng(1).normal(size=(4, ShapeConfig().inputs)).astype(np.float32)
@@ -141,7 +150,7 @@ def test_the_fit_starts_from_given_phenotypes(body_model):
     data = known_body(body_model, phen, {}, Camera(260.0, 256.0, 300.0, 512, 512))
     fast = FitConfig(iterations_camera=10, iterations_full=5, iterations_offsets=0)
     true = np.array([phen[n] for n in PHENOTYPES])
-    held = dataclasses.replace(fast, w_shape_prior=1e4)
+    held = dataclasses.replace(fast, w_shape_estimate=1e4)
     fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], held,
                    phenotypes=true)
     np.testing.assert_allclose([fit.phenotypes[n] for n in PHENOTYPES], true, atol=0.02)

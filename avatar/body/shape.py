@@ -4,10 +4,10 @@ One orthographic view of a clothed person leaves the body's shape as ambiguous a
 the fit (:mod:`avatar.fitting.body`) can make a body fill a loose top's silhouette by growing
 wider or heavier, and its shape prior only pulls towards the population's middle. The shape
 network (:mod:`avatar.models.shape`, ``body_shape`` in the registry), trained on synthetic
-people seen by MediaPipe, reads what the detector gave a build (the 2D and world pose landmarks,
-as the limb-direction network does, and the silhouette's widths across the torso and every
-limb) and estimates the six phenotypes; the fit starts from that estimate and its shape prior
-pulls towards it.
+people seen by MediaPipe, reads what the detector gave a build that speaks of the body's build
+rather than its pose (the silhouette's widths across the torso and every limb, the limbs'
+lengths in the world landmarks and in the photo) and estimates the six phenotypes; the fit
+starts from that estimate and its shape prior pulls towards it.
 
 Frames and units: 2D landmarks in pixels (u right, v down); the mask (H, W) bool in the same
 pixels; widths are divided by the torso's length in pixels (shoulder midpoint to hip
@@ -20,7 +20,7 @@ import functools
 
 import numpy as np
 
-from avatar.body.lift import MIN_VISIBILITY, network_input as pose_input
+from avatar.body.lift import LIMB_LANDMARKS, MIN_VISIBILITY
 from avatar.registry import checked_file, installed, onnx_session
 
 #: Points along the torso axis (0: the shoulders' midpoint, 1: the hips') where its width is read.
@@ -111,21 +111,42 @@ def silhouette_features(keypoints: np.ndarray, visibility: np.ndarray, mask: np.
     return out
 
 
-def network_input(keypoints: np.ndarray, visibility: np.ndarray, world: np.ndarray,
-                  mask_features: np.ndarray) -> np.ndarray:
-    """The shape network's input: the limb-direction network's pose input
-    (:func:`avatar.body.lift.network_input`) followed by :func:`silhouette_features`.
+def limb_lengths(keypoints: np.ndarray, world: np.ndarray) -> np.ndarray:
+    """The 14 limbs of :data:`avatar.body.lift.LIMB_LANDMARKS`: their lengths in MediaPipe's
+    world landmarks (metres) and in the photo (over the torso's length in pixels).
 
     Args:
-        keypoints: (N, 33, 2) pixels; visibility: (N, 33); world: (N, 33, 3) world landmarks;
-        mask_features: (N, :data:`SILHOUETTE_FEATURES`).
+        keypoints: (N, 33, 2) pixels; world: (N, 33, 3) world landmarks, metres.
 
     Returns:
-        (N, D) float32.
+        (N, 28) float32: 14 world lengths, then 14 photo lengths (zero where the torso has no
+        length in the photo).
     """
-    pose = pose_input(keypoints, visibility, world)
-    return np.concatenate((pose, np.asarray(mask_features, np.float32).reshape(len(pose), -1)),
+    kp = np.nan_to_num(np.asarray(keypoints, np.float64))
+    w = np.nan_to_num(np.asarray(world, np.float64))
+    a = np.array([i for i, _ in LIMB_LANDMARKS])
+    b = np.array([j for _, j in LIMB_LANDMARKS])
+    torso = np.linalg.norm(0.5 * (kp[:, 11] + kp[:, 12]) - 0.5 * (kp[:, 23] + kp[:, 24]), axis=1)
+    photo = np.linalg.norm(kp[:, b] - kp[:, a], axis=2)
+    photo = np.where(torso[:, None] >= 2.0, photo / np.maximum(torso, 2.0)[:, None], 0.0)
+    return np.concatenate((np.linalg.norm(w[:, b] - w[:, a], axis=2), photo),
                           axis=1).astype(np.float32)
+
+
+def network_input(keypoints: np.ndarray, world: np.ndarray, mask_features: np.ndarray
+                  ) -> np.ndarray:
+    """The shape network's input: what says something of the body's build and not of its pose.
+
+    Args:
+        keypoints: (N, 33, 2) pixels; world: (N, 33, 3) world landmarks;
+        mask_features: (N, :data:`SILHOUETTE_FEATURES`) of :func:`silhouette_features`.
+
+    Returns:
+        (N, :data:`SILHOUETTE_FEATURES` + 28) float32: the silhouette's widths, then
+        :func:`limb_lengths`.
+    """
+    sil = np.asarray(mask_features, np.float32).reshape(len(keypoints), -1)
+    return np.concatenate((sil, limb_lengths(keypoints, world)), axis=1).astype(np.float32)
 
 
 class OnnxShapeNetwork:
@@ -171,6 +192,5 @@ def estimate_phenotypes(keypoints: np.ndarray, visibility: np.ndarray,
     feats = silhouette_features(keypoints, visibility, mask)
     if not feats.any():
         return None
-    x = network_input(np.asarray(keypoints)[None], np.asarray(visibility)[None],
-                      np.asarray(world)[None], feats[None])
+    x = network_input(np.asarray(keypoints)[None], np.asarray(world)[None], feats[None])
     return load_shape_network(network)(x)[0].astype(np.float64)
