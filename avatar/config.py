@@ -75,6 +75,9 @@ class FitConfig:
     w_shape_prior: float = 0.02
     w_upright: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
+    #: the same on the bones whose limb the world-landmark term directs (arms, legs, feet,
+    #: spine; the clavicles, neck and head keep ``depth_prior_factor``; benchmarks/fit)
+    depth_prior_factor_world: float = 1.0
     #: MediaPipe's world landmarks: weight of the limb-direction term (0: unused)
     w_world: float = 1.0
     world_rho: float = 0.35  #: its Geman-McClure scale (unit-vector difference; ~20 degrees)

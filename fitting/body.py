@@ -56,6 +56,13 @@ WORLD_LIMBS = (("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
                ("left_ankle", "left_big_toe"), ("right_ankle", "right_big_toe"),
                ("right_shoulder", "left_shoulder"), ("right_hip", "left_hip"),
                ("left_hip", "left_shoulder"), ("right_hip", "right_shoulder"))
+#: The fitted bones whose rotations set each limb's direction (the spine: the torso's sides).
+#: Where the world term directs a limb, their pitch prior is ``depth_prior_factor_world``; the
+#: clavicles, neck and head keep ``depth_prior_factor``.
+WORLD_LIMB_BONES = (("upperarm01.L",), ("lowerarm01.L",), ("upperarm01.R",), ("lowerarm01.R",),
+                    ("upperleg01.L",), ("lowerleg01.L",), ("upperleg01.R",), ("lowerleg01.R",),
+                    ("foot.L",), ("foot.R",), (), (), ("spine02", "spine04"),
+                    ("spine02", "spine04"))
 #: Per-keypoint weight of the reprojection term (face and feet points are less reliable).
 KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
                    "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
@@ -251,6 +258,21 @@ def _world_limbs(labels, limb_directions, visibility, config: FitConfig):
             torch.tensor(weights, dtype=torch.float32))
 
 
+def pitch_prior_factors(world, config: FitConfig) -> np.ndarray:
+    """(len(FITTED_BONES),) the pose prior's multiplier on each fitted bone's pitch (rotation
+    about anny X, which swings a limb in depth).
+
+    The world term says where a limb points in depth: the bones of a limb it directs (a
+    :data:`WORLD_LIMBS` entry of weight > 0, ``world`` from :func:`_world_limbs`) take
+    ``config.depth_prior_factor_world``; the others (no usable world direction; always the
+    clavicles, neck and head) keep ``config.depth_prior_factor``. Hinges (the knees): 1.
+    """
+    directed = set() if world is None else \
+        {b for bones, w in zip(WORLD_LIMB_BONES, world[2].tolist()) if w > 0 for b in bones}
+    return np.array([1.0 if n in HINGES else config.depth_prior_factor_world if n in directed
+                     else config.depth_prior_factor for n in FITTED_BONES])
+
+
 def _world_yaw(world) -> float | None:
     """The yaw (radians about the vertical, 0 facing the camera, +pi/2 facing the photo's
     right) of the torso in MediaPipe's world landmarks: the facing direction is
@@ -326,8 +348,8 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     limits = torch.tensor([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
     prior_w = torch.tensor([FITTED_BONES[n][1] for n in FITTED_BONES])
     hinge = torch.tensor([n in HINGES for n in FITTED_BONES])
-    axis_w = torch.tensor([1.0, 1.0, 1.0]) + torch.tensor([config.depth_prior_factor - 1, 0, 0]) \
-        * (~hinge).float()[:, None]
+    axis_w = torch.ones(len(FITTED_BONES), 3)
+    axis_w[:, 0] = torch.from_numpy(pitch_prior_factors(world, config)).float()
 
     centre = np.full(len(PHENOTYPES), 0.5)
     if phenotypes is not None:

@@ -240,6 +240,7 @@ def _variant(name: str):
         return dc.replace(_variant(name), **overrides)
     base = FitConfig()
     variants = {
+        "default": base,  # what a build runs (the balanced preset's fit)
         "baseline": dc.replace(base, w_world=0.0, w_face_head=0.0),
         "world": dc.replace(base, w_face_head=0.0, lift_network=None),
         "world+lift": dc.replace(base, w_face_head=0.0),

@@ -10,7 +10,8 @@ from avatar.body.lift import (LIMB_LANDMARKS, limb_directions, mediapipe_directi
                               network_input)
 from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT
 from avatar.config import FitConfig
-from avatar.fitting.body import WORLD_LIMBS, fit_body
+from avatar.fitting.body import (FITTED_BONES, HINGES, WORLD_LIMB_BONES, WORLD_LIMBS, fit_body,
+                                  pitch_prior_factors)
 from avatar.geometry.camera import Camera
 from avatar.stages.detect import MIRROR, Face, left_right_swapped
 from synthetic import known_body  # tests/synthetic.py
@@ -48,6 +49,29 @@ def reaching(body_model):
 def test_limb_landmarks_match_the_fit_limbs():
     for (a, b), (i, j) in zip(WORLD_LIMBS, LIMB_LANDMARKS):
         assert (MEDIAPIPE_FOR_KEYPOINT[a], MEDIAPIPE_FOR_KEYPOINT[b]) == (i, j)
+
+
+def test_the_pitch_prior_relaxes_only_on_bones_a_world_direction_sets():
+    import torch
+
+    config = FitConfig(depth_prior_factor=4.0, depth_prior_factor_world=1.5)
+    assert len(WORLD_LIMB_BONES) == len(WORLD_LIMBS)
+    assert {b for bones in WORLD_LIMB_BONES for b in bones} <= set(FITTED_BONES)
+    names = list(FITTED_BONES)
+    # no world landmarks: the prior everywhere but on the hinges
+    none = pitch_prior_factors(None, config)
+    assert [f for n, f in zip(names, none) if n not in HINGES] == [4.0] * (len(names) - 2)
+    assert [none[names.index(h)] for h in HINGES] == [1.0, 1.0]
+    # only the left forearm's direction is usable
+    weights = torch.zeros(len(WORLD_LIMBS))
+    weights[WORLD_LIMBS.index(("left_elbow", "left_wrist"))] = 1.0
+    one = pitch_prior_factors((None, None, weights), config)
+    assert one[names.index("lowerarm01.L")] == 1.5
+    assert sum(one == 1.5) == 1
+    # every direction usable: the neck, head and clavicles keep the prior
+    every = pitch_prior_factors((None, None, torch.ones(len(WORLD_LIMBS))), config)
+    kept = {n for n, f in zip(names, every) if f == 4.0}
+    assert kept == {"neck01", "head", "clavicle.L", "clavicle.R"}
 
 
 def test_mediapipe_directions_are_unit_vectors_and_depth_scaled():
