@@ -80,7 +80,7 @@ class FitConfig:
     depth_prior_factor_world: float = 1.0
     #: MediaPipe's world landmarks: weight of the limb-direction term (0: unused)
     w_world: float = 1.0
-    world_rho: float = 0.35  #: its Geman-McClure scale (unit-vector difference; ~20 degrees)
+    world_rho: float = 1.0  #: its Geman-McClure scale (unit-vector difference; ~60 degrees)
     world_depth_scale: float = 0.9  #: their depth, scaled (0.88 fits synthetic renders best)
     #: the limb-direction network that corrects them (registry name; None: MediaPipe's own)
     lift_network: str | None = "limb_lift"
