@@ -83,6 +83,58 @@ def register_weights(models: Path, name: str, entry: dict, files: dict) -> dict:
     return registry[name]
 
 
+def export_best(run: Path, build, export_onnx, name: str) -> tuple[dict, Path, Path]:
+    """A run's best checkpoint (``run/best.pt``: ``state`` and ``config``) as the shipped
+    weights ``models/weights/<name>.onnx`` and ``<name>.pt``.
+
+    Args:
+        run: the run folder. build: config dict -> the untrained network (its class).
+        export_onnx: (net, path) -> None, the network's ONNX export. name: the registry name.
+
+    Returns:
+        (the checkpoint, the ONNX path, the torch path).
+    """
+    from avatar.registry import models_dir
+
+    ckpt = torch.load(Path(run) / "best.pt")
+    net = build(ckpt["config"])
+    net.load_state_dict(ckpt["state"])
+    net.eval()
+    weights = models_dir() / "weights"
+    onnx_path, pt_path = weights / f"{name}.onnx", weights / f"{name}.pt"
+    export_onnx(net, onnx_path)
+    torch.save({"state": net.state_dict(), "config": ckpt["config"]}, pt_path)
+    return ckpt, onnx_path, pt_path
+
+
+def detected_views(seed: int, turns, model, detector, mesh_resolution: int, render_size: int):
+    """The synthetic person of ``seed`` (``avatar.synth.people``) dressed, turned by each of
+    ``turns`` (degrees of yaw), rendered photo-like and run through the build's detector.
+
+    Yields:
+        (view index, the person's spec, the render sample, the detected person) for the views
+        where the detector found a person with world landmarks (the others are left out).
+    """
+    from avatar.synth.people import clothed_mesh, render_sample, rotated_person, sample_person
+
+    spec = sample_person(seed)
+    person = clothed_mesh(spec, model, resolution=mesh_resolution, target_faces=20_000)
+    for v, turn in enumerate(turns):
+        turned = rotated_person(person, turn)[0] if turn else person
+        sample = render_sample(turned, seed * 10 + v, size=render_size)
+        det = detector.detect(sample.rgb)
+        if det.persons and det.persons[0].world_landmarks is not None:
+            yield v, spec, sample, det.persons[0]
+
+
+def write_shard(path: Path, arrays: dict) -> None:
+    """``arrays`` as the compressed ``.npz`` ``path``, written under a temporary name and
+    renamed (a run stopped mid-write leaves no shard that looks whole)."""
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
 def sample_files(folders, script: str = "train_body.py") -> list[Path]:
     """The sample files (``[0-9]*.npz``, sorted; shards being written, ``*.tmp.npz``, left
     out) of one or more prepared folders (a path, or paths joined by commas).

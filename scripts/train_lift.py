@@ -44,8 +44,8 @@ def _turns(rng, views: int) -> list[float]:
 def prepare(args) -> int:
     from avatar.body.model import load_body_model
     from avatar.config import DetectConfig
+    from avatar.models.training import detected_views, write_shard
     from avatar.stages.detect import Detector
-    from avatar.synth.people import clothed_mesh, render_sample, rotated_person, sample_person
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,24 +62,14 @@ def prepare(args) -> int:
         rows = {k: [] for k in KEYS}
         for s in seeds[first:first + shard_size]:
             rng = np.random.default_rng([s, 0x11F7])
-            person = clothed_mesh(sample_person(s), model, resolution=MESH_RESOLUTION,
-                                  target_faces=20_000)
-            for v, turn in enumerate(_turns(rng, args.views)):
-                turned = rotated_person(person, turn)[0] if turn else person
-                sample = render_sample(turned, s * 10 + v, size=RENDER_SIZE)
-                det = detector.detect(sample.rgb)
-                if not det.persons or det.persons[0].world_landmarks is None:
-                    continue
-                p = det.persons[0]
+            for _, _, sample, p in detected_views(s, _turns(rng, args.views), model, detector,
+                                                  MESH_RESOLUTION, RENDER_SIZE):
                 rows["mp_kp"].append(p.keypoints)
                 rows["mp_vis"].append(p.visibility)
                 rows["mp_world"].append(p.world_landmarks)
                 rows["true_kp3"].append(sample.keypoints_3d)
                 rows["image_hw"].append(np.array(sample.rgb.shape[:2], np.float32))
-        arrays = {k: np.asarray(v, np.float32) for k, v in rows.items()}
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(path)
+        write_shard(path, {k: np.asarray(v, np.float32) for k, v in rows.items()})
         done = min(first + shard_size, len(seeds))
         made += len(seeds[first:first + shard_size])
         eta = (time.perf_counter() - start) / made * (len(seeds) - done)
@@ -200,33 +190,18 @@ def train(args) -> int:
 
 
 def export(args) -> int:
-    import torch
-
     from avatar.models.lift import LiftConfig, LimbLift, export_onnx
+    from avatar.models.training import export_best, register_weights
     from avatar.registry import models_dir
-    from avatar.system import sha256_file
 
     run = Path(args.run)
-    ckpt = torch.load(run / "best.pt")
-    net = LimbLift(LiftConfig(**ckpt["config"]))
-    net.load_state_dict(ckpt["state"])
-    net.eval()
-    weights = models_dir() / "weights"
-    onnx_path = weights / f"{args.name}.onnx"
-    pt_path = weights / f"{args.name}.pt"
-    export_onnx(net, onnx_path)
-    torch.save({"state": net.state_dict(), "config": ckpt["config"]}, pt_path)
+    ckpt, onnx_path, pt_path = export_best(run, lambda c: LimbLift(LiftConfig(**c)),
+                                           export_onnx, args.name)
     report = json.loads((run / "report.json").read_text())
-    reg_path = models_dir() / "registry.json"
-    reg = json.loads(reg_path.read_text())
-    reg[args.name] = {
+    entry = register_weights(models_dir(), args.name, {
         "kind": "limb_lift",
         "description": "MediaPipe's 2D + world landmarks -> the 14 limb directions of the body "
                        "fit's world-landmark term (models/lift.py)",
-        "files": {"onnx": {"file": f"weights/{onnx_path.name}", "sha256": sha256_file(onnx_path),
-                           "bytes": onnx_path.stat().st_size},
-                  "torch": {"file": f"weights/{pt_path.name}", "sha256": sha256_file(pt_path),
-                            "bytes": pt_path.stat().st_size}},
         "config": ckpt["config"],
         "input": "avatar.body.lift.network_input: (N, 33*2 + 33 + 33*3) float32",
         "training": {"command": "scripts/train_lift.py", "args": report["args"],
@@ -236,9 +211,8 @@ def export(args) -> int:
                     "val_deg_mean": report["best"]["val_deg_mean"],
                     "val_mediapipe_deg_median": report["val_mediapipe_deg_median"],
                     "val_mediapipe_deg_mean": report["val_mediapipe_deg_mean"]},
-    }
-    reg_path.write_text(json.dumps(reg, indent=2) + "\n")
-    print(f"registered {args.name}: {reg[args.name]['metrics']}")
+    }, {"onnx": onnx_path, "torch": pt_path})
+    print(f"registered {args.name}: {entry['metrics']}")
     return 0
 
 

@@ -40,8 +40,8 @@ KEYS = ("mp_kp", "mp_vis", "mp_world", "mask_bits", "image_hw", "phenotypes", "s
 def prepare(args) -> int:
     from avatar.body.model import load_body_model
     from avatar.config import DetectConfig
+    from avatar.models.training import detected_views, write_shard
     from avatar.stages.detect import Detector
-    from avatar.synth.people import clothed_mesh, render_sample, rotated_person, sample_person
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -57,16 +57,9 @@ def prepare(args) -> int:
         rows = {k: [] for k in KEYS}
         for s in seeds[first:first + SHARD]:
             rng = np.random.default_rng([s, 0x5A9E])
-            spec = sample_person(s)
-            person = clothed_mesh(spec, model, resolution=MESH_RESOLUTION, target_faces=20_000)
             turns = [0.0] + [float(rng.uniform(-60, 60)) for _ in range(args.views - 1)]
-            for v, turn in enumerate(turns):
-                turned = rotated_person(person, turn)[0] if turn else person
-                sample = render_sample(turned, s * 10 + v, size=RENDER_SIZE)
-                det = detector.detect(sample.rgb)
-                if not det.persons or det.persons[0].world_landmarks is None:
-                    continue
-                p = det.persons[0]
+            for v, spec, sample, p in detected_views(s, turns, model, detector,
+                                                     MESH_RESOLUTION, RENDER_SIZE):
                 rows["mp_kp"].append(p.keypoints)
                 rows["mp_vis"].append(p.visibility)
                 rows["mp_world"].append(p.world_landmarks)
@@ -74,10 +67,7 @@ def prepare(args) -> int:
                 rows["image_hw"].append(np.array(p.mask.shape, np.int32))
                 rows["phenotypes"].append(np.asarray(spec.phenotypes, np.float32))
                 rows["seed"].append(s * 10 + v)
-        arrays = {k: np.asarray(v) for k, v in rows.items()}
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(path)
+        write_shard(path, {k: np.asarray(v) for k, v in rows.items()})
         made += len(seeds[first:first + SHARD])
         print(f"[{first + SHARD}/{len(seeds)}] {len(rows['seed'])} samples  "
               f"{(time.perf_counter() - start) / made:.2f} s/subject", flush=True)
@@ -183,22 +173,14 @@ def train(args) -> int:
 
 
 def export(args) -> int:
-    import torch
-
     from avatar.models.shape import ShapeConfig, ShapeNet, export_onnx
-    from avatar.models.training import register_weights
+    from avatar.models.training import export_best, register_weights
     from avatar.registry import models_dir
 
     run = Path(args.run)
-    ckpt = torch.load(run / "best.pt")
-    net = ShapeNet(ShapeConfig(**ckpt["config"]))
-    net.load_state_dict(ckpt["state"])
-    net.eval()
+    ckpt, onnx_path, pt_path = export_best(run, lambda c: ShapeNet(ShapeConfig(**c)),
+                                           export_onnx, args.name)
     models = models_dir()
-    onnx_path = models / "weights" / f"{args.name}.onnx"
-    pt_path = models / "weights" / f"{args.name}.pt"
-    export_onnx(net, onnx_path)
-    torch.save({"state": net.state_dict(), "config": ckpt["config"]}, pt_path)
     report = json.loads((run / "report.json").read_text())
     metrics = {"val_mae": report["best"]["val_mae"],
                "val_mae_per_phenotype": report["best"]["val_mae_per_phenotype"],
