@@ -107,26 +107,6 @@ def export_best(run: Path, build, export_onnx, name: str) -> tuple[dict, Path, P
     return ckpt, onnx_path, pt_path
 
 
-def detected_views(seed: int, turns, model, detector, mesh_resolution: int, render_size: int):
-    """The synthetic person of ``seed`` (``avatar.synth.people``) dressed, turned by each of
-    ``turns`` (degrees of yaw), rendered photo-like and run through the build's detector.
-
-    Yields:
-        (view index, the person's spec, the render sample, the detected person) for the views
-        where the detector found a person with world landmarks (the others are left out).
-    """
-    from avatar.synth.people import clothed_mesh, render_sample, rotated_person, sample_person
-
-    spec = sample_person(seed)
-    person = clothed_mesh(spec, model, resolution=mesh_resolution, target_faces=20_000)
-    for v, turn in enumerate(turns):
-        turned = rotated_person(person, turn)[0] if turn else person
-        sample = render_sample(turned, seed * 10 + v, size=render_size)
-        det = detector.detect(sample.rgb)
-        if det.persons and det.persons[0].world_landmarks is not None:
-            yield v, spec, sample, det.persons[0]
-
-
 def write_shard(path: Path, arrays: dict) -> None:
     """``arrays`` as the compressed ``.npz`` ``path``, written under a temporary name and
     renamed (a run stopped mid-write leaves no shard that looks whole)."""

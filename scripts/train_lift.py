@@ -44,8 +44,9 @@ def _turns(rng, views: int) -> list[float]:
 def prepare(args) -> int:
     from avatar.body.model import load_body_model
     from avatar.config import DetectConfig
-    from avatar.models.training import detected_views, write_shard
+    from avatar.models.training import write_shard
     from avatar.stages.detect import Detector
+    from avatar.synth.people import detected_views
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

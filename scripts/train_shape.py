@@ -40,8 +40,9 @@ KEYS = ("mp_kp", "mp_vis", "mp_world", "mask_bits", "image_hw", "phenotypes", "s
 def prepare(args) -> int:
     from avatar.body.model import load_body_model
     from avatar.config import DetectConfig
-    from avatar.models.training import detected_views, write_shard
+    from avatar.models.training import write_shard
     from avatar.stages.detect import Detector
+    from avatar.synth.people import detected_views
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1341,3 +1341,22 @@ def rotated_person(person: "ClothedPerson", degrees: float):
     bones[:, :3, 3] = (bones[:, :3, 3] - c) @ r.T + c
     return replace(person, vertices=turn(person.vertices), body_vertices=turn(person.body_vertices),
                    keypoints_3d=turn(person.keypoints_3d), bone_transforms=bones.astype(np.float32)), turn
+
+
+def detected_views(seed: int, turns, model, detector, mesh_resolution: int, render_size: int):
+    """The synthetic person of ``seed`` dressed, turned by each of ``turns`` (degrees of yaw),
+    rendered photo-like and run through ``detector`` (the build's
+    :class:`~avatar.stages.detect.Detector`), as the training sets of the fit's networks are.
+
+    Yields:
+        (view index, the person's spec, the render sample, the detected person) for the views
+        where the detector found a person with world landmarks (the others are left out).
+    """
+    spec = sample_person(seed)
+    person = clothed_mesh(spec, model, resolution=mesh_resolution, target_faces=20_000)
+    for v, turn in enumerate(turns):
+        turned = rotated_person(person, turn)[0] if turn else person
+        sample = render_sample(turned, seed * 10 + v, size=render_size)
+        det = detector.detect(sample.rgb)
+        if det.persons and det.persons[0].world_landmarks is not None:
+            yield v, spec, sample, det.persons[0]
