@@ -68,7 +68,7 @@ class FitConfig:
     vertex_samples: int = 2500  #: body vertices used by the silhouette terms
     #: the full stage's rest body from a first-order expansion in the phenotypes, made again
     #: when they move this far (max abs change); 0: the exact rest body at every step
-    shape_linear_tolerance: float = 0.02
+    shape_linear_tolerance: float = 0.05
     w_keypoints: float = 1.0
     w_silhouette: float = 1.0
     w_pose_prior: float = 0.02
