@@ -42,16 +42,12 @@ def _turns(rng, views: int) -> list[float]:
 
 
 def prepare(args) -> int:
-    from avatar.body.model import load_body_model
-    from avatar.config import DetectConfig
     from avatar.models.training import write_shard
-    from avatar.stages.detect import Detector
-    from avatar.synth.people import detected_views
+    from avatar.synth.people import DetectedViews
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    model = load_body_model()
-    detector = Detector(DetectConfig())
+    views = DetectedViews(MESH_RESOLUTION, RENDER_SIZE)
     seeds = list(range(args.seed, args.seed + args.subjects))
     start = time.perf_counter()
     shard_size = max(1, SHARD // args.views)
@@ -63,8 +59,7 @@ def prepare(args) -> int:
         rows = {k: [] for k in KEYS}
         for s in seeds[first:first + shard_size]:
             rng = np.random.default_rng([s, 0x11F7])
-            for _, _, sample, p in detected_views(s, _turns(rng, args.views), model, detector,
-                                                  MESH_RESOLUTION, RENDER_SIZE):
+            for _, _, sample, p in views(s, _turns(rng, args.views)):
                 rows["mp_kp"].append(p.keypoints)
                 rows["mp_vis"].append(p.visibility)
                 rows["mp_world"].append(p.world_landmarks)

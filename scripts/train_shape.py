@@ -38,16 +38,12 @@ KEYS = ("mp_kp", "mp_vis", "mp_world", "mask_bits", "image_hw", "phenotypes", "s
 
 
 def prepare(args) -> int:
-    from avatar.body.model import load_body_model
-    from avatar.config import DetectConfig
     from avatar.models.training import write_shard
-    from avatar.stages.detect import Detector
-    from avatar.synth.people import detected_views
+    from avatar.synth.people import DetectedViews
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    model = load_body_model()
-    detector = Detector(DetectConfig())
+    views = DetectedViews(MESH_RESOLUTION, RENDER_SIZE)
     seeds = list(range(args.seed, args.seed + args.subjects))
     start = time.perf_counter()
     made = 0
@@ -59,8 +55,7 @@ def prepare(args) -> int:
         for s in seeds[first:first + SHARD]:
             rng = np.random.default_rng([s, 0x5A9E])
             turns = [0.0] + [float(rng.uniform(-60, 60)) for _ in range(args.views - 1)]
-            for v, spec, sample, p in detected_views(s, turns, model, detector,
-                                                     MESH_RESOLUTION, RENDER_SIZE):
+            for v, spec, sample, p in views(s, turns):
                 rows["mp_kp"].append(p.keypoints)
                 rows["mp_vis"].append(p.visibility)
                 rows["mp_world"].append(p.world_landmarks)

@@ -1343,20 +1343,40 @@ def rotated_person(person: "ClothedPerson", degrees: float):
                    keypoints_3d=turn(person.keypoints_3d), bone_transforms=bones.astype(np.float32)), turn
 
 
-def detected_views(seed: int, turns, model, detector, mesh_resolution: int, render_size: int):
-    """The synthetic person of ``seed`` dressed, turned by each of ``turns`` (degrees of yaw),
-    rendered photo-like and run through ``detector`` (the build's
-    :class:`~avatar.stages.detect.Detector`), as the training sets of the fit's networks are.
+class DetectedViews:
+    """Synthetic people seen as a build sees them: each dressed, turned, rendered photo-like and
+    run through the build's detector (MediaPipe), as the training sets of the fit's networks
+    are made.
 
-    Yields:
-        (view index, the person's spec, the render sample, the detected person) for the views
-        where the detector found a person with world landmarks (the others are left out).
+    Args:
+        mesh_resolution: :func:`clothed_mesh`'s grid resolution. render_size: the render's
+            side in pixels (:func:`render_sample`).
     """
-    spec = sample_person(seed)
-    person = clothed_mesh(spec, model, resolution=mesh_resolution, target_faces=20_000)
-    for v, turn in enumerate(turns):
-        turned = rotated_person(person, turn)[0] if turn else person
-        sample = render_sample(turned, seed * 10 + v, size=render_size)
-        det = detector.detect(sample.rgb)
-        if det.persons and det.persons[0].world_landmarks is not None:
-            yield v, spec, sample, det.persons[0]
+
+    def __init__(self, mesh_resolution: int, render_size: int):
+        from avatar.body.model import load_body_model
+        from avatar.config import DetectConfig
+        from avatar.stages.detect import Detector
+
+        self.model = load_body_model()
+        self.detector = Detector(DetectConfig())
+        self.mesh_resolution = mesh_resolution
+        self.render_size = render_size
+
+    def __call__(self, seed: int, turns):
+        """The person of ``seed`` turned by each of ``turns`` (degrees of yaw).
+
+        Yields:
+            (view index, the person's spec, the render sample, the detected person) for the
+            views where the detector found a person with world landmarks (the others are left
+            out).
+        """
+        spec = sample_person(seed)
+        person = clothed_mesh(spec, self.model, resolution=self.mesh_resolution,
+                              target_faces=20_000)
+        for v, turn in enumerate(turns):
+            turned = rotated_person(person, turn)[0] if turn else person
+            sample = render_sample(turned, seed * 10 + v, size=self.render_size)
+            det = self.detector.detect(sample.rgb)
+            if det.persons and det.persons[0].world_landmarks is not None:
+                yield v, spec, sample, det.persons[0]
