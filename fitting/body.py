@@ -220,10 +220,10 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         face_landmarks: (478, 3) face-mesh landmarks in pixels, or None: they set the head's
             orientation (the face-orientation term).
         phenotypes: (6,) values in [0, 1] (:data:`~avatar.body.model.PHENOTYPES` order), e.g.
-            the shape network's estimate (:func:`avatar.body.shape.estimate_phenotypes`), or
-            None: the fit starts from them and its shape prior pulls towards them
-            (``config.w_shape_estimate``) instead of the population's middle (0.5,
-            ``config.w_shape_prior``). Non-finite entries take 0.5.
+            the shape network's estimate (:func:`avatar.body.shape.estimate_phenotypes`): the
+            fit starts from them and its shape prior pulls towards them
+            (``config.w_shape_estimate``); non-finite entries take 0.5. None: the population's
+            middle (0.5 each, ``config.w_shape_prior``).
 
     Returns:
         :class:`BodyFit`.

@@ -83,6 +83,13 @@ def register_weights(models: Path, name: str, entry: dict, files: dict) -> dict:
     return registry[name]
 
 
+def save_best(out: Path, net, config) -> None:
+    """``out/best.pt``: the network's weights and its dataclass config as a dict, what
+    :func:`export_best` reads."""
+    torch.save({"state": net.state_dict(), "config": dict(config.__dict__)},
+               Path(out) / "best.pt")
+
+
 def export_best(run: Path, build, export_onnx, name: str) -> tuple[dict, Path, Path]:
     """A run's best checkpoint (``run/best.pt``: ``state`` and ``config``) as the shipped
     weights ``models/weights/<name>.onnx`` and ``<name>.pt``.

@@ -88,19 +88,17 @@ def load(folder: str) -> dict:
 def mirrored(data: dict) -> dict:
     """The samples as their mirror images would be seen (x -> -x, left <-> right)."""
     from avatar.body.model import load_body_model
-    from avatar.stages.detect import MIRROR as MP_MIRROR
+    from avatar.stages.detect import mirrored_landmarks
 
     labels = list(load_body_model().keypoint_labels)
     swap = [labels.index(n.replace("left_", "@").replace("right_", "left_").replace("@", "right_"))
             for n in labels]
-    kp = data["mp_kp"][:, MP_MIRROR].copy()
-    kp[..., 0] = data["image_hw"][:, None, 1] - kp[..., 0]
-    world = data["mp_world"][:, MP_MIRROR].copy()
-    world[..., 0] *= -1
+    kp, vis, world = mirrored_landmarks(data["mp_kp"], data["mp_vis"], data["mp_world"],
+                                        data["image_hw"][:, 1])
     true = data["true_kp3"][:, swap].copy()
     true[..., 0] *= -1
-    return {"mp_kp": kp, "mp_vis": data["mp_vis"][:, MP_MIRROR], "mp_world": world,
-            "true_kp3": true, "image_hw": data["image_hw"]}
+    return {"mp_kp": kp, "mp_vis": vis, "mp_world": world, "true_kp3": true,
+            "image_hw": data["image_hw"]}
 
 
 def targets(true_kp3: np.ndarray) -> np.ndarray:
@@ -126,7 +124,7 @@ def train(args) -> int:
 
     from avatar.body.lift import mediapipe_directions, network_input
     from avatar.models.lift import LiftConfig, LimbLift
-    from avatar.models.training import start_run
+    from avatar.models.training import save_best, start_run
 
     rng, out = start_run(args.seed, args.threads, args.out)
     data, val = load(args.data), load(args.val)
@@ -170,8 +168,7 @@ def train(args) -> int:
             print(json.dumps(row), flush=True)
             if best is None or row["val_deg_mean"] < best["val_deg_mean"]:
                 best, best_err = row, err
-                torch.save({"state": net.state_dict(), "config": dict(config.__dict__)},
-                           out / "best.pt")
+                save_best(out, net, config)
     per_limb_net = np.median(best_err, axis=0)
     report = {"train_samples": int(len(x)), "val_samples": int(len(xv)), "best": best,
               "history": history, "args": vars(args),

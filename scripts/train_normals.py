@@ -193,10 +193,10 @@ def predict(args) -> int:
     """Add ``pred_normals`` ((views, S/2, S/2, 6) int8, x127) to every sample file."""
     import torch
 
-    torch.set_num_threads(args.threads)
-    net, _ = _load_net(Path(args.run))
     from avatar.models.training import sample_files
 
+    torch.set_num_threads(args.threads)
+    net, _ = _load_net(Path(args.run))
     files = sample_files(args.data)
     for i, f in enumerate(files):
         with np.load(f) as z:

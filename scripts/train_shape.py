@@ -93,12 +93,10 @@ def mirrored(data: dict) -> dict:
     """The samples as their mirror images would be seen (x -> -x, left <-> right); the
     phenotypes stay."""
     from avatar.body.shape import WIDTH_LIMBS, LIMB_STATIONS, TORSO_STATIONS
-    from avatar.stages.detect import MIRROR as MP_MIRROR
+    from avatar.stages.detect import mirrored_landmarks
 
-    kp = data["mp_kp"][:, MP_MIRROR].copy()
-    kp[..., 0] = data["image_hw"][:, None, 1] - kp[..., 0]
-    world = data["mp_world"][:, MP_MIRROR].copy()
-    world[..., 0] *= -1
+    kp, vis, world = mirrored_landmarks(data["mp_kp"], data["mp_vis"], data["mp_world"],
+                                        data["image_hw"][:, 1])
     sil = data["silhouette"].copy()
     per = len(LIMB_STATIONS) + 1
     t = len(TORSO_STATIONS)
@@ -106,8 +104,7 @@ def mirrored(data: dict) -> dict:
         a, b = t + k * per, t + (k + 1) * per
         sil[:, a:a + per], sil[:, b:b + per] = data["silhouette"][:, b:b + per], \
             data["silhouette"][:, a:a + per]
-    return {**data, "mp_kp": kp, "mp_vis": data["mp_vis"][:, MP_MIRROR], "mp_world": world,
-            "silhouette": sil}
+    return {**data, "mp_kp": kp, "mp_vis": vis, "mp_world": world, "silhouette": sil}
 
 
 def tensors(d: dict):
@@ -123,7 +120,7 @@ def train(args) -> int:
     import torch
 
     from avatar.models.shape import ShapeConfig, ShapeNet
-    from avatar.models.training import start_run
+    from avatar.models.training import save_best, start_run
 
     rng, out = start_run(args.seed, args.threads, args.out)
     data, val = load(args.data), load(args.val)
@@ -159,8 +156,7 @@ def train(args) -> int:
             print(json.dumps(row), flush=True)
             if best is None or row["val_mae"] < best["val_mae"]:
                 best = row
-                torch.save({"state": net.state_dict(), "config": dict(config.__dict__)},
-                           out / "best.pt")
+                save_best(out, net, config)
     report = {"train_samples": int(len(x)), "val_samples": int(len(xv)), "best": best,
               "val_mae_middle": base, "history": history, "args": vars(args)}
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -176,13 +172,12 @@ def export(args) -> int:
     run = Path(args.run)
     ckpt, onnx_path, pt_path = export_best(run, lambda c: ShapeNet(ShapeConfig(**c)),
                                            export_onnx, args.name)
-    models = models_dir()
     report = json.loads((run / "report.json").read_text())
     metrics = {"val_mae": report["best"]["val_mae"],
                "val_mae_per_phenotype": report["best"]["val_mae_per_phenotype"],
                "val_mae_middle": report["val_mae_middle"]}
     metrics.update(json.loads(args.metrics) if args.metrics else {})
-    entry = register_weights(models, args.name, {
+    entry = register_weights(models_dir(), args.name, {
         "kind": "body_shape",
         "description": "MediaPipe's 2D + world landmarks and the silhouette's widths -> the six "
                        "body phenotypes, the body fit's start (models/shape.py)",

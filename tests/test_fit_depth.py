@@ -13,7 +13,7 @@ from avatar.config import FitConfig
 from avatar.fitting.body import (FITTED_BONES, HINGES, WORLD_LIMB_BONES, WORLD_LIMBS, fit_body,
                                   pitch_prior_factors)
 from avatar.geometry.camera import Camera
-from avatar.stages.detect import MIRROR, Face, left_right_swapped
+from avatar.stages.detect import MIRROR, Face, left_right_swapped, mirrored_landmarks
 from synthetic import known_body  # tests/synthetic.py
 
 CAMERA = Camera(260.0, 256.0, 300.0, 512, 512)
@@ -174,6 +174,20 @@ def _face(left_eye, right_eye) -> Face:
     lm = np.zeros((478, 3), np.float32)
     lm[473, :2], lm[468, :2] = left_eye, right_eye
     return Face(box=np.array([0, 0, 10, 10], np.float32), score=1.0, landmarks=lm)
+
+
+def test_mirrored_landmarks_swap_sides_and_twice_give_the_landmarks_back():
+    rng = np.random.default_rng(0)
+    kp, vis = rng.uniform(0, 100, (2, 33, 2)), rng.random((2, 33))
+    world = rng.normal(size=(2, 33, 3))
+    width = np.array([100.0, 80.0])
+    mk, mv, mw = mirrored_landmarks(kp, vis, world, width)
+    assert mk[1, 12, 0] == 80.0 - kp[1, 11, 0] and mk[1, 12, 1] == kp[1, 11, 1]
+    assert mv[0, 12] == vis[0, 11] and mw[0, 12, 0] == -world[0, 11, 0]
+    bk, bv, bw = mirrored_landmarks(mk, mv, mw, width)
+    np.testing.assert_allclose(bk, kp, rtol=0, atol=1e-12)  # width - (width - u): rounding
+    np.testing.assert_array_equal(bv, vis)
+    np.testing.assert_array_equal(bw, world)
 
 
 def test_left_right_swaps_are_found_through_the_face_mesh():

@@ -55,6 +55,24 @@ for _left, _right in ((1, 4), (2, 5), (3, 6), (7, 8), (9, 10), (11, 12), (13, 14
 #: Face-mesh landmarks at the centres of the person's left and right eyes (iris centres).
 FACE_MESH_EYES = (473, 468)
 
+def mirrored_landmarks(keypoints: np.ndarray, visibility: np.ndarray, world: np.ndarray,
+                       width) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose landmarks as the mirror image of the photo would give them (left <-> right).
+
+    Args:
+        keypoints: (..., 33, 2) pixels; visibility: (..., 33); world: (..., 33, 3) world
+            landmarks, metres; width: the photo's width in pixels, a number or (...,).
+
+    Returns:
+        (keypoints with u -> width - u, visibility, world landmarks with x -> -x), each with
+        its landmarks renumbered by :data:`MIRROR`; new arrays.
+    """
+    kp = np.asarray(keypoints)[..., MIRROR, :].copy()
+    kp[..., 0] = np.asarray(width)[..., None] - kp[..., 0]
+    w = np.asarray(world)[..., MIRROR, :].copy()
+    w[..., 0] *= -1
+    return kp, np.asarray(visibility)[..., MIRROR], w
+
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare by identity
 class Face:
