@@ -196,6 +196,17 @@ class FaceConfig:
     blend_width: float = 0.025  #: metres over which the fused face blends into the body
 
 
+@dataclass(frozen=True)
+class HairConfig:
+    """The head beyond the face on the fitted body's surface (:mod:`avatar.stages.hair`): the
+    face model's skull and a hair shell from the silhouette."""
+
+    enabled: bool = True  #: run where the plan allows (the body network does not run)
+    max_thickness: float = 0.10  #: metres, the most the hair shell adds anywhere
+    #: metres, the most the shell takes away where the photo's head is narrower than the skull
+    max_shrink: float = 0.015
+
+
 BACK_FILLS = ("completed", "projected", "mean")
 
 
@@ -289,6 +300,7 @@ class BuildConfig:
     fit: FitConfig = field(default_factory=FitConfig)
     body_network: BodyNetConfig = field(default_factory=BodyNetConfig)
     face: FaceConfig = field(default_factory=FaceConfig)
+    hair: HairConfig = field(default_factory=HairConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     render: RenderConfig = field(default_factory=RenderConfig)

@@ -331,6 +331,14 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                                               config.body_network)
     else:
         surface = body_surface(fit, model)
+    hair = None
+    if plan.runs("hair"):
+        from avatar.stages.hair import shelled_surface
+
+        with clock("hair"):
+            surface, hair = shelled_surface(surface, fit, model, person.mask, face, face_model,
+                                            config.hair.max_thickness,
+                                            config.hair.max_shrink)
 
     fusion = None
     if face is not None:
@@ -369,6 +377,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     if report["body_network"] is not None:
         report["body_network"]["contacts"] = parting
     report["bust"] = None if bust is None else bust.report()
+    report["hair"] = None if hair is None else hair.report()
     report["body_model"] = body_model_load
     with clock("export"):
         files = encode_outputs(mesh, verification.renders, report, name, config)

@@ -298,7 +298,7 @@ def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, d
     head = head_mesh(spec, model, levels=args.levels)
     sample = render_head(head, seed, size=args.size, camera=args.camera, crop=args.crop)
     gen = time.perf_counter() - t0
-    scan_v, scan_f = head.scan(detail=True)
+    scan_v, scan_f = head.scan(detail=True, hair=args.scan_hair)
     points = _scan_points(scan_v, args.scan_points, seed)
     gt_lm = head.landmarks_3d.astype(np.float64)
     lm_body = head.body_landmark_vertices
@@ -670,6 +670,13 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=900000, help="first synthetic seed")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--scan-hair", action="store_true",
+                        help="synthetic heads: score against the head's outer surface, the hair "
+                        "cap included (with a --crop-radius that takes the whole head, e.g. "
+                        "0.15: the head's shape beyond the face)")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="a configuration setting over the preset (repeatable), e.g. "
+                        "hair.enabled=false")
     parser.add_argument("--methods", default="avatar,gt-coarse,gt-neutral,mean-neutral",
                         help=f"comma-separated, of {', '.join(METHODS)}")
     parser.add_argument("--levels", type=int, default=2, help="subdivisions of the GT head")
@@ -695,7 +702,7 @@ def main(argv=None) -> int:
     import torch
 
     from avatar.batch import config_sha256
-    from avatar.config import preset
+    from avatar.config import preset, with_settings
 
     torch.set_num_threads(1)
     methods = [m for m in args.methods.split(",") if m]
@@ -737,8 +744,8 @@ def main(argv=None) -> int:
         out = args.out or (data / "evaluation")
         methods = [m for m in methods if m not in REFERENCES]
     (out / "heads").mkdir(parents=True, exist_ok=True)
-    config = preset(args.preset, render=dataclasses.replace(preset(args.preset).render,
-                                                            enabled=False))
+    config = with_settings(preset(args.preset, render=dataclasses.replace(
+        preset(args.preset).render, enabled=False)), args.set)
     now_options = None
     if args.now is not None:
         now_options = {"methods": methods, "now_crop": args.now_crop,
@@ -806,7 +813,8 @@ def main(argv=None) -> int:
         data_text = (f"{len(ids)} synthetic heads (avatar.synth.heads), seeds {ids[0]}..{ids[-1]}"
                      if synthetic else f"`{args.data}`")
         scan_text = (f"{'all' if args.scan_points <= 0 else args.scan_points} vertices of the "
-                     "skin (no hair, no cavities), cropped to "
+                     + ("skin and the hair cap (the head's outer surface, no cavities)"
+                        if args.scan_hair else "skin (no hair, no cavities)") + ", cropped to "
                      + ("NoW's sphere from its landmarks" if args.now_crop == "now" else
                         f"{args.crop_radius * 100:.1f} cm round the landmarks"))
     provenance = {

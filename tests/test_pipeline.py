@@ -142,6 +142,9 @@ def test_upper_body_portrait(tmp_path):
     # A bust: head, neck and shoulders down to the photo's lower edge, closed, one piece.
     assert stages["bust"]["run"] and "--framing full" in stages["bust"]["reason"]
     assert report["bust"]["loops_closed"] >= 1 and report["mesh"]["components"] == 1
+    # The head: the face model's skull and a hair shell; her hair is wider than the skull.
+    assert stages["hair"]["run"] and "face model's skull" in stages["hair"]["reason"]
+    assert report["hair"]["bins_measured"] > 0 and report["hair"]["thickness_cm"]["sides"] > 0.5
     from avatar.body.model import load_body_model
 
     model = load_body_model()
@@ -168,6 +171,7 @@ def test_body_network_switched_off(tmp_path):
     for name in ("body_network", "face", "face_detail"):
         assert not stages[name]["run"]
         assert stages[name]["reason"] == "switched off in the configuration"
+    assert stages["hair"]["run"] and "the body's skull" in stages["hair"]["reason"]
     assert result.report["body_network"] is None and result.report["face"] is None
     from avatar.body.model import load_body_model
 

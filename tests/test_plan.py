@@ -70,6 +70,20 @@ def test_close_up_skips_the_body_network():
     assert not st["body_network"].run and st["face"].run and st["face_detail"].run
 
 
+def test_the_hair_stage_runs_where_the_fitted_body_is_the_surface():
+    full = _stages(plan_scene(_person(FULL, face_height=100), (400, 200), available=ALL))
+    assert not full["hair"].run
+    assert full["hair"].reason == "the body network reconstructs the head and hair"
+    close = _stages(plan_scene(_person(("nose",), face_height=200), (400, 200), available=ALL))
+    assert close["hair"].run and "the face model's skull" in close["hair"].reason
+    back = _stages(plan_scene(_person(FULL, back=True), (400, 200),
+                              available=ALL - {"body_network"}))
+    assert back["hair"].run and "the body's skull" in back["hair"].reason
+    off = _stages(plan_scene(_person(("nose",), face_height=200), (400, 200), available=ALL,
+                             disabled=frozenset({"hair"})))
+    assert not off["hair"].run and off["hair"].reason == "switched off in the configuration"
+
+
 def test_a_face_only_person_is_a_close_up():
     plan = plan_scene(_person(("nose",), face_height=30, source="face"), (400, 200),
                       available=ALL)

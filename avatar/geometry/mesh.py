@@ -248,6 +248,38 @@ def neighbour_average(faces: np.ndarray, n: int, dtype=np.float64):
     return (scipy.sparse.diags(1.0 / np.maximum(deg, 1)).astype(dtype) @ adj).tocsr()
 
 
+def harmonic_fill(faces: np.ndarray, values: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """Values on a mesh's vertices, fixed where ``free`` is False and harmonic where it is True
+    (each free vertex the mean of its edge neighbours: the smoothest fill of the free region
+    that meets the fixed values at its border, solved exactly).
+
+    Args:
+        faces: (F, 3) int. values: (N, ...) float the fixed values (the free rows are ignored).
+        free: (N,) bool.
+
+    Returns:
+        (N, ...) float64. A free vertex with no path to a fixed one takes 0.
+    """
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    values = np.asarray(values, np.float64)
+    free = np.asarray(free, bool)
+    out = values.copy()
+    if not free.any():
+        return out
+    flat = out.reshape(len(out), -1)
+    m = neighbour_average(faces, len(values))
+    fi, ci = np.flatnonzero(free), np.flatnonzero(~free)
+    # (1 + 1e-9) I - M: regular also for a free component with no fixed border, which
+    # takes ~0; elsewhere the change is far below float32 resolution
+    a = ((1.0 + 1e-9) * scipy.sparse.identity(len(fi), format="csr") - m[fi][:, fi]).tocsc()
+    rhs = m[fi][:, ci] @ flat[ci]
+    solved = scipy.sparse.linalg.spsolve(a, rhs)
+    flat[fi] = np.asarray(solved).reshape(len(fi), -1)
+    return flat.reshape(out.shape)
+
+
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
                   lam: float = 0.5, mu: float = -0.53, movable: np.ndarray | None = None
                   ) -> np.ndarray:

@@ -172,6 +172,15 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
         else:
             stages.append(Stage("face_detail", True, f"face {face_h:.0f} px high, at least "
                                 f"{config.face_detail_min_px:.0f} px"))
+    network = next(s for s in stages if s.name == "body_network").run
+    if network:
+        stages.append(Stage("hair", False, "the body network reconstructs the head and hair"))
+    elif "hair" in disabled:
+        stages.append(Stage("hair", False, "switched off in the configuration"))
+    else:
+        skull = "the face model's skull" if face_why is None else "the body's skull"
+        stages.append(Stage("hair", True, f"the fitted body's head: {skull} and a hair shell "
+                            "from the silhouette"))
     for name in ("texture", "export", "verify"):
         stages.append(Stage(name, True, "always"))
     return ScenePlan(framing=framing, view=view, face_visible=face_visible,
@@ -204,6 +213,8 @@ def disabled_stages(config: BuildConfig) -> frozenset[str]:
         out.update(("face", "face_detail"))
     if not config.face.detail:
         out.add("face_detail")
+    if not config.hair.enabled:
+        out.add("hair")
     return frozenset(out)
 
 

@@ -634,10 +634,16 @@ class HeadMesh:
     def landmark_labels(self) -> tuple:
         return LANDMARKS
 
-    def scan(self, detail: bool = True):
+    def scan(self, detail: bool = True, hair: bool = False):
         """The face scanner's view: (vertices (N, 3) float64, faces (S, 3) int64) of the
-        :attr:`scan_faces`, compacted; ``detail=False``: without the displacement."""
-        f = self.faces[self.scan_faces]
+        :attr:`scan_faces`, compacted; ``detail=False``: without the displacement;
+        ``hair=True``: the head's outer surface, the hair cap's faces as well (still no
+        cavity)."""
+        faces = self.scan_faces
+        if hair:
+            faces = np.flatnonzero(np.isin(self.labels[self.faces], (SKIN, LIPS, BROWS, HAIR))
+                                   .all(axis=1))
+        f = self.faces[faces]
         used = np.unique(f)
         remap = np.full(len(self.vertices), -1, np.int64)
         remap[used] = np.arange(len(used))
