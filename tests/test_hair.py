@@ -105,11 +105,11 @@ def test_another_part_of_the_body_stops_the_hair():
     faces = np.concatenate((f, np.asarray(hand.faces) + len(v)))
     head = np.concatenate((np.ones(len(v)), np.zeros(len(hv))))
     yy, xx = np.mgrid[:400, :400] + 0.5
-    mask = _disc(R + 0.01) | ((  # the hand's region is in the mask as well
-        np.abs(xx - 200 - (R + 0.035) * SCALE) < 25)
-                              & (np.abs(yy - 200) < 25))
+    hand_px = (np.abs(xx - 200 - (R + 0.035) * SCALE) < 25) & (np.abs(yy - 200) < 25)
+    mask = _disc(R + 0.01) | hand_px  # the hand's region is in the mask as well
     shell = hair_shell(verts, verts, faces, head, mask, _camera())
-    right = ((np.arange(BINS) + 0.5) * 360 / BINS < 8) | ((np.arange(BINS) + 0.5) * 360 / BINS > 352)
+    angles = (np.arange(BINS) + 0.5) * 360 / BINS
+    right = (angles < 8) | (angles > 352)
     assert shell.thickness[right].max() < 0.012  # the 1 cm margin, not the 6 cm to the hand's end
     np.testing.assert_array_equal(shell.vertices[len(v):], hv.astype(np.float32))
 
