@@ -241,23 +241,13 @@ def hair_shell(skull: np.ndarray, dressed: np.ndarray, faces: np.ndarray, head: 
         # holes of the mask inside the head (glare, glasses) are not its outline
         r_mask, mask_cut = _ray_exits(mask, origin, dirs, length, start=0.6 * r_head)
         # where another part of the body starts beyond the head's outline, the hair stops
-        free = ~other_raster
-        r_other = np.full(BINS, np.inf)
-        step = 0.5
-        t = np.arange(0.0, length + step, step)
-        pts = origin[None, None, :] + t[None, :, None] * dirs[:, None, :]
-        xi = np.clip(np.floor(pts[..., 0]).astype(np.int64), 0, w - 1)
-        yi = np.clip(np.floor(pts[..., 1]).astype(np.int64), 0, h - 1)
-        blocked = ~free[yi, xi] & (t[None, :] >= r_head[:, None])
-        any_blocked = blocked.any(axis=1)
-        r_other[any_blocked] = t[blocked.argmax(axis=1)][any_blocked]
+        r_other, _ = _ray_exits(~other_raster, origin, dirs, length, start=r_head)
         reach = np.minimum(r_mask, r_other)
         measured = read & ~head_cut & ~(mask_cut & (r_mask <= r_other))
         raw = np.clip(reach - r_head, -max_shrink * scale, max_thickness * scale) / scale
-    known = measured.copy()
     thickness = np.zeros(BINS)
-    if known.any():
-        med = _circular_median(raw, known, 2)
+    if measured.any():
+        med = _circular_median(raw, measured, 2)
         filled = _fill_circular(np.nan_to_num(med), np.isfinite(med) & read)
         kernel = np.exp(-0.5 * (np.arange(-3, 4) / 1.5) ** 2)
         kernel /= kernel.sum()
