@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import sys
@@ -223,5 +224,19 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def entry() -> None:
+    """The ``avatar`` console script: :func:`main`, then the process exits with its code.
+
+    Before the interpreter shuts down, every object made so far is frozen out of the garbage
+    collector (:func:`gc.freeze`). Otherwise the shutdown's collection walks all that torch
+    and MediaPipe made, to free memory the exiting process returns anyway: 0.4 s of a build
+    on 2 cores (``benchmarks/speed``). atexit handlers, finalizers and buffered output run as
+    before. :func:`main` itself leaves the collector alone, for callers that go on.
+    """
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

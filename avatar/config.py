@@ -188,7 +188,6 @@ class FaceConfig:
     w_expression: float = 10.0  #: Gaussian prior on the facial-action weights
     w_eyes: float = 10.0  #: prior on the gaze rotations (radians)
     max_gaze: float = 0.6  #: radians, bound of each gaze rotation component
-    threads: int | None = 1  #: torch threads of the fit
     min_crop_inside: float = 0.5  #: skip the face when less of its crop than this is in the photo
     morph_targets: tuple[str, ...] = (
         "jawOpen", "mouthSmileLeft", "mouthSmileRight", "eyeBlinkLeft", "eyeBlinkRight",

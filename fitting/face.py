@@ -25,16 +25,13 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import torch
 
 from avatar.config import FaceConfig
 from avatar.errors import FitError
 from avatar.face.model import EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel
-from avatar.geometry.rotations import rotvec_to_matrix
+from avatar.geometry.rotations import rodrigues_with_derivative
 from avatar.face.params import FaceParams
-from avatar.fitting.losses import gmof
-from avatar.fitting.optim import Adam
-from avatar.system import torch_threads
+from avatar.fitting.optim import ArrayAdam, clip_grad_norm
 
 #: Landmarks of the inner face (eyes, nose, mouth, brows: MediaPipe's own inner points) have a
 #: spread below this (mm); they anchor the closed-form start.
@@ -81,17 +78,35 @@ class FaceFit:
 
 @dataclass(frozen=True, eq=False)
 class _LandmarkBasis:
-    """The face model restricted to its landmarks (identity and expression are linear)."""
+    """The face model restricted to its landmarks (identity and expression are linear), in
+    float64 head-frame metres."""
 
-    mean: torch.Tensor  # (L, 3)
-    identity: torch.Tensor  # (K, L, 3)
-    expression: torch.Tensor  # (Ke, L, 3)
-    eye_mean: torch.Tensor  # (2, 3) eye joints
-    eye_identity: torch.Tensor  # (K, 2, 3)
-    eye_expression: torch.Tensor  # (Ke, 2, 3)
-    eye_of: torch.Tensor  # (L,) int64: 0 left eye, 1 right eye, -1 not on an eyeball
+    mean: np.ndarray  # (L, 3)
+    identity: np.ndarray  # (K, L, 3)
+    expression: np.ndarray  # (Ke, L, 3)
+    eye_mean: np.ndarray  # (2, 3) eye joints
+    eye_identity: np.ndarray  # (K, 2, 3)
+    eye_expression: np.ndarray  # (Ke, 2, 3)
+    eye_rows: tuple  # (left, right): (Le,) int64 landmark rows on each eyeball
     weights: np.ndarray  # (L,) float32, sum = number of used landmarks
     inner: np.ndarray  # (L,) bool
+
+    @functools.cached_property
+    def flat_mean(self) -> np.ndarray:
+        """(3 (L + 2),) the mean landmarks and then the eye joints, flattened."""
+        return np.concatenate((self.mean.ravel(), self.eye_mean.ravel()))
+
+    @functools.cached_property
+    def flat_identity(self) -> np.ndarray:
+        """(K, 3 (L + 2)) the identity basis of :attr:`flat_mean`."""
+        return np.concatenate((self.identity.reshape(len(self.identity), -1),
+                               self.eye_identity.reshape(len(self.identity), -1)), axis=1)
+
+    @functools.cached_property
+    def flat_expression(self) -> np.ndarray:
+        """(Ke, 3 (L + 2)) the expression basis of :attr:`flat_mean`."""
+        return np.concatenate((self.expression.reshape(len(self.expression), -1),
+                               self.eye_expression.reshape(len(self.expression), -1)), axis=1)
 
 
 @functools.lru_cache(maxsize=4)
@@ -101,40 +116,43 @@ def _basis(model: FaceModel, components: int) -> _LandmarkBasis:
     bary = model.landmark_bary.astype(np.float64)
 
     def at_landmarks(a):  # (..., P, 3) -> (..., L, 3)
-        return (a[..., f, :] * bary[..., None]).sum(axis=-2)
+        return (np.asarray(a, np.float64)[..., f, :] * bary[..., None]).sum(axis=-2)
 
     nv = model.num_vertices
     part = model.face_part[model.landmark_face]
-    eye_of = np.where(part == EYE_LEFT, 0, np.where(part == EYE_RIGHT, 1, -1))
     spread = np.asarray(model.landmark_spread_mm, np.float64)
     w = np.where(model.landmark_valid, 1.0 / np.maximum(spread, 1.0) ** 2, 0.0)
     w = w * (w > 0).sum() / max(w.sum(), 1e-12)
-    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
+    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
     return _LandmarkBasis(
-        mean=t(at_landmarks(model.mean[:nv])),
-        identity=t(at_landmarks(model.identity_basis[:k, :nv])),
-        expression=t(at_landmarks(model.expression_basis[:, :nv])),
-        eye_mean=t(model.mean[nv + 1:nv + 3]),
-        eye_identity=t(model.identity_basis[:k, nv + 1:nv + 3]),
-        eye_expression=t(model.expression_basis[:, nv + 1:nv + 3]),
-        eye_of=torch.as_tensor(eye_of, dtype=torch.int64),
+        mean=at_landmarks(model.mean[:nv]),
+        identity=at_landmarks(model.identity_basis[:k, :nv]),
+        expression=at_landmarks(model.expression_basis[:, :nv]),
+        eye_mean=f64(model.mean[nv + 1:nv + 3]),
+        eye_identity=f64(model.identity_basis[:k, nv + 1:nv + 3]),
+        eye_expression=f64(model.expression_basis[:, nv + 1:nv + 3]),
+        eye_rows=(np.flatnonzero(part == EYE_LEFT), np.flatnonzero(part == EYE_RIGHT)),
         weights=w.astype(np.float32),
         inner=(spread < _INNER_SPREAD_MM) & model.landmark_valid)
 
 
-def _landmark_points(b: _LandmarkBasis, identity, expression, eyes) -> torch.Tensor:
-    """(L, 3) head-frame landmarks of one head (torch, differentiable)."""
-    p = b.mean + torch.einsum("k,klc->lc", identity, b.identity) \
-        + torch.einsum("e,elc->lc", expression, b.expression)
-    joints = b.eye_mean + torch.einsum("k,kjc->jc", identity, b.eye_identity) \
-        + torch.einsum("e,ejc->jc", expression, b.eye_expression)
-    r = rotvec_to_matrix(eyes)  # (2, 3, 3)
-    out = p
-    for i in range(2):
-        on = (b.eye_of == i)[:, None]
-        moved = (p - joints[i]) @ r[i].T + joints[i]
-        out = torch.where(on, moved, out)
-    return out
+def _landmark_points(b: _LandmarkBasis, identity, expression, eyes) -> np.ndarray:
+    """(L, 3) float64 head-frame landmarks of one head: identity (K,), expression (Ke,),
+    eyes (2, 3) gaze rotation vectors."""
+    return _landmark_geometry(b, identity, expression, eyes)[0]
+
+
+def _landmark_geometry(b: _LandmarkBasis, identity, expression, eyes):
+    """The landmarks (L, 3) and what their gradient needs: the unrotated points p (L, 3), the
+    eye joints (2, 3), each eye's rotation (2, 3, 3) and its derivatives (2, 3, 3, 3)."""
+    flat = (b.flat_mean + np.asarray(identity, np.float64) @ b.flat_identity
+            + np.asarray(expression, np.float64) @ b.flat_expression).reshape(-1, 3)
+    p, joints = flat[:-2], flat[-2:]
+    rot, d_rot = rodrigues_with_derivative(np.asarray(eyes, np.float64))
+    out = p.copy()
+    for i, rows in enumerate(b.eye_rows):
+        out[rows] = (p[rows] - joints[i]) @ rot[i].T + joints[i]
+    return out, p, joints, rot, d_rot
 
 
 def inter_ocular_px(landmarks_2d: np.ndarray) -> float:
@@ -162,15 +180,13 @@ def similarity_start(model: FaceModel, landmarks: np.ndarray, scale: float | Non
     """
     if shape is None:
         b = _basis(model, 1)
-        src = b.mean.numpy().astype(np.float64)[b.inner]
+        src = b.mean[b.inner]
     else:
         k = min(len(shape.identity), model.num_identity)
         b = _basis(model, k)
-        with torch.no_grad():
-            src = _landmark_points(b, torch.as_tensor(np.asarray(shape.identity[:k], np.float32)),
-                                   torch.as_tensor(np.asarray(shape.expression, np.float32)),
-                                   torch.as_tensor(np.asarray(shape.eyes, np.float32))
-                                   ).numpy().astype(np.float64)[b.inner]
+        src = _landmark_points(b, np.asarray(shape.identity[:k], np.float32),
+                               np.asarray(shape.expression, np.float32),
+                               np.asarray(shape.eyes, np.float32))[b.inner]
     lm = np.asarray(landmarks, np.float64)
     dst = np.stack((lm[:, 0], -lm[:, 1], -lm[:, 2]), axis=1)[b.inner]  # view frame, pixels
     ms, md = src.mean(axis=0), dst.mean(axis=0)
@@ -235,8 +251,7 @@ def fit_face(model: FaceModel, landmarks: np.ndarray, start: FaceParams | None =
         raise FitError(f"the face's eyes are {iod:.2f} px apart: too small to fit a face")
     if scale is not None and not (np.isfinite(scale) and scale > 0):
         raise FitError(f"the camera scale must be positive and finite, got {scale}")
-    with torch_threads(config.threads):
-        return _fit(model, lm, start, config, scale, iod)
+    return _fit(model, lm, start, config, scale, iod)
 
 
 def _fit(model, lm, start, config, scale, iod) -> FaceFit:
@@ -253,95 +268,146 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
             start, kind = aligned, "regressor, pose realigned"
     k = min(config.identity_components, model.num_identity)
     b = _basis(model, k)
-    w = torch.as_tensor(b.weights)
-    used = w > 0
-    obs = torch.as_tensor(lm, dtype=torch.float32)
-    centre = obs[used, :2].mean(dim=0)
-    target = (obs[:, :2] - centre) / iod  # IOD units about the face centre
-    target_z = -(obs[:, 2] - obs[used, 2].mean()) / iod  # view frame: +z towards the viewer
-
+    used = b.weights > 0
+    centre = lm[used, :2].mean(axis=0)
     s0 = float(scale) if scale is not None else float(start.scale)
-    r0 = torch.as_tensor(np.asarray(start.rotation, np.float32))
-    # Unknowns, all O(1): rotation delta (rad), log-scale delta, translation (IOD), shape.
-    d_rot = torch.zeros(3, requires_grad=True)
-    d_log_s = torch.zeros(1, requires_grad=True)
-    trans = torch.as_tensor((np.asarray(start.translation, np.float64) - centre.numpy()) / iod,
-                            dtype=torch.float32).clone().requires_grad_(True)
-    ident0 = np.zeros(k, np.float32)
-    ident0[:min(k, len(start.identity))] = np.asarray(start.identity, np.float32)[:k]
-    identity = torch.as_tensor(ident0).clone().requires_grad_(True)
+    ident0 = np.zeros(k)
+    ident0[:min(k, len(start.identity))] = np.asarray(start.identity, np.float64)[:k]
     # The identity prior is centred on the regressor's estimate when there is one (weighted
     # by w_identity_start), on the mean head otherwise.
     from_regressor = kind.startswith("regressor")
-    prior_centre = torch.as_tensor(ident0 if from_regressor else np.zeros(k, np.float32))
-    w_id = config.w_identity_start if from_regressor else config.w_identity
-    expression = torch.as_tensor(np.clip(np.asarray(start.expression, np.float32), 0, 1)
-                                 ).clone().requires_grad_(True)
-    eyes = torch.as_tensor(np.asarray(start.eyes, np.float32)).clone().requires_grad_(True)
-    sigma2 = config.landmark_sigma ** 2
-    rho = config.robust_rho
-    n_used = float(used.sum())
-
-    def terms():
-        rot = rotvec_to_matrix(d_rot[None])[0] @ r0
-        s = s0 * torch.exp(d_log_s[0]) / iod  # IOD units per metre
-        q = _landmark_points(b, identity, expression, eyes) @ rot.T * s
-        uv = torch.stack((q[:, 0], -q[:, 1]), dim=1) + trans
-        res2 = (uv - target).pow(2).sum(dim=1)
-        data = (w * gmof(res2, rho)).sum() / n_used / sigma2
-        z = q[:, 2] - (w * q[:, 2]).sum() / w.sum()
-        depth = (w * gmof((z - target_z) ** 2, rho)).sum() / n_used / sigma2
-        return {"landmarks": data, "depth": config.w_depth * depth,
-                "identity": w_id * (identity - prior_centre).pow(2).sum() / n_used,
-                "expression": config.w_expression * expression.pow(2).sum() / n_used,
-                "eyes": config.w_eyes * eyes.pow(2).sum() / n_used}, uv
-
-    stages = [([d_rot, trans] + ([] if scale is not None else [d_log_s]), config.iterations_rigid),
-              ([d_rot, trans, identity, expression, eyes]
-               + ([] if scale is not None else [d_log_s]), config.iterations)]
+    objective = _Objective(
+        b, config, target=(lm[:, :2] - centre) / iod,  # IOD units about the face centre
+        target_z=-(lm[:, 2] - lm[used, 2].mean()) / iod,  # view frame: +z towards the viewer
+        r0=np.asarray(start.rotation, np.float64), s_iod=s0 / iod,
+        prior_centre=ident0 if from_regressor else np.zeros(k),
+        w_identity=config.w_identity_start if from_regressor else config.w_identity)
+    # Unknowns, all O(1): rotation delta (rad), log-scale delta, translation (IOD), shape.
+    x = {"rotation": np.zeros(3), "log_scale": np.zeros(1),
+         "translation": (np.asarray(start.translation, np.float64) - centre) / iod,
+         "identity": ident0, "expression": np.clip(np.asarray(start.expression, np.float64), 0, 1),
+         "eyes": np.asarray(start.eyes, np.float64).copy()}
+    pose = ["rotation", "translation"] + ([] if scale is not None else ["log_scale"])
+    stages = [(pose, config.iterations_rigid),
+              (pose + ["identity", "expression", "eyes"], config.iterations)]
     steps = 0
-    for params, iterations in stages:
+    for names, iterations in stages:
         if iterations <= 0:
             continue
-        opt = Adam(params, lr=config.learning_rate)
+        opt = ArrayAdam({n: x[n] for n in names}, lr=config.learning_rate)
         for i in range(iterations):
-            for group in opt.param_groups:  # linear decay to a tenth: the fit settles
-                group["lr"] = config.learning_rate * (1.0 - 0.9 * i / iterations)
-            opt.zero_grad()
-            parts, _ = terms()
+            opt.lr = config.learning_rate * (1.0 - 0.9 * i / iterations)  # settles to a tenth
+            parts, _, grad = objective(x, gradient=True)
             loss = sum(parts.values())
-            if not torch.isfinite(loss):
+            if not np.isfinite(loss):
                 raise FitError(f"the face fit diverged (loss {float(loss)} at step {steps}): the "
                                "landmarks may not be a face; try another photo")
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
+            opt.step(clip_grad_norm({n: grad[n] for n in names}, 1.0))
             steps += 1
-            with torch.no_grad():
-                expression.clamp_(0.0, 1.0)
-                eyes.clamp_(-config.max_gaze, config.max_gaze)
-                d_log_s.clamp_(-1.0, 1.0)
-    with torch.no_grad():
-        parts, uv = terms()
-    uv_px = uv.numpy().astype(np.float64) * iod + centre.numpy()
-    rot = (rotvec_to_matrix(d_rot.detach()[None])[0] @ r0).numpy()
+            np.clip(x["expression"], 0.0, 1.0, out=x["expression"])
+            np.clip(x["eyes"], -config.max_gaze, config.max_gaze, out=x["eyes"])
+            np.clip(x["log_scale"], -1.0, 1.0, out=x["log_scale"])
+    parts, uv, _ = objective(x, gradient=False)
+    uv_px = uv * iod + centre
+    rot = rodrigues_with_derivative(x["rotation"][None])[0][0] @ objective.r0
     ident = np.zeros(model.num_identity, np.float32)
-    ident[:k] = identity.detach().numpy()
-    params = replace(start, identity=ident, expression=expression.detach().numpy().copy(),
-                     eyes=eyes.detach().numpy().copy(), rotation=rot.astype(np.float32),
-                     scale=float(s0 * np.exp(float(d_log_s.detach()[0]))),
-                     translation=(trans.detach().numpy() * iod + centre.numpy()).astype(np.float32))
+    ident[:k] = x["identity"]
+    params = replace(start, identity=ident, expression=x["expression"].astype(np.float32),
+                     eyes=x["eyes"].astype(np.float32), rotation=rot.astype(np.float32),
+                     scale=float(s0 * np.exp(x["log_scale"][0])),
+                     translation=(x["translation"] * iod + centre).astype(np.float32))
     if not params.is_finite():
         raise FitError("the face fit produced non-finite parameters: the landmarks may not be a "
                        "face; try another photo")
     err = np.linalg.norm(uv_px - lm[:, :2], axis=1) / iod
-    used_np = used.numpy()
     return FaceFit(params=params, landmarks_2d=uv_px.astype(np.float32),
                    weights=b.weights.copy(), iod_px=iod,
-                   error_iod=float(err[used_np].mean()),
+                   error_iod=float(err[used].mean()),
                    error_iod_inner=float(err[b.inner].mean()),
                    losses={k_: float(v) for k_, v in parts.items()}, iterations=steps,
                    seconds=time.perf_counter() - t0, start=kind)
+
+
+def _gmof(residual_sq: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Geman-McClure ``rho^2 r / (r + rho^2)`` of squared residuals ``r`` and its derivative
+    in ``r`` (:func:`avatar.fitting.losses.gmof` in numpy)."""
+    rho2 = rho * rho
+    den = residual_sq + rho2
+    return rho2 * residual_sq / den, (rho2 / den) ** 2
+
+
+class _Objective:
+    """The landmark fit's terms and their analytic gradient (float64 numpy).
+
+    The unknowns ``x`` (a dict of arrays): ``rotation`` (3,) rotation vector of the head's
+    turn before ``r0``, ``log_scale`` (1,), ``translation`` (2,) IOD units, ``identity``
+    (K,), ``expression`` (Ke,), ``eyes`` (2, 3). Landmarks in IOD units about the face centre;
+    every term divided by the number of used landmarks (the landmark terms also by
+    ``landmark_sigma^2``). The tests hold the value and gradient to torch's autograd of the
+    same terms.
+    """
+
+    def __init__(self, b: _LandmarkBasis, config: FaceConfig, target, target_z, r0, s_iod,
+                 prior_centre, w_identity) -> None:
+        self.b, self.target, self.target_z = b, target, target_z
+        self.r0, self.s_iod = r0, s_iod
+        self.prior_centre, self.w_identity = prior_centre, w_identity
+        w = b.weights.astype(np.float64)
+        n_used = float((w > 0).sum())
+        self.alpha = w / n_used / config.landmark_sigma ** 2  # (L,)
+        self.w_share = w / w.sum()
+        self.n_used, self.rho = n_used, config.robust_rho
+        self.w_depth = config.w_depth
+        self.w_expression, self.w_eyes = config.w_expression, config.w_eyes
+
+    def __call__(self, x: dict, gradient: bool = True):
+        """Returns ({term: value}, uv (L, 2) the projected landmarks, {unknown: gradient} or
+        None)."""
+        b = self.b
+        turn, d_turn = rodrigues_with_derivative(x["rotation"][None])
+        rot = turn[0] @ self.r0
+        s = self.s_iod * np.exp(x["log_scale"][0])  # IOD units per metre
+        pts, p, joints, eye_rot, d_eye_rot = _landmark_geometry(b, x["identity"],
+                                                                x["expression"], x["eyes"])
+        q = (pts @ rot.T) * s
+        uv = np.stack((q[:, 0], -q[:, 1]), axis=1) + x["translation"]
+        diff = uv - self.target
+        pen, d_pen = _gmof((diff * diff).sum(axis=1), self.rho)
+        z = q[:, 2] - (self.w_share * q[:, 2]).sum()
+        dz = z - self.target_z
+        pen_z, d_pen_z = _gmof(dz * dz, self.rho)
+        id_off = x["identity"] - self.prior_centre
+        parts = {"landmarks": float((self.alpha * pen).sum()),
+                 "depth": float(self.w_depth * (self.alpha * pen_z).sum()),
+                 "identity": float(self.w_identity * (id_off ** 2).sum() / self.n_used),
+                 "expression": float(self.w_expression * (x["expression"] ** 2).sum()
+                                     / self.n_used),
+                 "eyes": float(self.w_eyes * (x["eyes"] ** 2).sum() / self.n_used)}
+        if not gradient:
+            return parts, uv, None
+        d_uv = (2.0 * self.alpha * d_pen)[:, None] * diff  # (L, 2)
+        gamma = 2.0 * self.w_depth * self.alpha * d_pen_z * dz
+        d_q = np.stack((d_uv[:, 0], -d_uv[:, 1], gamma - self.w_share * gamma.sum()), axis=1)
+        d_pts = s * d_q @ rot  # q = s * pts @ rot.T
+        d_turn_matrix = s * (d_q.T @ pts) @ self.r0.T
+        d_flat = np.concatenate((d_pts.ravel(), np.zeros(6)))  # d p, then d joints
+        d_p, d_joints = d_flat[:-6].reshape(-1, 3), d_flat[-6:].reshape(2, 3)
+        d_eyes = np.zeros((2, 3))
+        for i, rows in enumerate(b.eye_rows):  # pts = (p - joint) @ R.T + joint on each eye
+            g = d_pts[rows]
+            d_p[rows] = g @ eye_rot[i]
+            d_joints[i] = (g - g @ eye_rot[i]).sum(axis=0)
+            d_eyes[i] = np.einsum("ab,iab->i", g.T @ (p[rows] - joints[i]), d_eye_rot[i])
+        n = self.n_used
+        grad = {
+            "rotation": np.einsum("ab,iab->i", d_turn_matrix, d_turn[0]),
+            "log_scale": np.array([(d_q * q).sum()]),
+            "translation": d_uv.sum(axis=0),
+            "identity": b.flat_identity @ d_flat + 2.0 * self.w_identity * id_off / n,
+            "expression": b.flat_expression @ d_flat
+            + 2.0 * self.w_expression * x["expression"] / n,
+            "eyes": d_eyes + 2.0 * self.w_eyes * x["eyes"] / n}
+        return parts, uv, grad
 
 
 def landmark_error_iod(model: FaceModel, params: FaceParams, landmarks: np.ndarray) -> dict:
@@ -357,10 +423,8 @@ def landmark_error_iod(model: FaceModel, params: FaceParams, landmarks: np.ndarr
     k = b.identity.shape[0]
     ident = np.zeros(k, np.float32)
     ident[:min(k, len(params.identity))] = np.asarray(params.identity)[:k]
-    with torch.no_grad():
-        pts = _landmark_points(b, torch.as_tensor(ident), torch.as_tensor(
-            np.asarray(params.expression, np.float32)), torch.as_tensor(
-            np.asarray(params.eyes, np.float32))).numpy()
+    pts = _landmark_points(b, ident, np.asarray(params.expression, np.float32),
+                           np.asarray(params.eyes, np.float32))
     uv = params.project(pts)
     lm = np.asarray(landmarks, np.float64)
     iod = inter_ocular_px(lm)

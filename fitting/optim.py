@@ -4,13 +4,15 @@
 (about 1.3 s on 2 cores, a quarter of a build's budget), although the fits never compile
 anything. This Adam is the single-tensor update that ``torch.optim.Adam`` runs on CPU tensors
 (no weight decay, no AMSGrad), so a fit gives the same numbers with either; the tests check
-that step for step, bit for bit.
+that step for step, bit for bit. :class:`ArrayAdam` is the same update for fits whose
+gradients are analytic numpy arrays.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
 import torch
 
 
@@ -68,3 +70,42 @@ class Adam:
                 denom = (exp_avg_sq.sqrt() / (1 - beta2 ** step) ** 0.5).add_(self.eps)
                 p.addcdiv_(exp_avg, denom, value=-step_size)
 
+
+
+class ArrayAdam:
+    """Adam over named numpy arrays, updated in place: :class:`Adam`'s arithmetic for fits
+    whose gradients are analytic (float64; the face's landmark fit).
+
+    Args:
+        params: {name: float array}; the arrays are changed in place by :meth:`step`.
+        lr: the learning rate (:attr:`lr` may be changed between steps: a schedule).
+        betas, eps: as :class:`Adam`.
+    """
+
+    def __init__(self, params: dict, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params, self.lr, self.betas, self.eps = params, float(lr), betas, eps
+        self._moments = {n: (np.zeros_like(p), np.zeros_like(p)) for n, p in params.items()}
+        self._count = 0
+
+    def step(self, grads: dict) -> None:
+        """One update of every parameter from ``grads`` ({name: array of its shape})."""
+        beta1, beta2 = self.betas
+        self._count += 1
+        step_size = self.lr / (1 - beta1 ** self._count)
+        root = (1 - beta2 ** self._count) ** 0.5
+        for name, p in self.params.items():
+            g = grads[name]
+            m, v = self._moments[name]
+            m += (1 - beta1) * (g - m)
+            v *= beta2
+            v += (1 - beta2) * g * g
+            p -= step_size * m / (np.sqrt(v) / root + self.eps)
+
+
+def clip_grad_norm(grads: dict, max_norm: float) -> dict:
+    """``grads`` ({name: array}) scaled so that their joint L2 norm is at most ``max_norm``,
+    as ``torch.nn.utils.clip_grad_norm_`` (the same 1e-6 guard)."""
+    total = float(np.sqrt(sum(float((g * g).sum()) for g in grads.values())))
+    coef = min(1.0, max_norm / (total + 1e-6))
+    return {n: g * coef for n, g in grads.items()}
