@@ -280,12 +280,12 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
         b, config, target=(lm[:, :2] - centre) / iod,  # IOD units about the face centre
         target_z=-(lm[:, 2] - lm[used, 2].mean()) / iod,  # view frame: +z towards the viewer
         r0=np.asarray(start.rotation, np.float64), s_iod=s0 / iod,
-        prior_centre=ident0 if from_regressor else np.zeros(k),
+        prior_centre=ident0.copy() if from_regressor else np.zeros(k),
         w_identity=config.w_identity_start if from_regressor else config.w_identity)
     # Unknowns, all O(1): rotation delta (rad), log-scale delta, translation (IOD), shape.
     x = {"rotation": np.zeros(3), "log_scale": np.zeros(1),
          "translation": (np.asarray(start.translation, np.float64) - centre) / iod,
-         "identity": ident0, "expression": np.clip(np.asarray(start.expression, np.float64), 0, 1),
+         "identity": ident0.copy(), "expression": np.clip(np.asarray(start.expression, np.float64), 0, 1),
          "eyes": np.asarray(start.eyes, np.float64).copy()}
     pose = ["rotation", "translation"] + ([] if scale is not None else ["log_scale"])
     stages = [(pose, config.iterations_rigid),

@@ -95,6 +95,19 @@ def test_the_regressor_start_is_used(fm):
     assert fit.start.startswith("regressor") and fit.error_iod < 1e-4
 
 
+def test_a_strong_prior_holds_the_identity_at_the_regressors(fm):
+    """The identity prior is centred on the start's identity, which stays put as the fit moves
+    the identity: with a strong prior the identity ends where the regressor put it, though the
+    landmarks are another person's."""
+    truth, other = _params(fm, seed=5), _params(fm, seed=6, identity=1.5)
+    strong = fit_face(fm, _landmarks(fm, other), truth, FaceConfig(w_identity_start=1e6),
+                      scale=truth.scale)
+    np.testing.assert_allclose(strong.params.identity, truth.identity, atol=0.02)
+    free = fit_face(fm, _landmarks(fm, other), truth, FaceConfig(w_identity_start=0.01),
+                    scale=truth.scale)
+    assert np.abs(free.params.identity - truth.identity).max() > 0.3
+
+
 @pytest.mark.parametrize("landmarks, message", [
     (np.zeros((68, 2)), "finite (478, 3) array"),
     (np.full((478, 3), np.nan), "finite (478, 3) array"),
