@@ -439,10 +439,13 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     h, w = mask.shape
     layout = _cached_layout(uv, face_uv, size)
     texel, face, bary = layout.texel, layout.face, layout.bary
-    tri = vertices[faces[face]]
-    points = (tri * bary[:, :, None]).sum(axis=1)
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    normal_z = np.cross(e1, e2)[:, 2] / (np.linalg.norm(np.cross(e1, e2), axis=1) + 1e-12)
+    corner = faces[face]  # (N, 3): per texel, not per face (a third of the bake's time)
+    points = vertices[corner[:, 0]] * bary[:, :1]
+    for j in (1, 2):
+        points += vertices[corner[:, j]] * bary[:, j:j + 1]
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal_z = (cross[:, 2] / (np.linalg.norm(cross, axis=1) + 1e-12))[face]
 
     proj = camera.project(points)
     vproj = camera.project(vertices)
