@@ -353,7 +353,8 @@ def preset(name: str, **overrides) -> BuildConfig:
 def with_settings(config: BuildConfig, settings) -> BuildConfig:
     """``config`` with ``SECTION.FIELD=VALUE`` settings applied (ablations, evaluations).
 
-    Values are read as the field's type (``bool``: true/false/1/0; numbers; strings).
+    Values are read as the field's type (``bool``: true/false/1/0; numbers; strings); ``none``
+    turns an optional field off (``fit.lift_network=none``).
 
     Raises:
         ConfigError: a setting not of that form, an unknown section or field, or a value that
@@ -374,8 +375,14 @@ def with_settings(config: BuildConfig, settings) -> BuildConfig:
                               f"{sorted(fields)}")
         current = getattr(sub, name)
         text = text.strip()
+        optional = "None" in str(fields[name].type)
         try:
-            if isinstance(current, bool):
+            if optional and text.lower() == "none":
+                value = None
+            elif current is None:  # an optional field that is off: the annotation's type
+                kind = str(fields[name].type)
+                value = float(text) if "float" in kind else int(text) if "int" in kind else text
+            elif isinstance(current, bool):
                 if text.lower() not in ("true", "false", "1", "0"):
                     raise ValueError(text)
                 value = text.lower() in ("true", "1")

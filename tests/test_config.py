@@ -96,6 +96,17 @@ def test_settings_are_applied_with_the_fields_types():
     assert c.texture == preset("balanced").texture
 
 
+def test_none_turns_an_optional_setting_off_and_a_value_back_on():
+    from avatar.config import with_settings
+
+    off = with_settings(preset("balanced"), ["fit.threads=none", "fit.lift_network=None"])
+    assert off.fit.threads is None and off.fit.lift_network is None
+    on = with_settings(off, ["fit.threads=2", "fit.lift_network=limb_lift"])
+    assert on.fit.threads == 2 and on.fit.lift_network == "limb_lift"
+    with pytest.raises(ConfigError, match="'none' is not a int"):
+        with_settings(preset("balanced"), ["fit.iterations_full=none"])
+
+
 @pytest.mark.parametrize("setting, message", [
     ("smooth_cells=1", "setting 'smooth_cells=1' is not SECTION.FIELD=VALUE "
                        "(e.g. body_network.smooth_cells=1.0)"),
