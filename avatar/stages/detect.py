@@ -277,6 +277,19 @@ def _import_mediapipe():
     return solutions
 
 
+def _settle(*solutions) -> None:
+    """Wait until each MediaPipe solution's graph has opened its calculators.
+
+    A solution starts its graph's run on creation and the calculators open on the graph's own
+    threads; TFLite logs its start-up notices from there, so a graph left to open after
+    :func:`native_stderr_silenced` has restored the stream prints them to the user's terminal
+    (now and then, by how the threads fall). ``_graph`` is the solution's
+    ``CalculatorGraph`` in mediapipe 0.10.21, the release the toolkit pins.
+    """
+    for solution in solutions:
+        solution._graph.wait_until_idle()
+
+
 class Detector:
     """MediaPipe graphs, created once and reused for every photo (not thread-safe)."""
 
@@ -297,6 +310,7 @@ class Detector:
             min_detection_confidence=config.min_face_confidence)
         self._solutions = solutions
         self._selfie = None  # made on first use (close-ups only)
+        _settle(self._pose, self._face_det, self._face_mesh)
 
     def close(self) -> None:
         for graph in (self._pose, self._face_det, self._face_mesh, self._selfie):
@@ -309,6 +323,7 @@ class Detector:
             with native_stderr_silenced():
                 self._selfie = self._solutions.selfie_segmentation.SelfieSegmentation(
                     model_selection=0)
+                _settle(self._selfie)
         result = self._selfie.process(np.ascontiguousarray(rgb))
         if result.segmentation_mask is None:
             return np.zeros(rgb.shape[:2], bool)
