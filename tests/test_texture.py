@@ -166,6 +166,30 @@ def test_completion_bands_twins_neighbours_and_defaults():
     assert info["upperarm.L"]["source"] == "photo" and info["head"]["source"] == "crown and face skin"
 
 
+def test_the_completion_has_no_step_between_bands():
+    """A torso seen in front, its colour a ramp from top to bottom with a step half way: its
+    back follows the ramp band by band, with no jump larger than one band's change where two
+    bands meet (the completion reads the bands linearly between their centres)."""
+    from avatar.stages.texture import _BANDS, _along_bands
+
+    torso = _limb(4000, 1.5, 0.9, 0.0)
+    region = np.zeros(len(torso), np.int64)
+    t = (1.5 - torso[:, 1]) / 0.6
+    colours = np.stack([40 + 160 * t + 20 * (t > 0.5)] * 3, axis=1).astype(np.float32)
+    weight = (torso[:, 2] > 0).astype(np.float32)
+    out, _ = completion_colours(torso, region, ("torso",), colours, weight)
+    back = np.flatnonzero(torso[:, 2] < 0)
+    order = back[np.argsort(torso[back, 1])]
+    steps = np.abs(np.diff(out[order, 0]))
+    assert steps.max() < 180.0 / _BANDS / 4  # piecewise constant bands jump by ~1/12 of it
+    assert out[order, 0].min() < 70 and out[order, 0].max() > 190
+    profile = np.array([[0, 0, 0], [90, 90, 90], [30, 60, 90]], np.float32)
+    np.testing.assert_allclose(_along_bands(profile, np.array([1 / 6, 0.5, 5 / 6])), profile,
+                               atol=1e-4)
+    np.testing.assert_allclose(_along_bands(profile, np.array([0.0, 1 / 3, 1.0])),
+                               [[0, 0, 0], [45, 45, 45], [30, 60, 90]], atol=1e-4)
+
+
 def test_texture_config_rejects_unknown_fill_and_bad_ramps():
     with pytest.raises(ConfigError, match="unknown texture back_fill 'mirror': choose one of "
                        "completed, projected, mean"):

@@ -249,6 +249,15 @@ def _band_profile(means: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return profile[nearest]
 
 
+def _along_bands(profile: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Colours (N, 3) at positions ``t`` (N,) in [0, 1] along a region's axis: the band
+    profile (B, 3) read linearly between the bands' centres (held beyond the end ones), so
+    that the completion has no step where one band meets the next."""
+    centres = (np.arange(len(profile)) + 0.5) / len(profile)
+    return np.stack([np.interp(t, centres, profile[:, c]) for c in range(3)],
+                    axis=1).astype(np.float32)
+
+
 def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) -> np.ndarray:
     """Each texel's position along its region's long axis, 0..1 (N,) float32.
 
@@ -349,7 +358,7 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
         if chain:
             src = chain[0]
             # (a seen region is its own first source)
-            out[sel] = profiles[src][band[sel]]
+            out[sel] = _along_bands(profiles[src], t[sel])
             source = ("photo" if src == r else
                       f"twin {names[src]}" if names[src].split(".")[0] == kind else
                       f"neighbour {names[src]}")
