@@ -237,6 +237,10 @@ class TextureConfig:
     #: garment layout without its prints); 0: the bands alone
     back_projection: float = 0.0
     back_blur: float = 0.04
+    #: rounds of smoothing of the completion over the surface's vertices (0: off): where two
+    #: regions meet (an arm against the back) their colours blend over a few triangles instead
+    #: of a jagged edge along the triangles
+    fill_smooth: int = 3
 
     def __post_init__(self):
         if self.back_fill not in BACK_FILLS:
@@ -253,6 +257,9 @@ class TextureConfig:
         if not 0.0 < self.back_blur < 0.5:
             raise ConfigError(f"texture back_blur {self.back_blur!r}: give a share of the "
                               "person's height in (0, 0.5)")
+        if self.fill_smooth < 0:
+            raise ConfigError(f"texture fill_smooth {self.fill_smooth!r}: give a number of "
+                              "rounds >= 0")
         if not 0.0 <= self.local_blur < 0.5:
             raise ConfigError(f"texture local_blur {self.local_blur!r}: give a share of the "
                               "person's height in [0, 0.5)")

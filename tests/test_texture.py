@@ -200,6 +200,8 @@ def test_texture_config_rejects_unknown_fill_and_bad_ramps():
         dataclasses.replace(TextureConfig(), edge_fraction=0.0)
     with pytest.raises(ConfigError, match="back_projection"):
         TextureConfig(back_projection=1.5)
+    with pytest.raises(ConfigError, match=r"texture fill_smooth -1: give a number of rounds >= 0"):
+        TextureConfig(fill_smooth=-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,3 +282,50 @@ def test_bake_layers_recompose_the_texture(sphere_scene):
     assert covered.mean() > 0.2 and diff.max() <= 1.0
     assert bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=("spine01",),
                         config=TextureConfig(size=256)).layers is None
+
+
+def _strip(n=8):
+    """A strip of 2n triangles: vertices (2(n+1), 3), faces (2n, 3)."""
+    x = np.arange(n + 1, dtype=np.float64)
+    v = np.concatenate((np.stack((x, np.zeros_like(x), np.zeros_like(x)), 1),
+                        np.stack((x, np.ones_like(x), np.zeros_like(x)), 1)))
+    f = []
+    for i in range(n):
+        a, b, c, d = i, i + 1, n + 1 + i, n + 2 + i
+        f += [(a, b, d), (a, d, c)]
+    return v, np.array(f, np.int64)
+
+
+def test_smoothing_on_the_surface_is_continuous_keeps_constants_and_bounds():
+    from avatar.stages.texture import smoothed_on_surface
+
+    v, f = _strip()
+    rng = np.random.default_rng(0)
+    face = np.repeat(np.arange(len(f)), 20)
+    bary = rng.dirichlet(np.ones(3), len(face))
+    values = np.where((face < len(f) // 2)[:, None], [[200.0, 0, 0]], [[0.0, 0, 200]])
+    # A constant stays itself, whatever the rounds.
+    same = smoothed_on_surface(np.full((len(face), 3), 77.0), f, face, bary, len(v), 3)
+    np.testing.assert_allclose(same, 77.0, atol=1e-4)
+    for rounds in (0, 1, 3):
+        out = smoothed_on_surface(values, f, face, bary, len(v), rounds)
+        assert out.min() >= -1e-4 and out.max() <= 200 + 1e-4  # an average of the inputs
+        # Where two triangles meet, both give the same value: no step along the edge. Two
+        # probe texels at the middle of the edge a red triangle (6: vertices 3, 4, 13) shares
+        # with a blue one (9: vertices 4, 14, 13).
+        probes = smoothed_on_surface(np.r_[values, [[200.0, 0, 0], [0, 0, 200.0]]], f,
+                                     np.r_[face, 6, 9],
+                                     np.r_[bary, [[0.0, 0.5, 0.5], [0.5, 0.0, 0.5]]], len(v),
+                                     rounds)[-2:]
+        assert 10 < probes[0, 0] < 190  # a blend of red and blue there
+        np.testing.assert_allclose(probes[0], probes[1], atol=1e-3)
+    # More rounds spread the change over more of the strip.
+    far = (v[f[face]] * bary[:, :, None]).sum(axis=1)[:, 0] < 1.5  # x: the red end
+
+    few = smoothed_on_surface(values, f, face, bary, len(v), 0)[far, 2].max()
+    many = smoothed_on_surface(values, f, face, bary, len(v), 3)[far, 2].max()
+    assert few < 1e-6 < many
+    # A vertex no texel reaches takes its neighbours' value.
+    lone = smoothed_on_surface(np.full((1, 3), 50.0), f, np.array([0]),
+                               np.array([[1.0, 0, 0]]), len(v), 1)
+    assert np.isfinite(lone).all()

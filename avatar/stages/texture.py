@@ -484,6 +484,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
                              max(1.0, config.edge_fraction * person_px),
                              (facing[:, 0], facing[:, 1]))
         fill, regions = completion_colours(points, region, names, colours, weight, in_frame)
+        if config.fill_smooth > 0:
+            fill = smoothed_on_surface(fill, faces, face, bary, len(vertices), config.fill_smooth)
         if config.back_projection > 0 and on_person.any():
             # Behind the body, the garment's layout as the front shows it, blurred well past
             # any print or face (a top over trousers, a patterned skirt), mixed into the bands.
@@ -523,6 +525,48 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         layers = None
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=seen_fraction,
                    regions=regions, seconds=time.perf_counter() - start, layers=layers)
+
+
+def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, face: np.ndarray,
+                        bary: np.ndarray, n_vertices: int, rounds: int) -> np.ndarray:
+    """Texel values smoothed over the surface: carried to its vertices, averaged with their
+    neighbours ``rounds`` times, and read back at the texels.
+
+    Args:
+        values: (N, C) float per texel. faces: (F, 3) int the surface's triangles.
+        face: (N,) the triangle of each texel; bary: (N, 3) its barycentric coordinates.
+        n_vertices: the surface's vertex count. rounds: neighbour averages (each takes half
+            of a vertex's value from the mean of its neighbours).
+
+    Returns:
+        (N, C) float32: a function linear on each triangle, so no step where the texels of
+        one triangle meet another's. A vertex takes the mean of the texels nearest to it
+        among its triangles' corners; one that no texel is nearest to, its neighbours'.
+    """
+    corner = faces[face]  # (N, 3)
+    nearest = corner[np.arange(len(face)), np.argmax(bary, axis=1)]
+    count = np.bincount(nearest, minlength=n_vertices).astype(np.float64)
+    known = count > 0
+    v = np.stack([np.bincount(nearest, values[:, c], minlength=n_vertices)
+                  for c in range(values.shape[1])], axis=1) / np.maximum(count, 1)[:, None]
+    edges = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+    edges = np.concatenate((edges, edges[:, ::-1]))
+    for _ in range(rounds):
+        weight = known.astype(np.float64)
+        nb = np.stack([np.bincount(edges[:, 0], (v[:, c] * weight)[edges[:, 1]],
+                                   minlength=n_vertices) for c in range(v.shape[1])], axis=1)
+        n_nb = np.bincount(edges[:, 0], weight[edges[:, 1]], minlength=n_vertices)
+        mean = nb / np.maximum(n_nb, 1e-12)[:, None]
+        has = n_nb > 0
+        v = np.where((known & has)[:, None], 0.5 * v + 0.5 * mean,
+                     np.where(has[:, None], mean, v))
+        known = known | has
+    v = v.astype(np.float32)
+    b = bary.astype(np.float32)
+    out = b[:, :1] * v[corner[:, 0]]
+    for j in (1, 2):
+        out += b[:, j:j + 1] * v[corner[:, j]]
+    return out
 
 
 def _masked_blur(rgb: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
