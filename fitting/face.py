@@ -77,7 +77,7 @@ class FaceFit:
 
 
 @dataclass(frozen=True, eq=False)
-class _LandmarkBasis:
+class LandmarkBasis:
     """The face model restricted to its landmarks (identity and expression are linear), in
     float64 head-frame metres."""
 
@@ -110,7 +110,10 @@ class _LandmarkBasis:
 
 
 @functools.lru_cache(maxsize=4)
-def _basis(model: FaceModel, components: int) -> _LandmarkBasis:
+def landmark_basis(model: FaceModel, components: int) -> LandmarkBasis:
+    """The face model at its 478 landmarks with its first ``components`` identity
+    coefficients (cached per model and count), each landmark's weight in the fit and the
+    inner face's mask: what the landmark fit and its closed-form start read."""
     k = min(int(components), model.num_identity)
     f = model.faces[model.landmark_face]  # (L, 3)
     bary = model.landmark_bary.astype(np.float64)
@@ -124,7 +127,7 @@ def _basis(model: FaceModel, components: int) -> _LandmarkBasis:
     w = np.where(model.landmark_valid, 1.0 / np.maximum(spread, 1.0) ** 2, 0.0)
     w = w * (w > 0).sum() / max(w.sum(), 1e-12)
     f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
-    return _LandmarkBasis(
+    return LandmarkBasis(
         mean=at_landmarks(model.mean[:nv]),
         identity=at_landmarks(model.identity_basis[:k, :nv]),
         expression=at_landmarks(model.expression_basis[:, :nv]),
@@ -136,13 +139,13 @@ def _basis(model: FaceModel, components: int) -> _LandmarkBasis:
         inner=(spread < _INNER_SPREAD_MM) & model.landmark_valid)
 
 
-def _landmark_points(b: _LandmarkBasis, identity, expression, eyes) -> np.ndarray:
+def _landmark_points(b: LandmarkBasis, identity, expression, eyes) -> np.ndarray:
     """(L, 3) float64 head-frame landmarks of one head: identity (K,), expression (Ke,),
     eyes (2, 3) gaze rotation vectors."""
     return _landmark_geometry(b, identity, expression, eyes)[0]
 
 
-def _landmark_geometry(b: _LandmarkBasis, identity, expression, eyes):
+def _landmark_geometry(b: LandmarkBasis, identity, expression, eyes):
     """The landmarks (L, 3) and what their gradient needs: the unrotated points p (L, 3), the
     eye joints (2, 3), each eye's rotation (2, 3, 3) and its derivatives (2, 3, 3, 3)."""
     flat = (b.flat_mean + np.asarray(identity, np.float64) @ b.flat_identity
@@ -179,11 +182,11 @@ def similarity_start(model: FaceModel, landmarks: np.ndarray, scale: float | Non
         camera of the alignment.
     """
     if shape is None:
-        b = _basis(model, 1)
+        b = landmark_basis(model, 1)
         src = b.mean[b.inner]
     else:
         k = min(len(shape.identity), model.num_identity)
-        b = _basis(model, k)
+        b = landmark_basis(model, k)
         src = _landmark_points(b, np.asarray(shape.identity[:k], np.float32),
                                np.asarray(shape.expression, np.float32),
                                np.asarray(shape.eyes, np.float32))[b.inner]
@@ -267,7 +270,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
                 landmark_error_iod(model, start, lm)["mean"]:
             start, kind = aligned, "regressor, pose realigned"
     k = min(config.identity_components, model.num_identity)
-    b = _basis(model, k)
+    b = landmark_basis(model, k)
     used = b.weights > 0
     centre = lm[used, :2].mean(axis=0)
     s0 = float(scale) if scale is not None else float(start.scale)
@@ -276,7 +279,7 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     # The identity prior is centred on the regressor's estimate when there is one (weighted
     # by w_identity_start), on the mean head otherwise.
     from_regressor = kind.startswith("regressor")
-    objective = _Objective(
+    objective = LandmarkObjective(
         b, config, target=(lm[:, :2] - centre) / iod,  # IOD units about the face centre
         target_z=-(lm[:, 2] - lm[used, 2].mean()) / iod,  # view frame: +z towards the viewer
         r0=np.asarray(start.rotation, np.float64), s_iod=s0 / iod,
@@ -336,7 +339,7 @@ def _gmof(residual_sq: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
     return rho2 * residual_sq / den, (rho2 / den) ** 2
 
 
-class _Objective:
+class LandmarkObjective:
     """The landmark fit's terms and their analytic gradient (float64 numpy).
 
     The unknowns ``x`` (a dict of arrays): ``rotation`` (3,) rotation vector of the head's
@@ -347,7 +350,7 @@ class _Objective:
     same terms.
     """
 
-    def __init__(self, b: _LandmarkBasis, config: FaceConfig, target, target_z, r0, s_iod,
+    def __init__(self, b: LandmarkBasis, config: FaceConfig, target, target_z, r0, s_iod,
                  prior_centre, w_identity) -> None:
         self.b, self.target, self.target_z = b, target, target_z
         self.r0, self.s_iod = r0, s_iod
@@ -419,7 +422,7 @@ def landmark_error_iod(model: FaceModel, params: FaceParams, landmarks: np.ndarr
     Returns:
         {"mean": over the valid correspondences, "inner": inner face only, "median": ...}.
     """
-    b = _basis(model, min(len(params.identity), model.num_identity) or 1)
+    b = landmark_basis(model, min(len(params.identity), model.num_identity) or 1)
     k = b.identity.shape[0]
     ident = np.zeros(k, np.float32)
     ident[:min(k, len(params.identity))] = np.asarray(params.identity)[:k]

@@ -58,13 +58,13 @@ def _torch_terms(b, config, target, target_z, r0, s_iod, prior_centre, w_identit
 def test_objective_matches_autograd(fm, w_depth):
     config = FaceConfig(w_depth=w_depth)
     rng = np.random.default_rng(3)
-    b = face_fit._basis(fm, config.identity_components)
+    b = face_fit.landmark_basis(fm, config.identity_components)
     k, ke = b.identity.shape[0], b.expression.shape[0]
     n_lm = len(b.mean)
     args = dict(target=rng.normal(0, 0.5, (n_lm, 2)), target_z=rng.normal(0, 0.2, n_lm),
                 r0=rotvec_to_matrix(np.array([[0.2, -0.4, 0.1]]))[0].astype(np.float64),
                 s_iod=15.0, prior_centre=rng.normal(0, 0.3, k), w_identity=20.0)
-    objective = face_fit._Objective(b, config, **args)
+    objective = face_fit.LandmarkObjective(b, config, **args)
     for rotation in (np.zeros(3), np.array([0.05, -0.1, 0.02]), np.array([1e-6, 0, 0])):
         x = {"rotation": rotation, "log_scale": np.array([0.1]),
              "translation": rng.normal(0, 0.1, 2), "identity": rng.normal(0, 0.5, k),

@@ -170,7 +170,7 @@ def test_the_completion_has_no_step_between_bands():
     """A torso seen in front, its colour a ramp from top to bottom with a step half way: its
     back follows the ramp band by band, with no jump larger than one band's change where two
     bands meet (the completion reads the bands linearly between their centres)."""
-    from avatar.stages.texture import _BANDS, _along_bands
+    from avatar.stages.texture import BANDS, along_bands
 
     torso = _limb(4000, 1.5, 0.9, 0.0)
     region = np.zeros(len(torso), np.int64)
@@ -181,12 +181,12 @@ def test_the_completion_has_no_step_between_bands():
     back = np.flatnonzero(torso[:, 2] < 0)
     order = back[np.argsort(torso[back, 1])]
     steps = np.abs(np.diff(out[order, 0]))
-    assert steps.max() < 180.0 / _BANDS / 4  # piecewise constant bands jump by ~1/12 of it
+    assert steps.max() < 180.0 / BANDS / 4  # piecewise constant bands jump by ~1/12 of it
     assert out[order, 0].min() < 70 and out[order, 0].max() > 190
     profile = np.array([[0, 0, 0], [90, 90, 90], [30, 60, 90]], np.float32)
-    np.testing.assert_allclose(_along_bands(profile, np.array([1 / 6, 0.5, 5 / 6])), profile,
+    np.testing.assert_allclose(along_bands(profile, np.array([1 / 6, 0.5, 5 / 6])), profile,
                                atol=1e-4)
-    np.testing.assert_allclose(_along_bands(profile, np.array([0.0, 1 / 3, 1.0])),
+    np.testing.assert_allclose(along_bands(profile, np.array([0.0, 1 / 3, 1.0])),
                                [[0, 0, 0], [45, 45, 45], [30, 60, 90]], atol=1e-4)
 
 

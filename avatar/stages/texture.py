@@ -151,7 +151,7 @@ _SKIN_KINDS = ("hand", "neck")
 _SLEEVE_KINDS = ("upperarm", "lowerarm")
 #: Region kinds without a side: one region each, banded straight down the body.
 _UNSIDED = ("head", "neck", "torso", "hips", "other")
-_BANDS = 12  #: bands along each region's long axis
+BANDS = 12  #: bands along each region's long axis
 _MIN_SEEN = 0.02  #: a region counts as seen when this share of its texels is well seen
 
 
@@ -249,7 +249,7 @@ def _band_profile(means: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return profile[nearest]
 
 
-def _along_bands(profile: np.ndarray, t: np.ndarray) -> np.ndarray:
+def along_bands(profile: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Colours (N, 3) at positions ``t`` (N,) in [0, 1] along a region's axis: the band
     profile (B, 3) read linearly between the bands' centres (held beyond the end ones), so
     that the completion has no step where one band meets the next."""
@@ -312,11 +312,11 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
     """
     n_regions = len(names)
     t = _region_axes(points, region, names, n_regions)
-    band = np.minimum((t * _BANDS).astype(np.int64), _BANDS - 1)
+    band = np.minimum((t * BANDS).astype(np.int64), BANDS - 1)
     good = weight >= 0.5
-    keys = region * _BANDS + band
-    means, counts = _trimmed_means(keys[good], colours[good], n_regions * _BANDS)
-    means, counts = means.reshape(n_regions, _BANDS, 3), counts.reshape(n_regions, _BANDS)
+    keys = region * BANDS + band
+    means, counts = _trimmed_means(keys[good], colours[good], n_regions * BANDS)
+    means, counts = means.reshape(n_regions, BANDS, 3), counts.reshape(n_regions, BANDS)
     size = np.bincount(region, minlength=n_regions)
     seen_share = np.bincount(region[good], minlength=n_regions) / np.maximum(size, 1)
     is_seen = (seen_share >= _MIN_SEEN) & (counts.sum(axis=1) > 0)
@@ -358,7 +358,7 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
         if chain:
             src = chain[0]
             # (a seen region is its own first source)
-            out[sel] = _along_bands(profiles[src], t[sel])
+            out[sel] = along_bands(profiles[src], t[sel])
             source = ("photo" if src == r else
                       f"twin {names[src]}" if names[src].split(".")[0] == kind else
                       f"neighbour {names[src]}")
