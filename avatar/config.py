@@ -204,6 +204,9 @@ class HairConfig:
     max_thickness: float = 0.10  #: metres, the most the hair shell adds anywhere
     #: metres, the most the shell takes away where the photo's head is narrower than the skull
     max_shrink: float = 0.015
+    #: metres: under a shell this thick what stands out of the skull (the ears) is pressed
+    #: into the hair, under thinner hair less (0: the ears ride on the shell)
+    ear_cover: float = 0.02
 
 
 BACK_FILLS = ("completed", "projected", "mean")

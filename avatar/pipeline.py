@@ -338,7 +338,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         with clock("hair"):
             surface, hair = shelled_surface(surface, fit, model, person.mask, face, face_model,
                                             config.hair.max_thickness,
-                                            config.hair.max_shrink)
+                                            config.hair.max_shrink, config.hair.ear_cover)
 
     fusion = None
     if face is not None:

@@ -160,3 +160,44 @@ def test_fitted_skull_takes_the_face_models_head_on_the_head_only():
     skull = fitted_skull(naked, head, placed, np.array([1, 2, 3]))
     assert skull[0].tolist() == [0, 0, 0] and skull[2].tolist() == [1, 1, 1]
     assert 0 < skull[1, 0] < 1
+
+
+def test_the_skull_radius_of_a_sphere_is_its_radius_and_ignores_a_bump():
+    from avatar.stages.hair import skull_radius
+
+    v, f = _sphere()
+    r = np.linalg.norm(v, axis=1)
+    u = v / r[:, None]
+    np.testing.assert_allclose(skull_radius(u, r, u), R, atol=1e-9)
+    bumped = r + 0.02 * np.exp(-np.sum((u - [1.0, 0, 0]) ** 2, axis=1) / 0.02)  # an ear
+    assert skull_radius(u, bumped, u).max() < R + 0.008
+
+
+def _eared(height=0.025):
+    """The sphere with an ear-like bump (``height`` metres) on its +X side, at the eyes'
+    height: vertices (N, 3), faces, the bump's vertices (N,) bool."""
+    v, f = _sphere()
+    u = v / np.linalg.norm(v, axis=1)[:, None]
+    bump = np.exp(-np.sum((u - [1.0, 0, 0]) ** 2, axis=1) / 0.01)
+    return v + (height * bump)[:, None] * u, f, bump > 0.5
+
+
+def test_thick_hair_presses_the_ears_in_thin_hair_leaves_them():
+    v, f, ear = _eared()
+    head = np.ones(len(v))
+    r0 = np.linalg.norm(v, axis=1)
+    for cover, kept in ((0.02, 0.2), (0.0, 1.0)):
+        shell = hair_shell(v, v, f, head, _disc(R + 0.03), _camera(), ear_cover=cover)
+        r = np.linalg.norm(shell.vertices, axis=1)
+        top = ear & (r0 > R + 0.02)  # the ear's tip, 2-2.5 cm above the skull
+        height = r[top] - (R + shell.thickness.max())  # above the shell there
+        assert (height <= kept * (r0[top] - R) + 0.004).all()
+        n0, n1 = face_normals(v, f), face_normals(shell.vertices.astype(np.float64), f)
+        assert ((n0 * n1).sum(axis=1) > 0.0).all()  # no face turns over
+    # hair of a few millimetres presses little (the ear's outline, narrower than the disc,
+    # is the silhouette's to set in both)
+    tip = ear & (r0 > R + 0.02)
+    pressed, riding = (np.linalg.norm(hair_shell(v, v, f, head, _disc(R + 0.005), _camera(),
+                                                 ear_cover=c).vertices[tip], axis=1)
+                       for c in (0.02, 0.0))
+    assert (riding - pressed).max() < 0.004

@@ -32,8 +32,12 @@ one hair shell, decided by what the photo shows:
 
 A displacement ``T(u) u`` that depends only on the direction from ``c`` maps every ray
 ``r -> r + T(u)`` one-to-one, so the shell cannot fold the surface or make it intersect itself;
-ears and hat brims ride on it rather than stretching. On the outline (``|u_xy| = 1``) the
-thickness is the measured one, so the front silhouette still matches the photo.
+hat brims ride on it rather than stretching. Under thick hair what stands out of the skull's
+smooth radius ``s(u)`` (:func:`skull_radius`: the ears) is pressed into the shell, ``r -> r +
+T(u) - (1 - k) max(r - s(u), 0)`` with ``k`` from 1 (no hair) down to :data:`EAR_SHARE`
+(``HairConfig.ear_cover`` of hair or more): its slope in ``r`` stays positive, so each ray
+is still mapped one-to-one. On the outline (``|u_xy| = 1``) the thickness is the measured
+one, so the front silhouette still matches the photo.
 
 Frames: world metres, +Y up, the camera looking down -Z (:class:`~avatar.geometry.camera.Camera`).
 """
@@ -65,6 +69,13 @@ NAPE_FADE = (-0.75, -0.25)
 #: head skin weights over which a vertex goes from keeping its shape to taking the new head's
 #: (the face model's head reaches down to a head weight of ~0.1-0.25 on the neck)
 BLEND_WEIGHTS = (0.25, 0.9)
+#: what stands out of the skull (the ears) keeps this share of its height under hair as thick
+#: as ``ear_cover`` (:class:`~avatar.config.HairConfig`) or more
+EAR_SHARE = 0.15
+#: the skull's radius per direction from the centre: a low percentile of the head's radii in
+#: bins of this many degrees (longitude about +Y, latitude), smoothed over the bins
+SKULL_BIN_DEGREES = 10.0
+SKULL_PERCENTILE = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -184,9 +195,77 @@ def _fill_circular(x: np.ndarray, known: np.ndarray) -> np.ndarray:
     return np.interp(np.arange(n, dtype=np.float64), pos, vals)
 
 
+def _lon_lat(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit directions (N, 3) -> longitude about +Y in [0, 2 pi) and latitude in [-pi/2, pi/2]."""
+    lon = np.mod(np.arctan2(u[:, 0], u[:, 2]), 2 * np.pi)
+    lat = np.arcsin(np.clip(u[:, 1], -1.0, 1.0))
+    return lon, lat
+
+
+def skull_radius(u_head: np.ndarray, r_head: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The skull's radius from the head's centre in the directions ``u`` (N, 3): a smooth
+    function of the direction alone, below what stands out of the skull (ears).
+
+    Args:
+        u_head: (M, 3) unit directions of the head's vertices from the centre; r_head: (M,)
+            their radii (metres).
+        u: (N, 3) unit directions to read it at.
+
+    Returns:
+        (N,) metres: per bin of :data:`SKULL_BIN_DEGREES` (longitude, latitude) the
+        :data:`SKULL_PERCENTILE` percentile of the radii, empty bins filled from their
+        neighbours, smoothed over the bins, read bilinearly (longitude wraps round).
+    """
+    n_lon = int(round(360.0 / SKULL_BIN_DEGREES))
+    n_lat = int(round(180.0 / SKULL_BIN_DEGREES))
+    lon, lat = _lon_lat(u_head)
+    i = np.minimum((lon / (2 * np.pi) * n_lon).astype(np.int64), n_lon - 1)
+    j = np.minimum(((lat + np.pi / 2) / np.pi * n_lat).astype(np.int64), n_lat - 1)
+    grid = np.full((n_lat, n_lon), np.nan)
+    key = j * n_lon + i
+    order = np.argsort(key, kind="stable")
+    keys, starts = np.unique(key[order], return_index=True)
+    for k, chunk in zip(keys, np.split(r_head[order], starts[1:])):
+        grid.flat[k] = np.percentile(chunk, SKULL_PERCENTILE)
+    if np.isnan(grid).all():
+        return np.full(len(u), np.inf)
+    while np.isnan(grid).any():  # empty bins: the mean of their filled neighbours
+        known = ~np.isnan(grid)
+        vals = np.where(known, grid, 0.0)
+        total, count = np.zeros_like(vals), np.zeros_like(vals)
+        for dj, di in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            total += np.roll(np.roll(vals, dj, 0), di, 1) * _rows_ok(n_lat, dj)[:, None]
+            count += np.roll(np.roll(known, dj, 0), di, 1) * _rows_ok(n_lat, dj)[:, None]
+        grid = np.where(known | (count == 0), grid, total / np.maximum(count, 1))
+    kernel = np.array([0.25, 0.5, 0.25])
+    for axis, wrap in ((1, True), (0, False)):
+        pad = np.concatenate((np.take(grid, [-1], axis) if wrap else np.take(grid, [0], axis),
+                              grid,
+                              np.take(grid, [0], axis) if wrap else np.take(grid, [-1], axis)),
+                             axis)
+        grid = np.apply_along_axis(lambda a: np.convolve(a, kernel, "valid"), axis, pad)
+    lon, lat = _lon_lat(u)
+    x = lon / (2 * np.pi) * n_lon - 0.5
+    y = np.clip((lat + np.pi / 2) / np.pi * n_lat - 0.5, 0, n_lat - 1)
+    x0, y0 = np.floor(x).astype(np.int64), np.minimum(np.floor(y).astype(np.int64), n_lat - 2)
+    fx, fy = x - x0, y - y0
+    x0, x1 = x0 % n_lon, (x0 + 1) % n_lon
+    return ((1 - fy) * ((1 - fx) * grid[y0, x0] + fx * grid[y0, x1])
+            + fy * ((1 - fx) * grid[y0 + 1, x0] + fx * grid[y0 + 1, x1]))
+
+
+def _rows_ok(n_rows: int, shift: int) -> np.ndarray:
+    """(n_rows,) 1 where a roll of the rows by ``shift`` brought a real neighbour (latitude
+    does not wrap), 0 on the row that came round from the other pole."""
+    ok = np.ones(n_rows)
+    ok[0 if shift > 0 else -1] = 0.0
+    return ok
+
+
 def hair_shell(skull: np.ndarray, dressed: np.ndarray, faces: np.ndarray, head: np.ndarray,
                mask: np.ndarray, camera, face_weight: np.ndarray | None = None,
-               max_thickness: float = 0.10, max_shrink: float = 0.015) -> HairShell:
+               max_thickness: float = 0.10, max_shrink: float = 0.015,
+               ear_cover: float = 0.02) -> HairShell:
     """The hair shell of a fitted head (see the module docstring).
 
     Args:
@@ -203,6 +282,9 @@ def hair_shell(skull: np.ndarray, dressed: np.ndarray, faces: np.ndarray, head: 
         max_shrink: metres, the most the shell takes away where the photo's head is narrower
             than the skull (the outline; the mean thickness the back and the crown take is
             never negative).
+        ear_cover: metres: under a shell this thick or more, what stands out of the skull's
+            smooth radius (:func:`skull_radius`; the ears) is pressed into the hair down to
+            :data:`EAR_SHARE` of its height, under thinner hair proportionally less; 0: off.
 
     Returns:
         :class:`HairShell`.
@@ -272,7 +354,14 @@ def hair_shell(skull: np.ndarray, dressed: np.ndarray, faces: np.ndarray, head: 
     shell_t = (edge_on * rim + (1 - edge_on) * mean_upper) * smoothstep(u[:, 1], *NAPE_FADE)
     if face_weight is not None:
         shell_t = shell_t * (1.0 - np.clip(np.asarray(face_weight, np.float64), 0.0, 1.0))
-    target = naked + shell_t[:, None] * u
+    # Under thick hair what stands out of the skull's smooth radius (the ears) is pressed into
+    # the shell: along each ray r -> r + t - (1 - keep) max(r - skull, 0), still one-to-one.
+    pressed = np.zeros(len(r))
+    if ear_cover > 0:
+        skull_r = skull_radius(u[core], r[core], u)
+        cover = smoothstep(shell_t, 0.0, ear_cover)
+        pressed = (1.0 - EAR_SHARE) * cover * np.maximum(r - skull_r, 0.0)
+    target = naked + (shell_t - pressed)[:, None] * u
     # The head (skin weight >= BLEND_WEIGHTS[1]) takes the target, the body below
     # BLEND_WEIGHTS[0] keeps its own; between, on the neck, the change is harmonic (no ledge
     # where the face model's head or the hair ends).
@@ -298,7 +387,8 @@ def hair_shell(skull: np.ndarray, dressed: np.ndarray, faces: np.ndarray, head: 
 
 
 def shelled_surface(surface, fit, model, mask: np.ndarray, face=None, face_model=None,
-                    max_thickness: float = 0.10, max_shrink: float = 0.015):
+                    max_thickness: float = 0.10, max_shrink: float = 0.015,
+                    ear_cover: float = 0.02):
     """The hair stage on the fitted body's :class:`~avatar.records.Surface` (the body model's
     topology, before the face is fused).
 
@@ -310,7 +400,7 @@ def shelled_surface(surface, fit, model, mask: np.ndarray, face=None, face_model
         mask: (H, W) bool the person's silhouette.
         face: the :class:`~avatar.stages.face.FaceStage` or None (no face fitted).
         face_model: the :class:`~avatar.face.model.FaceModel` when ``face`` is given.
-        max_thickness, max_shrink: metres (:class:`~avatar.config.HairConfig`).
+        max_thickness, max_shrink, ear_cover: metres (:class:`~avatar.config.HairConfig`).
 
     Returns:
         (the surface with the new head, :class:`HairShell`).
@@ -328,5 +418,5 @@ def shelled_surface(surface, fit, model, mask: np.ndarray, face=None, face_model
         face_weight[body_vertex] = face.placed.region
     skull = fitted_skull(naked, head, placed, body_vertex)
     shell = hair_shell(skull, surface.vertices, surface.faces, head, mask, fit.camera,
-                       face_weight, max_thickness, max_shrink)
+                       face_weight, max_thickness, max_shrink, ear_cover)
     return replace(surface, vertices=shell.vertices), shell
