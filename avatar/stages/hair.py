@@ -223,10 +223,14 @@ def skull_radius(u_head: np.ndarray, r_head: np.ndarray, u: np.ndarray) -> np.nd
     j = np.minimum(((lat + np.pi / 2) / np.pi * n_lat).astype(np.int64), n_lat - 1)
     grid = np.full((n_lat, n_lon), np.nan)
     key = j * n_lon + i
-    order = np.argsort(key, kind="stable")
-    keys, starts = np.unique(key[order], return_index=True)
-    for k, chunk in zip(keys, np.split(r_head[order], starts[1:])):
-        grid.flat[k] = np.percentile(chunk, SKULL_PERCENTILE)
+    order = np.lexsort((r_head, key))  # by bin, then by radius
+    keys, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
+    # each bin's percentile, interpolated between its sorted radii as np.percentile does
+    at = starts + (counts - 1) * (SKULL_PERCENTILE / 100.0)
+    below = np.floor(at).astype(np.int64)
+    above = np.minimum(below + 1, starts + counts - 1)
+    sorted_r = r_head[order]
+    grid.flat[keys] = sorted_r[below] + (at - below) * (sorted_r[above] - sorted_r[below])
     if np.isnan(grid).all():
         return np.full(len(u), np.inf)
     while np.isnan(grid).any():  # empty bins: the mean of their filled neighbours
