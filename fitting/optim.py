@@ -71,7 +71,6 @@ class Adam:
                 p.addcdiv_(exp_avg, denom, value=-step_size)
 
 
-
 class ArrayAdam:
     """Adam over named numpy arrays, updated in place: :class:`Adam`'s arithmetic for fits
     whose gradients are analytic (float64; the face's landmark fit).

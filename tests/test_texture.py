@@ -305,16 +305,16 @@ def test_smoothing_on_the_surface_is_continuous_keeps_constants_and_bounds():
     bary = rng.dirichlet(np.ones(3), len(face))
     values = np.where((face < len(f) // 2)[:, None], [[200.0, 0, 0]], [[0.0, 0, 200]])
     # A constant stays itself, whatever the rounds.
-    same = smoothed_on_surface(np.full((len(face), 3), 77.0), f, face, bary, len(v), 3)
+    same = smoothed_on_surface(np.full((len(face), 3), 77.0), f, f[face], bary, len(v), 3)
     np.testing.assert_allclose(same, 77.0, atol=1e-4)
     for rounds in (0, 1, 3):
-        out = smoothed_on_surface(values, f, face, bary, len(v), rounds)
+        out = smoothed_on_surface(values, f, f[face], bary, len(v), rounds)
         assert out.min() >= -1e-4 and out.max() <= 200 + 1e-4  # an average of the inputs
         # Where two triangles meet, both give the same value: no step along the edge. Two
         # probe texels at the middle of the edge a red triangle (6: vertices 3, 4, 13) shares
         # with a blue one (9: vertices 4, 14, 13).
         probes = smoothed_on_surface(np.r_[values, [[200.0, 0, 0], [0, 0, 200.0]]], f,
-                                     np.r_[face, 6, 9],
+                                     f[np.r_[face, 6, 9]],
                                      np.r_[bary, [[0.0, 0.5, 0.5], [0.5, 0.0, 0.5]]], len(v),
                                      rounds)[-2:]
         assert 10 < probes[0, 0] < 190  # a blend of red and blue there
@@ -322,10 +322,10 @@ def test_smoothing_on_the_surface_is_continuous_keeps_constants_and_bounds():
     # More rounds spread the change over more of the strip.
     far = (v[f[face]] * bary[:, :, None]).sum(axis=1)[:, 0] < 1.5  # x: the red end
 
-    few = smoothed_on_surface(values, f, face, bary, len(v), 0)[far, 2].max()
-    many = smoothed_on_surface(values, f, face, bary, len(v), 3)[far, 2].max()
+    few = smoothed_on_surface(values, f, f[face], bary, len(v), 0)[far, 2].max()
+    many = smoothed_on_surface(values, f, f[face], bary, len(v), 3)[far, 2].max()
     assert few < 1e-6 < many
     # A vertex no texel reaches takes its neighbours' value.
-    lone = smoothed_on_surface(np.full((1, 3), 50.0), f, np.array([0]),
+    lone = smoothed_on_surface(np.full((1, 3), 50.0), f, f[[0]],
                                np.array([[1.0, 0, 0]]), len(v), 1)
     assert np.isfinite(lone).all()

@@ -36,6 +36,7 @@ import numpy as np
 
 from avatar.config import TextureConfig
 from avatar.body.rig import Skeleton
+from avatar.geometry.mesh import neighbour_average
 from avatar.geometry.raster import depth_buffer, rasterize
 from avatar.records import AvatarMesh, Surface
 
@@ -485,7 +486,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
                              (facing[:, 0], facing[:, 1]))
         fill, regions = completion_colours(points, region, names, colours, weight, in_frame)
         if config.fill_smooth > 0:
-            fill = smoothed_on_surface(fill, faces, face, bary, len(vertices), config.fill_smooth)
+            fill = smoothed_on_surface(fill, faces, corner, bary, len(vertices),
+                                       config.fill_smooth)
         if config.back_projection > 0 and on_person.any():
             # Behind the body, the garment's layout as the front shows it, blurred well past
             # any print or face (a top over trousers, a patterned skirt), mixed into the bands.
@@ -527,14 +529,15 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
                    regions=regions, seconds=time.perf_counter() - start, layers=layers)
 
 
-def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, face: np.ndarray,
+def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, corner: np.ndarray,
                         bary: np.ndarray, n_vertices: int, rounds: int) -> np.ndarray:
     """Texel values smoothed over the surface: carried to its vertices, averaged with their
     neighbours ``rounds`` times, and read back at the texels.
 
     Args:
         values: (N, C) float per texel. faces: (F, 3) int the surface's triangles.
-        face: (N,) the triangle of each texel; bary: (N, 3) its barycentric coordinates.
+        corner: (N, 3) int the vertices of each texel's triangle (``faces[face]``); bary:
+            (N, 3) its barycentric coordinates there.
         n_vertices: the surface's vertex count. rounds: neighbour averages (each takes half
             of a vertex's value from the mean of its neighbours).
 
@@ -543,21 +546,17 @@ def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, face: np.ndarray,
         one triangle meet another's. A vertex takes the mean of the texels nearest to it
         among its triangles' corners; one that no texel is nearest to, its neighbours'.
     """
-    corner = faces[face]  # (N, 3)
-    nearest = corner[np.arange(len(face)), np.argmax(bary, axis=1)]
+    nearest = corner[np.arange(len(corner)), np.argmax(bary, axis=1)]
     count = np.bincount(nearest, minlength=n_vertices).astype(np.float64)
     known = count > 0
     v = np.stack([np.bincount(nearest, values[:, c], minlength=n_vertices)
                   for c in range(values.shape[1])], axis=1) / np.maximum(count, 1)[:, None]
-    edges = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
-    edges = np.concatenate((edges, edges[:, ::-1]))
+    average = neighbour_average(faces, n_vertices)
     for _ in range(rounds):
         weight = known.astype(np.float64)
-        nb = np.stack([np.bincount(edges[:, 0], (v[:, c] * weight)[edges[:, 1]],
-                                   minlength=n_vertices) for c in range(v.shape[1])], axis=1)
-        n_nb = np.bincount(edges[:, 0], weight[edges[:, 1]], minlength=n_vertices)
-        mean = nb / np.maximum(n_nb, 1e-12)[:, None]
-        has = n_nb > 0
+        share = average @ weight  # the mean over the neighbours that have a value
+        mean = (average @ (v * weight[:, None])) / np.maximum(share, 1e-12)[:, None]
+        has = share > 0
         v = np.where((known & has)[:, None], 0.5 * v + 0.5 * mean,
                      np.where(has[:, None], mean, v))
         known = known | has
