@@ -288,7 +288,8 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
     # Unknowns, all O(1): rotation delta (rad), log-scale delta, translation (IOD), shape.
     x = {"rotation": np.zeros(3), "log_scale": np.zeros(1),
          "translation": (np.asarray(start.translation, np.float64) - centre) / iod,
-         "identity": ident0.copy(), "expression": np.clip(np.asarray(start.expression, np.float64), 0, 1),
+         "identity": ident0.copy(),
+         "expression": np.clip(np.asarray(start.expression, np.float64), 0, 1),
          "eyes": np.asarray(start.eyes, np.float64).copy()}
     pose = ["rotation", "translation"] + ([] if scale is not None else ["log_scale"])
     stages = [(pose, config.iterations_rigid),

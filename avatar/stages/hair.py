@@ -241,13 +241,11 @@ def skull_radius(u_head: np.ndarray, r_head: np.ndarray, u: np.ndarray) -> np.nd
             total += np.roll(np.roll(vals, dj, 0), di, 1) * _rows_ok(n_lat, dj)[:, None]
             count += np.roll(np.roll(known, dj, 0), di, 1) * _rows_ok(n_lat, dj)[:, None]
         grid = np.where(known | (count == 0), grid, total / np.maximum(count, 1))
-    kernel = np.array([0.25, 0.5, 0.25])
-    for axis, wrap in ((1, True), (0, False)):
-        pad = np.concatenate((np.take(grid, [-1], axis) if wrap else np.take(grid, [0], axis),
-                              grid,
-                              np.take(grid, [0], axis) if wrap else np.take(grid, [-1], axis)),
-                             axis)
-        grid = np.apply_along_axis(lambda a: np.convolve(a, kernel, "valid"), axis, pad)
+    # (1, 2, 1) / 4 along the longitude (round the head) and the latitude (the poles' rows
+    # taken again beyond them)
+    grid = 0.25 * np.roll(grid, 1, 1) + 0.5 * grid + 0.25 * np.roll(grid, -1, 1)
+    grid = (0.25 * np.vstack((grid[:1], grid[:-1])) + 0.5 * grid
+            + 0.25 * np.vstack((grid[1:], grid[-1:])))
     lon, lat = _lon_lat(u)
     x = lon / (2 * np.pi) * n_lon - 0.5
     y = np.clip((lat + np.pi / 2) / np.pi * n_lat - 0.5, 0, n_lat - 1)
