@@ -272,6 +272,22 @@ class TextureConfig:
 
 
 @dataclass(frozen=True)
+class RigConfig:
+    """Skin weights of the exported surface (:func:`avatar.body.rig.limit_tears`)."""
+
+    #: weights are relaxed along edges that a joint turned by 90 degrees could stretch past
+    #: ``1 + tear_limit + 0.71`` times their length; None: the weights as carried over
+    tear_limit: float | None = 2.0
+    tear_rounds: int = 100  #: relaxation rounds at most
+
+    def __post_init__(self):
+        if self.tear_limit is not None and not self.tear_limit > 0:
+            raise ConfigError(f"rig tear_limit {self.tear_limit!r}: give a number > 0, or none")
+        if self.tear_rounds < 0:
+            raise ConfigError(f"rig tear_rounds {self.tear_rounds!r}: give a count >= 0")
+
+
+@dataclass(frozen=True)
 class ExportConfig:
     """Output files."""
 
@@ -311,6 +327,7 @@ class BuildConfig:
     face: FaceConfig = field(default_factory=FaceConfig)
     hair: HairConfig = field(default_factory=HairConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
+    rig: RigConfig = field(default_factory=RigConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
 

@@ -357,6 +357,14 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         with clock("bust"):
             surface, bust = cut_surface(surface, bust_plane(fit, model, fit.camera))
 
+    tears = None
+    if plan.runs("skin"):
+        from avatar.stages.rig import relax_tears
+
+        with clock("skin"):
+            surface, tears = relax_tears(surface, fit.bone_transforms[:, :3, 3],
+                                         model.bone_parents, config.rig)
+
     with clock("texture"):
         skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                             transforms=fit.bone_transforms)
@@ -379,6 +387,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     report["bust"] = None if bust is None else bust.report()
     report["hair"] = None if hair is None else hair.report()
     report["body_model"] = body_model_load
+    report["skin"] = tears
     with clock("export"):
         files = encode_outputs(mesh, verification.renders, report, name, config)
     report["timings_s"] = dict(clock.timings, total=clock.total())

@@ -97,28 +97,17 @@ def test_reposing_the_skeleton_moves_the_mesh(built):
     np.testing.assert_allclose(same, glb["positions"], atol=1e-5)
 
 
-def test_reposing_ryota_stays_within_todays_stretch(built):
-    """Re-pose stretch of the sample (DESIGN.md section 8): today's figures (0.17% of edges
-    over 2x, 0.04% over 4x at the worst standard pose, worst 15x, with the surface parted
-    where the left forearm meets the waist) must not grow; the goal is in the next test."""
-    from avatar.eval.repose import glb_repose_stretch
-
-    _, out = built
-    worst = glb_repose_stretch(out / "ryota.glb")["worst"]
-    assert worst["over_2x"] < 0.0021 and worst["over_4x"] < 0.0007 and worst["max"] < 20
-
-
-@pytest.mark.xfail(strict=True, reason="0.04% of ryota's edges stretch over 4x (worst 15x: the "
-                   "inner upper arm pressed on the chest, the body model's own weights at the "
-                   "top of the shoulder; issue #12, benchmarks/body/contacts)")
 def test_reposing_ryota_meets_the_goal(built):
-    """The goal: turned at the shoulders, elbows and hips, at most 0.2% of edges stretched over
-    2x and none over 4x."""
+    """Issue #12's re-pose goal on the sample (DESIGN.md section 8): turned at the shoulders,
+    elbows and hips, at most 0.2% of edges stretched over 2x and none over 4x (the skin stage
+    relaxes the weights where a turn would tear; before it: 0.17%, 0.04% and 12x)."""
     from avatar.eval.repose import glb_repose_stretch
 
-    _, out = built
+    result, out = built
     worst = glb_repose_stretch(out / "ryota.glb")["worst"]
     assert worst["over_2x"] <= 0.002 and worst["over_4x"] == 0.0
+    skin = result.report["skin"]
+    assert skin["steep_edges_before"] > skin["steep_edges_after"] and skin["vertices_changed"] > 0
 
 
 def test_build_is_deterministic(built, tmp_path):

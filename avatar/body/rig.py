@@ -82,3 +82,211 @@ def skin(vertices_bind: np.ndarray, joints: np.ndarray, weights: np.ndarray,
     blended = (weights[..., None, None] * mats[joints]).sum(axis=1)  # (V, 4, 4)
     homo = np.concatenate((vertices_bind, np.ones((len(vertices_bind), 1))), axis=1)
     return np.einsum("vij,vj->vi", blended, homo)[:, :3]
+
+
+def subtree(parents: np.ndarray) -> np.ndarray:
+    """(J, J) bool: ``[k, b]`` is True when joint ``k`` is ``b`` or lies below it.
+
+    ``parents``: (J,) parent index per joint (-1 for a root), parents before children."""
+    parents = np.asarray(parents, np.int64)
+    below = np.eye(len(parents), dtype=bool)
+    for k in range(len(parents)):
+        if parents[k] >= 0:
+            below[k] |= below[parents[k]]
+    return below
+
+
+def subtree_sums(weights: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """(V, J) float32 ``D[:, b]``: each row's total weight on joint ``b`` and every joint
+    below it (``weights @ subtree(parents)``), summed child into parent, in the joints'
+    order: the same bits whatever BLAS and its threads do.
+
+    ``weights``: (V, J) dense; ``parents``: (J,), parents before children."""
+    d = np.array(np.asarray(weights, np.float32).T)  # (J, V): a joint's row is contiguous
+    parents = np.asarray(parents, np.int64)
+    for k in range(len(parents) - 1, -1, -1):
+        if parents[k] >= 0:
+            d[parents[k]] += d[k]
+    return d.T
+
+
+def soft_top_k(weights: np.ndarray, k: int = 4) -> np.ndarray:
+    """Dense weights cut to ``k`` influences per row, continuously.
+
+    Keeping the ``k`` largest and renormalising jumps where the k-th and (k+1)-th influences
+    swap between neighbouring vertices (one keeps 0.18 of a bone, the next 0). Subtracting the
+    (k+1)-th largest weight from every weight first makes the cut continuous: at a swap both
+    are zero. Rows with at most ``k`` influences are unchanged.
+
+    Args:
+        weights: (V, J) float, rows >= 0 summing to 1.
+
+    Returns:
+        (V, J) float32, at most ``k`` positive entries per row, rows summing to 1. A row whose
+        ``k + 1`` largest weights are all equal (nothing left after the subtraction) keeps its
+        ``k`` first largest, renormalised.
+    """
+    w = np.asarray(weights, np.float32)
+    if w.shape[1] <= k:
+        return w.copy()
+    cut = -np.partition(-w, k, axis=1)[:, k:k + 1]
+    soft = np.maximum(w - cut, 0.0)
+    total = soft.sum(axis=1, keepdims=True)
+    flat = total[:, 0] <= 1e-6
+    if flat.any():  # ties: the plain cut
+        order = np.argsort(-w[flat], axis=1, kind="stable")[:, :k]
+        hard = np.zeros_like(w[flat])
+        np.put_along_axis(hard, order, np.take_along_axis(w[flat], order, axis=1), axis=1)
+        soft[flat], total[flat] = hard, hard.sum(axis=1, keepdims=True)
+    return soft / total
+
+
+def dense_weights(joints: np.ndarray, weights: np.ndarray, n_joints: int) -> np.ndarray:
+    """(V, n_joints) float32 dense skin weights from (V, k) joint indices and weights."""
+    dense = np.zeros((len(joints), n_joints), np.float32)
+    rows = np.repeat(np.arange(len(joints)), np.shape(joints)[1])
+    np.add.at(dense, (rows, np.asarray(joints, np.int64).ravel()),
+              np.asarray(weights, np.float32).ravel())
+    return dense
+
+
+#: A turn of up to this many degrees is what :func:`tear_potential` bounds.
+TEAR_TURN_DEGREES = 90.0
+#: :func:`limit_tears` relaxes a steep edge to this fraction of the limit.
+TEAR_MARGIN = 0.9
+
+
+def tear_potential(vertices: np.ndarray, edges: np.ndarray, weights: np.ndarray,
+                   joint_positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """How far each edge can tear when one joint turns, as a multiple of its length.
+
+    Turning joint ``b`` by ``R`` about its position ``p`` moves a vertex ``x`` by
+    ``D_b(x) (R - I)(x - p)``, ``D_b`` the vertex's total weight on ``b`` and the joints
+    below it. An edge ``(x, y)`` becomes ``((1 - D_b(y)) I + D_b(y) R)(x - y)
+    + (D_b(x) - D_b(y)) (R - I)(x - p)``: the first part is no longer than the edge, and
+    ``|R - I| <= 2 sin(theta / 2)``. So the edge's posed length over its rest length is at
+    most ``1 + potential + |R - I| |D_b(x) - D_b(y)| / 2``, with
+
+        potential = max_b |D_b(x) - D_b(y)| |m - p_b| |R - I| / |x - y|
+
+    (``m`` the edge's midpoint, ``theta`` = :data:`TEAR_TURN_DEGREES`), whatever joint turns
+    that far about whatever axis.
+
+    Args:
+        vertices: (V, 3) metres, the bind pose; edges: (E, 2) int.
+        weights: (V, J) dense skin weights.
+        joint_positions: (J, 3) metres, the joints in the bind pose (same frame).
+        parents: (J,) parent per joint (-1 for a root), parents before children.
+
+    Returns:
+        (E,) float potential (0 for an edge whose ends share every ``D_b``).
+    """
+    lever = _tear_levers(vertices, edges, joint_positions)
+    return _tear_potential(subtree_sums(weights, parents), edges, lever)
+
+
+def _tear_levers(vertices, edges, joint_positions) -> np.ndarray:
+    """(E, J) float32 ``|m - p_b| |R - I| / |x - y|`` of :func:`tear_potential`."""
+    v = np.asarray(vertices, np.float64)
+    a, b = edges[:, 0], edges[:, 1]
+    length = np.maximum(np.linalg.norm(v[a] - v[b], axis=1), 1e-9)
+    mid = (0.5 * (v[a] + v[b])).astype(np.float32)
+    p = np.asarray(joint_positions, np.float32)
+    # Coordinate by coordinate (no BLAS product, whose bits depend on its threads).
+    lever = np.square(mid[:, None, 0] - p[None, :, 0])
+    for c in (1, 2):
+        lever += np.square(mid[:, None, c] - p[None, :, c])
+    np.sqrt(lever, out=lever)
+    turn = 2.0 * np.sin(np.radians(TEAR_TURN_DEGREES) / 2)
+    lever *= (turn / length).astype(np.float32)[:, None]
+    return lever
+
+
+def _tear_potential(subtree_weights, edges, lever) -> np.ndarray:
+    """(E,) :func:`tear_potential` from the vertices' (V, J) ``D_b`` and the edges' levers."""
+    diff = np.abs(subtree_weights[edges[:, 0]] - subtree_weights[edges[:, 1]])
+    return (diff * lever).max(axis=1)
+
+
+def limit_tears(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
+                weights: np.ndarray, joint_positions: np.ndarray, parents: np.ndarray,
+                limit: float = 2.0, max_rounds: int = 200, k: int = 4):
+    """Skin weights smoothed where turning a joint would tear the surface.
+
+    Where the weights change abruptly between neighbouring vertices (a surface edge whose
+    ends map to two sides of a crease of the body, the top of a shoulder, a cut to ``k``
+    influences), turning a joint stretches that edge many times its length: a viewer shows a
+    spike or a web. Edges whose :func:`tear_potential` exceeds ``limit`` are relaxed (each
+    end moves halfway towards the mean of its steep neighbours; weights stay convex), and
+    changed rows are cut to ``k`` influences by :func:`soft_top_k`, until no edge exceeds
+    the limit or ``max_rounds`` pass. Edges below the limit are never touched, so a surface
+    with smooth weights is returned as it was.
+
+    With ``limit`` 2, a joint turned by up to :data:`TEAR_TURN_DEGREES` stretches no edge
+    past 3.71 times its length (:func:`tear_potential`).
+
+    Args:
+        vertices: (V, 3) metres, faces: (F, 3): the surface in its bind pose.
+        joints: (V, k) int, weights: (V, k) float: its skinning.
+        joint_positions: (J, 3) metres (same frame); parents: (J,) parent per joint.
+        limit: the largest potential kept. max_rounds: relaxation rounds at most.
+
+    Returns:
+        joints (V, k) uint16, weights (V, k) float32 (rows summing to 1), and a report:
+        ``steep_edges_before``, ``steep_edges_after``, ``vertices_changed``, ``rounds``,
+        ``max_potential_before``, ``max_potential_after``.
+    """
+    import scipy.sparse
+
+    from avatar.geometry.mesh import unique_edges
+
+    n_joints = len(parents)
+    edges = unique_edges(faces)
+    incident = scipy.sparse.csr_matrix(  # (V, E): the edges at each vertex
+        (np.ones(2 * len(edges), bool), (edges.T.ravel(), np.tile(np.arange(len(edges)), 2))),
+        shape=(len(vertices), len(edges)))
+    lever = _tear_levers(vertices, edges, joint_positions)
+    w = dense_weights(joints, weights, n_joints)
+    changed = np.zeros(len(w), bool)
+    d = subtree_sums(w, parents)
+    pot = _tear_potential(d, edges, lever)
+    report = {"limit": float(limit), "steep_edges_before": int((pot > limit).sum()),
+              "max_potential_before": float(pot.max(initial=0.0))}
+    rounds = 0
+    watch = np.flatnonzero(pot > limit)
+    while rounds < max_rounds:
+        pot = _tear_potential(d, edges[watch], lever[watch])
+        steep, pot = watch[pot > limit], pot[pot > limit]
+        if not len(steep):
+            # Relaxing moves only the ends of steep edges; every edge is checked before
+            # stopping.
+            pot = _tear_potential(d, edges, lever)
+            steep, pot = np.flatnonzero(pot > limit), pot[pot > limit]
+            if not len(steep):
+                break
+        # Each end moves towards the other by the share that brings the edge just under
+        # the limit (TEAR_MARGIN below it), no further: the gradient is spread over as few
+        # edges as it needs. Ends of several steep edges take the mean of their moves.
+        share = (0.5 * (1.0 - TEAR_MARGIN * limit / pot)).astype(np.float32)[:, None]
+        ends = edges[steep].T.ravel()  # (2S,) the a ends, then the b ends
+        moved, row = np.unique(ends, return_inverse=True)
+        step = share * (w[edges[steep, 1]] - w[edges[steep, 0]])
+        gather = scipy.sparse.csr_matrix(
+            (np.ones(len(ends), np.float32), (row, np.arange(len(ends)))),
+            shape=(len(moved), len(ends)))
+        count = np.asarray(gather.sum(axis=1), np.float32)
+        w[moved] = soft_top_k(w[moved] + gather @ np.concatenate((step, -step)) / count, k)
+        d[moved] = subtree_sums(w[moved], parents)
+        changed[moved] = True
+        # The next round looks at the edges touching what moved.
+        watch = np.unique(incident[moved].indices)
+        rounds += 1
+    pot = _tear_potential(d, edges, lever)
+    report.update(steep_edges_after=int((pot > limit).sum()),
+                  max_potential_after=float(pot.max(initial=0.0)),
+                  vertices_changed=int(changed.sum()), rounds=rounds)
+    order = np.argsort(-w, axis=1, kind="stable")[:, :k]
+    j, out = top_k_weights(order, np.take_along_axis(w, order, axis=1), k)
+    keep = ~changed  # rows not relaxed come back bit for bit
+    j[keep], out[keep] = np.asarray(joints)[keep], np.asarray(weights, np.float32)[keep]
+    return j, out, report

@@ -181,6 +181,12 @@ def plan_scene(person: Person, image_size: tuple[int, int], config: PlanConfig =
         skull = "the face model's skull" if face_why is None else "the body's skull"
         stages.append(Stage("hair", True, f"the fitted body's head: {skull} and a hair shell "
                             "from the silhouette"))
+    if "skin" in disabled:
+        stages.append(Stage("skin", False, "switched off in the configuration "
+                            "(rig.tear_limit none): the weights as carried over"))
+    else:
+        stages.append(Stage("skin", True, "skin weights relaxed where a joint turned 90 "
+                            "degrees would tear the surface"))
     for name in ("texture", "export", "verify"):
         stages.append(Stage(name, True, "always"))
     return ScenePlan(framing=framing, view=view, face_visible=face_visible,
@@ -215,6 +221,8 @@ def disabled_stages(config: BuildConfig) -> frozenset[str]:
         out.add("face_detail")
     if not config.hair.enabled:
         out.add("hair")
+    if config.rig.tear_limit is None:
+        out.add("skin")
     return frozenset(out)
 
 
