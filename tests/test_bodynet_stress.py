@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 import pytest
 
+from avatar.body.rig import limit_tears
 from avatar.geometry.mesh import mesh_checks
 from avatar.stages.bodynet import (BodyNetworkError, available_networks, load_body_network,
-                                   parted_surface, reconstruct_body)
+                                   parted_surface, reconstruct_body, transfer_skin_weights)
 from avatar.config import BodyNetConfig
 from avatar.geometry.camera import Camera
 from avatar.geometry.grid import is_clean
@@ -81,6 +82,18 @@ def test_body_network_on_200_random_inputs(body_model):
             checks = mesh_checks(pv, pf)
             assert checks["watertight"] and checks["components"] == 1, (seed, name, parted)
             assert len(closest[0]) == len(pv) and len(caps) == parted["caps"]
+            # skinned and relaxed where a turn would tear: valid weights, fewer steep edges
+            joints, weights = transfer_skin_weights(
+                pv, pf, person.body_vertices, person.body_faces, body_model.skin_indices,
+                body_model.skin_weights, body_model.num_bones, closest=closest)
+            joints, weights, tears = limit_tears(
+                pv, pf, joints, weights, person.bone_transforms[:, :3, 3],
+                body_model.bone_parents)
+            assert np.isfinite(weights).all() and (weights >= 0).all(), (seed, name)
+            np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+            assert (joints < body_model.num_bones).all()
+            assert tears["steep_edges_after"] <= tears["steep_edges_before"], (seed, name, tears)
+            assert np.isfinite(tears["max_potential_after"]), (seed, name, tears)
             outcomes[f"{name}: parted"] += parted["caps"] > 0
             outcomes[f"{name}: ok"] += 1
     print(dict(outcomes))
