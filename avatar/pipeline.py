@@ -359,7 +359,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
 
     tears = None
     if plan.runs("skin"):
-        from avatar.stages.rig import relax_tears
+        from avatar.stages.skin import relax_tears
 
         with clock("skin"):
             surface, tears = relax_tears(surface, fit.bone_transforms[:, :3, 3],

@@ -1,12 +1,12 @@
-"""Tests of the skin weights' tear limit (avatar.body.rig: subtree, soft_top_k, tear_potential,
-limit_tears) and the skin stage."""
+"""Tests of the skin weights' tear limit (avatar.body.rig: subtree_sums, soft_top_k,
+tear_potential, limit_tears)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from avatar.body.rig import (TEAR_TURN_DEGREES, dense_weights, limit_tears, soft_top_k, subtree,
+from avatar.body.rig import (TEAR_TURN_DEGREES, dense_weights, limit_tears, soft_top_k,
                              subtree_sums, tear_potential, top_k_weights)
 from avatar.eval.repose import axis_angle, descendants, edge_stretch, posed_vertices
 from avatar.geometry.mesh import unique_edges
@@ -56,20 +56,18 @@ def _stepped_weights(v: np.ndarray, width: float = 0.0):
     return top_k_weights(order, np.take_along_axis(dense, order, axis=1), 4)
 
 
-def test_subtree_matches_descendants():
-    rng = np.random.default_rng(0)
-    parents = np.array([-1] + [int(rng.integers(0, k)) for k in range(1, 30)])
-    below = subtree(parents)
-    for b in range(len(parents)):
-        np.testing.assert_array_equal(below[:, b], descendants(parents, b))
+def _below(parents) -> np.ndarray:
+    """(J, J) float32 ``[k, b]``: 1 where joint ``k`` is ``b`` or below it (the re-pose
+    evaluation's :func:`descendants`, a walk up the hierarchy per joint)."""
+    return np.stack([descendants(parents, b) for b in range(len(parents))],
+                    axis=1).astype(np.float32)
 
 
 def test_subtree_sums_match_the_product():
     rng = np.random.default_rng(3)
     parents = np.array([-1] + [int(rng.integers(0, k)) for k in range(1, 40)])
     w = rng.dirichlet(np.ones(40), size=50).astype(np.float32)
-    np.testing.assert_allclose(subtree_sums(w, parents), w @ subtree(parents).astype(np.float32),
-                               atol=1e-6)
+    np.testing.assert_allclose(subtree_sums(w, parents), w @ _below(parents), atol=1e-6)
 
 
 def test_soft_top_k_is_a_continuous_cut():
@@ -103,7 +101,7 @@ def test_tear_potential_bounds_every_turn(width):
     edges = unique_edges(f)
     dense = dense_weights(joints, weights, 3)
     pot = tear_potential(v, edges, dense, JOINTS_AT, PARENTS)
-    d = dense @ subtree(PARENTS).astype(np.float32)
+    d = dense @ _below(PARENTS)
     jump = np.abs(d[edges[:, 0]] - d[edges[:, 1]]).max(axis=1)
     rng = np.random.default_rng(2)
     for _ in range(12):

@@ -84,22 +84,10 @@ def skin(vertices_bind: np.ndarray, joints: np.ndarray, weights: np.ndarray,
     return np.einsum("vij,vj->vi", blended, homo)[:, :3]
 
 
-def subtree(parents: np.ndarray) -> np.ndarray:
-    """(J, J) bool: ``[k, b]`` is True when joint ``k`` is ``b`` or lies below it.
-
-    ``parents``: (J,) parent index per joint (-1 for a root), parents before children."""
-    parents = np.asarray(parents, np.int64)
-    below = np.eye(len(parents), dtype=bool)
-    for k in range(len(parents)):
-        if parents[k] >= 0:
-            below[k] |= below[parents[k]]
-    return below
-
-
 def subtree_sums(weights: np.ndarray, parents: np.ndarray) -> np.ndarray:
     """(V, J) float32 ``D[:, b]``: each row's total weight on joint ``b`` and every joint
-    below it (``weights @ subtree(parents)``), summed child into parent, in the joints'
-    order: the same bits whatever BLAS and its threads do.
+    below it, summed child into parent in the joints' order (no BLAS product: the same bits
+    whatever BLAS and its threads do).
 
     ``weights``: (V, J) dense; ``parents``: (J,), parents before children."""
     d = np.array(np.asarray(weights, np.float32).T)  # (J, V): a joint's row is contiguous
@@ -210,14 +198,15 @@ def _tear_potential(subtree_weights, edges, lever) -> np.ndarray:
 
 def limit_tears(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
                 weights: np.ndarray, joint_positions: np.ndarray, parents: np.ndarray,
-                limit: float = 2.0, max_rounds: int = 200, k: int = 4):
+                limit: float = 2.0, max_rounds: int = 100, k: int = 4):
     """Skin weights smoothed where turning a joint would tear the surface.
 
     Where the weights change abruptly between neighbouring vertices (a surface edge whose
     ends map to two sides of a crease of the body, the top of a shoulder, a cut to ``k``
     influences), turning a joint stretches that edge many times its length: a viewer shows a
     spike or a web. Edges whose :func:`tear_potential` exceeds ``limit`` are relaxed (each
-    end moves halfway towards the mean of its steep neighbours; weights stay convex), and
+    end moves towards the other by the share that brings the edge to :data:`TEAR_MARGIN` of
+    the limit, the mean of those moves where it ends several; weights stay convex), and
     changed rows are cut to ``k`` influences by :func:`soft_top_k`, until no edge exceeds
     the limit or ``max_rounds`` pass. Edges below the limit are never touched, so a surface
     with smooth weights is returned as it was.
@@ -249,20 +238,22 @@ def limit_tears(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
     w = dense_weights(joints, weights, n_joints)
     changed = np.zeros(len(w), bool)
     d = subtree_sums(w, parents)
-    pot = _tear_potential(d, edges, lever)
-    report = {"limit": float(limit), "steep_edges_before": int((pot > limit).sum()),
-              "max_potential_before": float(pot.max(initial=0.0))}
+    full = _tear_potential(d, edges, lever)  # every edge's potential, while it is current
+    report = {"limit": float(limit), "steep_edges_before": int((full > limit).sum()),
+              "max_potential_before": float(full.max(initial=0.0))}
     rounds = 0
-    watch = np.flatnonzero(pot > limit)
-    while rounds < max_rounds:
+    watch = np.flatnonzero(full > limit)
+    converged = not len(watch)
+    while rounds < max_rounds and not converged:
         pot = _tear_potential(d, edges[watch], lever[watch])
         steep, pot = watch[pot > limit], pot[pot > limit]
         if not len(steep):
             # Relaxing moves only the ends of steep edges; every edge is checked before
             # stopping.
-            pot = _tear_potential(d, edges, lever)
-            steep, pot = np.flatnonzero(pot > limit), pot[pot > limit]
+            full = _tear_potential(d, edges, lever)
+            steep, pot = np.flatnonzero(full > limit), full[full > limit]
             if not len(steep):
+                converged = True
                 break
         # Each end moves towards the other by the share that brings the edge just under
         # the limit (TEAR_MARGIN below it), no further: the gradient is spread over as few
@@ -281,9 +272,10 @@ def limit_tears(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
         # The next round looks at the edges touching what moved.
         watch = np.unique(incident[moved].indices)
         rounds += 1
-    pot = _tear_potential(d, edges, lever)
-    report.update(steep_edges_after=int((pot > limit).sum()),
-                  max_potential_after=float(pot.max(initial=0.0)),
+    if not converged:
+        full = _tear_potential(d, edges, lever)
+    report.update(steep_edges_after=int((full > limit).sum()),
+                  max_potential_after=float(full.max(initial=0.0)),
                   vertices_changed=int(changed.sum()), rounds=rounds)
     order = np.argsort(-w, axis=1, kind="stable")[:, :k]
     j, out = top_k_weights(order, np.take_along_axis(w, order, axis=1), k)

@@ -997,14 +997,10 @@ def transfer_skin_weights(vertices: np.ndarray, faces: np.ndarray, body_vertices
     Returns:
         joints (V, k) uint16 indices, weights (V, k) float32 summing to 1.
     """
-    from avatar.body.rig import top_k_weights
+    from avatar.body.rig import dense_weights, top_k_weights
     from avatar.geometry.mesh import neighbour_average
 
-    nb = len(body_vertices)
-    dense = np.zeros((nb, n_joints), np.float32)
-    rows = np.repeat(np.arange(nb), skin_indices.shape[1])
-    np.add.at(dense, (rows, skin_indices.ravel().astype(np.int64)),
-              skin_weights.ravel().astype(np.float32))
+    dense = dense_weights(skin_indices, skin_weights, n_joints)
     face, bary, distance = (_closest(vertices, body_vertices, body_faces, with_distance=True)
                             if closest is None else closest)
     corners = np.asarray(body_faces)[face]

@@ -450,9 +450,7 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     layout = _cached_layout(uv, face_uv, size)
     texel, face, bary = layout.texel, layout.face, layout.bary
     corner = faces[face]  # (N, 3): per texel, not per face (a third of the bake's time)
-    points = vertices[corner[:, 0]] * bary[:, :1]
-    for j in (1, 2):
-        points += vertices[corner[:, j]] * bary[:, j:j + 1]
+    points = at_texels(vertices, corner, bary)
     tri = vertices[faces]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal_z = (cross[:, 2] / (np.linalg.norm(cross, axis=1) + 1e-12))[face]
@@ -560,11 +558,15 @@ def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, corner: np.ndarra
         v = np.where((known & has)[:, None], 0.5 * v + 0.5 * mean,
                      np.where(has[:, None], mean, v))
         known = known | has
-    v = v.astype(np.float32)
-    b = bary.astype(np.float32)
-    out = b[:, :1] * v[corner[:, 0]]
+    return at_texels(v.astype(np.float32), corner, bary.astype(np.float32))
+
+
+def at_texels(values: np.ndarray, corner: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Per-vertex ``values`` (V, C) read at texels: (N, C), the barycentric blend ``bary``
+    (N, 3) of each texel's triangle corners ``corner`` (N, 3), as three vertex gathers."""
+    out = values[corner[:, 0]] * bary[:, :1]
     for j in (1, 2):
-        out += b[:, j:j + 1] * v[corner[:, j]]
+        out += values[corner[:, j]] * bary[:, j:j + 1]
     return out
 
 
