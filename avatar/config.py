@@ -157,6 +157,10 @@ class BodyNetConfig:
     #: ... or than this, for an edge whose ends lie on two limbs (an upper arm pressed on the
     #: chest below the armpit: 3-7 cm round it along the body); joints keep their few cm
     contact_across_m: float = 0.05
+    #: after the parting, cut every handle of the surface (a tunnel through a coat's hem, a
+    #: ring the contacts did not part) whose shortest loop is under this many metres, so the
+    #: avatar is a sphere (:mod:`avatar.geometry.topology`); None keeps the handles
+    handle_max_m: float | None = 0.5
     max_faces: int = 30_000  #: simplify the surface to about this many faces
     threads: int = 2  #: onnxruntime threads
 

@@ -35,6 +35,7 @@ def test_outputs_and_report(built):
     report = json.loads((out / "ryota.report.json").read_text())
     assert report["plan"]["framing"] == "full_body"
     assert report["mesh"]["watertight"] and report["mesh"]["components"] == 1
+    assert report["mesh"]["genus"] == 0  # no tunnel through the person
     assert report["mesh"]["volume_m3"] > 0  # outward normals
     assert report["verify"]["silhouette_iou"] > 0.85
     assert report["verify"]["keypoints"]["median_px"] < 10

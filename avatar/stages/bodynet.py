@@ -674,6 +674,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                                   sideways=float(config.smooth_sideways))
         seconds["smooth"] = time.perf_counter() - t
     v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
+    from avatar.geometry.topology import split_pinched_vertices
+
+    v, faces, _ = split_pinched_vertices(v, faces)  # a vertex where two sheets touch, one each
     if config.surface_smooth_iterations > 0:
         from avatar.geometry.mesh import taubin_smooth
 
@@ -874,11 +877,12 @@ def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model,
 
 def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
                    body_faces: np.ndarray, limb_groups: np.ndarray, config):
-    """The surface parted where two body parts touch, ready for :func:`transfer_skin_weights`
-    (:func:`avatar.geometry.contact.part_at_contacts`; surface vertices more than
-    ``config.contact_near_m`` from the body take part in no contact; edges spanning more than
-    ``config.contact_span_m`` of body, or ``config.contact_across_m`` between two limbs, are
-    contacts).
+    """The surface parted where two body parts touch and its handles cut, ready for
+    :func:`transfer_skin_weights` (:func:`avatar.geometry.contact.part_at_contacts`; surface
+    vertices more than ``config.contact_near_m`` from the body take part in no contact; edges
+    spanning more than ``config.contact_span_m`` of body, or ``config.contact_across_m``
+    between two limbs, are contacts; then :func:`avatar.geometry.topology.remove_handles` with
+    ``config.handle_max_m``, its report under ``handles``).
 
     Args:
         vertices: (V, 3) float32 world metres, faces: (F, 3) int64: a closed surface.
@@ -897,25 +901,41 @@ def parted_surface(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.nd
 
     closest = _closest(vertices, body_vertices, body_faces, with_distance=True)
     report = {"enabled": bool(config.part_contacts)}
-    if not config.part_contacts:
-        return vertices, faces, closest, [], report
-    face, bary, distance = closest
-    nearest = np.asarray(body_faces)[face, bary.argmax(axis=1)]
-    parting, found = part_at_contacts(
-        vertices, faces, np.where(distance < config.contact_near_m, nearest, -1), body_vertices,
-        body_faces, groups=np.asarray(limb_groups)[nearest], bound=config.contact_span_m,
-        across=config.contact_across_m)
-    report.update(found)
-    if parting is None:
-        return vertices, faces, closest, [], report
-    out_v = parting.vertices.astype(np.float32)
+    caps: list = []
+    if config.part_contacts:
+        face, bary, distance = closest
+        nearest = np.asarray(body_faces)[face, bary.argmax(axis=1)]
+        parting, found = part_at_contacts(
+            vertices, faces, np.where(distance < config.contact_near_m, nearest, -1),
+            body_vertices, body_faces, groups=np.asarray(limb_groups)[nearest],
+            bound=config.contact_span_m, across=config.contact_across_m)
+        report.update(found)
+        if parting is not None:
+            vertices, faces, closest, caps = _parted(parting, closest, caps)
+    if config.handle_max_m is not None:
+        from avatar.geometry.topology import remove_handles
+
+        parting, report["handles"] = remove_handles(vertices, faces, config.handle_max_m)
+        if parting is not None:
+            vertices, faces, closest, caps = _parted(parting, closest, caps)
+    return vertices, faces, closest, caps, report
+
+
+def _parted(parting, closest, caps):
+    """A :class:`~avatar.geometry.contact.Parting`'s (vertices float32, faces, closest body
+    points carried to its vertices, caps as (loop, centre)): its own caps after the earlier
+    ``caps`` it kept whole (their loops and centres renumbered)."""
     kept = len(parting.kept)
+    where = np.full(len(closest[0]), -1, np.int64)
+    where[parting.kept] = np.arange(kept)
+    earlier = [(where[loop], int(where[centre])) for loop, centre in caps
+               if (where[loop] >= 0).all() and where[centre] >= 0]
     # A cap's centre takes its loop's weights (cap_weights): its closest body point is its
     # loop's first vertex's, a placeholder.
     source = np.concatenate((parting.kept, parting.kept[[loop[0] for loop in parting.caps]]))
     closest = tuple(c[source] for c in closest)
-    caps = [(loop, kept + i) for i, loop in enumerate(parting.caps)]
-    return out_v, parting.faces, closest, caps, report
+    caps = earlier + [(loop, kept + i) for i, loop in enumerate(parting.caps)]
+    return parting.vertices.astype(np.float32), parting.faces, closest, caps
 
 
 def cap_weights(joints: np.ndarray, weights: np.ndarray, caps: list, n_joints: int,

@@ -1,6 +1,7 @@
 """The verify stage: the avatar checked and seen as a user sees it.
 
-Mesh invariants (:func:`avatar.geometry.mesh.mesh_checks`: closed, edge-manifold, finite) and
+Mesh invariants (:func:`avatar.geometry.mesh.mesh_checks`: closed, edge-manifold, finite; and
+the genus, :func:`avatar.geometry.topology.genus`: 0 for a person without tunnels) and
 the silhouette agreement of the avatar seen through the photo's camera with the person's mask;
 at render level "all" also pyrender renders of the textured and shaded avatar (front through the
 photo's camera, side, back; with a face, the head from the front, at 3/4 and in profile).
@@ -16,6 +17,7 @@ import numpy as np
 from avatar.config import RenderConfig
 from avatar.errors import MeshError
 from avatar.geometry.mesh import mesh_checks
+from avatar.geometry.topology import genus
 from avatar.records import AvatarMesh
 
 
@@ -30,7 +32,8 @@ class Verification:
     """What the verify stage found.
 
     Attributes:
-        checks: :func:`~avatar.geometry.mesh.mesh_checks` of the avatar.
+        checks: :func:`~avatar.geometry.mesh.mesh_checks` of the avatar, and ``genus``
+            (:func:`~avatar.geometry.topology.genus`; handles summed over components).
         renders: name -> (H, W, 3) uint8 image (empty when renders are off).
         silhouette_iou: of the front render against the person's mask, or None (no renders).
     """
@@ -60,6 +63,7 @@ def verify(mesh: AvatarMesh, camera, rgb: np.ndarray, mask: np.ndarray, placed_f
     checks = mesh_checks(mesh.vertices, mesh.faces)
     if not (checks["finite"] and checks["watertight"] and checks["faces"] > 0):
         raise MeshError(f"the avatar mesh failed its checks ({checks}); nothing was written")
+    checks["genus"] = genus(mesh.faces)
     if not config.enabled:
         return Verification(checks=checks)
     if config.level == "check":
