@@ -239,6 +239,16 @@ class TextureConfig:
     #: pixels with a Gaussian of this share of the person's height (0: the region's
     #: completion instead)
     local_blur: float = 0.01
+    #: ... only where the surface turns away from the camera by at most this much more than
+    #: the facing ramp's low end (normal components), fading to the completion beyond: farther
+    #: round, the surface's texels all project onto the few pixels at the silhouette's edge and
+    #: the blurred colour runs across them in streaks (the side of a face). None: everywhere
+    #: visible
+    local_reach: float | None = 0.1
+    #: the facing ramps read the surface normal interpolated across each face from its
+    #: vertices' (smooth, the ramp's edge follows the surface) rather than the face's own
+    #: (the edge a staircase of triangles)
+    smooth_normals: bool = True
     #: behind the body, this share of the completion is the photo's colour at the texel's
     #: projection, blurred with a Gaussian of ``back_blur`` x the person's height (the front's
     #: garment layout without its prints); 0: the bands alone
@@ -270,6 +280,9 @@ class TextureConfig:
         if not 0.0 <= self.local_blur < 0.5:
             raise ConfigError(f"texture local_blur {self.local_blur!r}: give a share of the "
                               "person's height in [0, 0.5)")
+        if self.local_reach is not None and not 0.0 < self.local_reach <= 2.0:
+            raise ConfigError(f"texture local_reach {self.local_reach!r}: give a normal "
+                              "component in (0, 2], or none")
         if not 0.0 < self.edge_fraction < 0.5:
             raise ConfigError(f"texture edge_fraction {self.edge_fraction!r}: give a share of "
                               "the person's height in (0, 0.5)")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -329,3 +330,35 @@ def test_smoothing_on_the_surface_is_continuous_keeps_constants_and_bounds():
     lone = smoothed_on_surface(np.full((1, 3), 50.0), f, f[[0]],
                                np.array([[1.0, 0, 0]]), len(v), 1)
     assert np.isfinite(lone).all()
+
+
+def test_local_colour_stops_short_of_grazing_surface(sphere_scene):
+    """Texels seen at a grazing angle take the completion, not the blurred photo at the
+    silhouette's edge, beyond ``local_reach`` below the facing ramp (the streaks across the
+    side of a face); with ``local_reach=None`` the edge's colour runs onto them."""
+    v, f, uv, face_uv, cam, _, _ = sphere_scene
+    rgb, mask = _photo(cam, v, logo=False)
+    edge = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+    rgb[mask & (edge < 6)] = RED  # a red rim round the silhouette
+    part = np.zeros(len(f), np.int64)
+    fills = {}
+    for reach in (0.1, None):
+        config = TextureConfig(size=256, facing=(0.4, 0.6), local_reach=reach)
+        tex = bake_texture(rgb, mask, v, f, uv, face_uv, part, cam, part_labels=("spine01",),
+                           config=config, parts=True)
+        fills[reach] = tex.layers
+    layers = fills[0.1]
+    covered = layers["covered"][..., 0] > 0
+    points = layers["points"][covered]
+    nz = (points[:, 2] - 0.0) / 0.5  # the sphere's outward normal's z
+    grazing = (nz > 0.05) & (nz < 0.25)
+    bounded, unbounded = fills[0.1]["fill"][covered][grazing], fills[None]["fill"][covered][grazing]
+    assert grazing.sum() > 100
+    assert np.abs(bounded - GREEN).max(axis=1).mean() < 30  # the completion: the garment
+    assert np.abs(unbounded - GREEN).max(axis=1).mean() > 60  # the rim's red ran onto them
+
+
+def test_texture_config_rejects_a_bad_local_reach():
+    with pytest.raises(ConfigError, match=r"texture local_reach 0.0: give a normal component "
+                                          r"in \(0, 2\], or none"):
+        TextureConfig(local_reach=0.0)

@@ -36,7 +36,7 @@ import numpy as np
 
 from avatar.config import TextureConfig
 from avatar.body.rig import Skeleton
-from avatar.geometry.mesh import neighbour_average
+from avatar.geometry.mesh import neighbour_average, vertex_normals
 from avatar.geometry.raster import depth_buffer, rasterize
 from avatar.records import AvatarMesh, Surface
 
@@ -451,9 +451,13 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     texel, face, bary = layout.texel, layout.face, layout.bary
     corner = faces[face]  # (N, 3): per texel, not per face (a third of the bake's time)
     points = at_texels(vertices, corner, bary)
-    tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normal_z = (cross[:, 2] / (np.linalg.norm(cross, axis=1) + 1e-12))[face]
+    if config.smooth_normals and config.back_fill == "completed":
+        normal = at_texels(vertex_normals(vertices, faces), corner, bary)
+        normal_z = normal[:, 2] / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
+    else:
+        tri = vertices[faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal_z = (cross[:, 2] / (np.linalg.norm(cross, axis=1) + 1e-12))[face]
 
     proj = camera.project(points)
     vproj = camera.project(vertices)
@@ -499,7 +503,11 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             # averaged over the person's pixels round the texel's (no background, no
             # one-pixel streak), where the texel is visible; the region's completion behind.
             near = _blurred_at(rgb, mask, config.local_blur * person_px, proj, on_person)
-            fill = vis[:, None] * near + (1.0 - vis[:, None]) * fill
+            local = vis
+            if config.local_reach is not None:
+                local = vis * _smoothstep(normal_z, facing[:, 0] - config.local_reach,
+                                          facing[:, 0])
+            fill = local[:, None] * near + (1.0 - local[:, None]) * fill
         if parts:
             layers = {"photo": colours, "weight": weight[:, None], "fill": fill,
                       "covered": np.ones((len(texel), 1), np.float32), "points": points}
