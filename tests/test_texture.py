@@ -362,3 +362,15 @@ def test_texture_config_rejects_a_bad_local_reach():
     with pytest.raises(ConfigError, match=r"texture local_reach 0.0: give a normal component "
                                           r"in \(0, 2\], or none"):
         TextureConfig(local_reach=0.0)
+
+
+def test_dominant_colour_is_the_mode_not_the_mean():
+    from avatar.stages.texture import dominant_colour
+
+    navy, gold, white = [20, 24, 60], [200, 170, 60], [250, 250, 250]
+    colours = np.array([navy] * 70 + [gold] * 20 + [white] * 10, np.float32)
+    colours += np.random.default_rng(0).normal(0, 4, colours.shape).astype(np.float32)
+    got = dominant_colour(colours)
+    assert np.abs(got - navy).max() < 4  # the cap's colour
+    assert np.abs(colours.mean(axis=0) - navy).max() > 50  # the mean: a grey of none of them
+    np.testing.assert_array_equal(dominant_colour(colours), got)

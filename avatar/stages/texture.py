@@ -407,9 +407,26 @@ def _hair_share(p: np.ndarray) -> np.ndarray:
     return np.maximum(_smoothstep(height, 0.55, 0.8), _smoothstep(behind, -0.1, 0.4))
 
 
+def dominant_colour(colours: np.ndarray, radius: float = 40.0, rounds: int = 5) -> np.ndarray:
+    """The colour most of ``colours`` (N, 3) sRGB 0..255 share, (3,) float32: the mean of
+    those within ``radius`` of the fullest cell of a 32-level colour histogram, moved to the
+    mean of those within ``radius`` of it ``rounds`` times (a mode, where the mean of a navy
+    cap with a gold badge and a white highlight is a grey no part of it has)."""
+    c = np.asarray(colours, np.float32)
+    cell = np.clip(c // 32, 0, 7).astype(np.int64)
+    key = (cell[:, 0] * 8 + cell[:, 1]) * 8 + cell[:, 2]
+    counts = np.bincount(key, minlength=512)
+    centre = c[key == counts.argmax()].mean(axis=0)
+    for _ in range(rounds):
+        near = np.linalg.norm(c - centre, axis=1) <= radius
+        centre = c[near].mean(axis=0)
+    return centre.astype(np.float32)
+
+
 def _crown(points, colours, good, sel) -> tuple[str, np.ndarray]:
-    """The head's completion: the mean colour of the top 30% of its well-seen texels (hair
-    or scalp), else a neutral hair colour. Returns (source, (3,) colour)."""
+    """The head's completion: the dominant colour (:func:`dominant_colour`) of the top 30%
+    of its well-seen texels (hair, a cap or the scalp), else a neutral hair colour. Returns
+    (source, (3,) colour)."""
     seen = good & sel
     if not seen.any():
         return "default", np.array(DEFAULT_COLOURS["head"], np.float32)
@@ -418,7 +435,7 @@ def _crown(points, colours, good, sel) -> tuple[str, np.ndarray]:
     crown = seen & (y >= top)
     if not crown.any():
         return "default", np.array(DEFAULT_COLOURS["head"], np.float32)
-    return "crown", colours[crown].mean(axis=0)
+    return "crown", dominant_colour(colours[crown])
 
 
 def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
