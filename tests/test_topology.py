@@ -7,7 +7,8 @@ import pytest
 from avatar.geometry.grid import grid_surface
 from avatar.geometry.mesh import mesh_checks
 from avatar.geometry.topology import (euler_characteristic, genus, remove_handles,
-                                      shortest_handle_loop, split_pinched_vertices)
+                                      shortest_handle_loop, split_pinched_vertices,
+                                      vertex_manifold)
 
 
 def torus(major: float = 1.0, minor: float = 0.25, n: int = 48, m: int = 16):
@@ -67,6 +68,22 @@ def test_pinched_vertex_split_into_one_per_fan():
     assert mesh_checks(v2, f2)["watertight"]
     same, fs, none = split_pinched_vertices(a_v, a_f)
     assert none == 0 and np.array_equal(fs, a_f) and np.array_equal(same, a_v)
+
+
+def test_a_piece_held_at_a_corner_only_is_dropped():
+    import trimesh
+
+    ball = trimesh.creation.icosphere(subdivisions=1)  # 80 faces
+    bv, bf = np.asarray(ball.vertices), np.asarray(ball.faces, np.int64)
+    ov, of = octahedron(bv[0] + [1.0, 0.0, 0.0])  # its vertex 1 at the ball's vertex 0
+    of = np.where(of == 1, 0, of + len(bv))
+    v, f = np.concatenate((bv, ov)), np.concatenate((bf, of))
+    out_v, out_f, report = vertex_manifold(v, f)
+    assert report == {"split": 1, "dropped_faces": 8}
+    np.testing.assert_array_equal(out_f, bf)  # the ball, as it was numbered
+    np.testing.assert_array_equal(out_v, bv)
+    same_v, same_f, none = vertex_manifold(bv, bf)
+    assert none == {"split": 0, "dropped_faces": 0} and np.array_equal(same_f, bf)
 
 
 def test_shortest_loop_of_a_torus_goes_round_the_tube():

@@ -95,6 +95,32 @@ def split_pinched_vertices(vertices: np.ndarray, faces: np.ndarray):
     return np.concatenate((v, v[fan_vertex[extra]])), out_f, int(len(extra))
 
 
+def vertex_manifold(vertices: np.ndarray, faces: np.ndarray):
+    """A closed, edge-manifold surface's largest piece once its pinched vertices are split
+    (:func:`split_pinched_vertices`): a few faces held to the rest at a corner or two only
+    (a sliver marching cubes left) come loose there and are dropped.
+
+    Args:
+        vertices: (V, 3), faces: (F, 3) int: closed, edge-manifold, consistently wound.
+
+    Returns:
+        (vertices (V', 3), faces (F', 3) int64, report: ``split`` vertices, ``dropped_faces``).
+        A surface without pinches comes back as it was.
+    """
+    v, f, split = split_pinched_vertices(vertices, faces)
+    report = {"split": split, "dropped_faces": 0}
+    if split == 0:
+        return np.asarray(vertices), np.asarray(faces, np.int64), report
+    labels = face_components(f)
+    main = labels == np.bincount(labels).argmax()
+    report["dropped_faces"] = int((~main).sum())
+    f = f[main]
+    used = np.unique(f)
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f], report
+
+
 @dataclass(frozen=True)
 class _EdgeGraph:
     edges: np.ndarray  # (E, 2) sorted vertex pairs, lexicographic

@@ -464,6 +464,8 @@ class BodySurface:
             spacing, metres.
         simplified: whether the surface was decimated to the face budget.
         seconds: wall time per step (encode, body_field, grid, surface, simplify).
+        pinches: :func:`~avatar.geometry.topology.vertex_manifold`'s report (vertices split,
+            faces of loose pieces dropped).
         normal_maps: (6, S/2, S/2) float32, the predicted front (0-2) and back (3-5) world
             normals of the clothed person in the crop, when the network reads them; else None.
     """
@@ -479,9 +481,10 @@ class BodySurface:
     simplified: bool
     seconds: dict = field(default_factory=dict)
     normal_maps: np.ndarray | None = None
+    pinches: dict = field(default_factory=dict)
 
     def report(self) -> dict:
-        return {"queries": self.queries,
+        return {"queries": self.queries, "pinches": self.pinches,
                 "beyond_reach": self.beyond_reach, "grid_points": self.grid_points,
                 "query_fraction": self.queries / max(self.grid_points, 1),
                 "levels": list(self.levels), "resolution": self.resolution,
@@ -674,9 +677,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                                   sideways=float(config.smooth_sideways))
         seconds["smooth"] = time.perf_counter() - t
     v, faces, simplified, step = _surface(values, lo, h, norm, int(config.max_faces), seconds)
-    from avatar.geometry.topology import split_pinched_vertices
+    from avatar.geometry.topology import vertex_manifold
 
-    v, faces, _ = split_pinched_vertices(v, faces)  # a vertex where two sheets touch, one each
+    v, faces, pinches = vertex_manifold(v, faces)  # a vertex where two sheets touch, one each
     if config.surface_smooth_iterations > 0:
         from avatar.geometry.mesh import taubin_smooth
 
@@ -695,7 +698,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        grid_points=grid.points,
                        levels=grid.levels, resolution=int(round(2.0 / step)),
                        voxel_m=float(voxel),
-                       simplified=simplified, seconds=seconds,
+                       simplified=simplified, seconds=seconds, pinches=pinches,
                        normal_maps=image[10:16, ::2, ::2] if len(image) == 16 else None)
 
 

@@ -3,7 +3,7 @@
 For each photo (the real full-body photos given, and synthetic people of
 ``avatar.synth.people`` rendered at 512 px): one balanced build; the report's
 ``body_network.contacts.handles`` says the genus after the contact parting (before the cut)
-and after it; the pinched vertices split are counted as the build splits them.
+and after it, ``body_network.pinches`` the pinched vertices split.
 
     python benchmarks/body/handles/measure.py OUT.json --seeds 910000:910024 PHOTO...
 """
@@ -17,20 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-import avatar.geometry.topology as topology
 from avatar.config import preset
 from avatar.pipeline import build
 from avatar.synth.people import clothed_mesh, render_sample, sample_person
-
-_split = topology.split_pinched_vertices
-pinched: list[int] = []
-
-
-def counting_split(vertices, faces):
-    out = _split(vertices, faces)
-    pinched.append(out[2])
-    return out
-
 
 def main() -> int:
     parser = argparse.ArgumentParser()
@@ -38,7 +27,6 @@ def main() -> int:
     parser.add_argument("photos", nargs="*")
     parser.add_argument("--seeds", default="910000:910024")
     args = parser.parse_args()
-    topology.split_pinched_vertices = counting_split
     a, b = (int(x) for x in args.seeds.split(":"))
     cases = [(Path(p).stem, Path(p)) for p in args.photos]
     cases += [(f"synthetic_{s}", s) for s in range(a, b)]
@@ -47,13 +35,12 @@ def main() -> int:
         if isinstance(source, int):
             sample = render_sample(clothed_mesh(sample_person(source)), source, size=512)
             source = np.asarray(sample.rgb, np.uint8)
-        pinched.clear()
         t = time.perf_counter()
         result = build(source, None, preset("balanced"))
         body = result.report.get("body_network") or {}
         handles = (body.get("contacts") or {}).get("handles")
         rows.append({"case": name, "framing": result.report["plan"]["framing"],
-                     "handles": handles, "pinched_vertices_split": pinched[0] if pinched else None,
+                     "handles": handles, "pinched_vertices_split": (body.get("pinches") or {}).get("split"),
                      "genus": result.report["mesh"]["genus"],
                      "rig_s": result.report["timings_s"].get("rig"),
                      "build_s": round(time.perf_counter() - t, 2)})
