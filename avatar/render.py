@@ -51,7 +51,7 @@ class Renderer:
 
     def render(self, vertices, faces, *, size: tuple[int, int], uv=None, texture=None,
                colors=None, view: np.ndarray, xmag: float, ymag: float, flat: bool = True,
-               encode: bool = True):
+               encode: bool = True, lighting: str = "headlight"):
         """Render a mesh with an orthographic camera.
 
         Args:
@@ -61,7 +61,11 @@ class Renderer:
             colors: (V, 3) uint8 vertex colours; neither: a shaded grey surface.
             view: (4, 4) camera -> world pose (the camera looks down its -Z).
             xmag, ymag: half the view's width and height in metres.
-            flat: unlit colours (texture as is); False: shaded with a headlight.
+            flat: unlit colours (texture as is); False: shaded with ``lighting``.
+            lighting: ``headlight`` (one light along the view, ambient 0.35: what the
+                synthetic photos and the evaluation's renders use) or ``studio`` (a key light
+                from the upper left of the view, a weak fill from the right, little ambient:
+                the shape's folds, terraces and fins show, for renders a person inspects).
             encode: re-encode the framebuffer with :func:`linear_to_srgb` (right for lit
                 renders, whose shader works in linear light); False: the framebuffer as is,
                 which for a flat render is the texture's or the vertex colours' stored sRGB
@@ -71,10 +75,11 @@ class Renderer:
             colour (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32 (0: background).
         """
         return self.render_views(vertices, faces, [(view, xmag, ymag, size)], uv=uv,
-                                 texture=texture, colors=colors, flat=flat, encode=encode)[0]
+                                 texture=texture, colors=colors, flat=flat, encode=encode,
+                                 lighting=lighting)[0]
 
     def render_views(self, vertices, faces, views, *, uv=None, texture=None, colors=None,
-                     flat: bool = True, encode: bool = True):
+                     flat: bool = True, encode: bool = True, lighting: str = "headlight"):
         """Render one mesh from several cameras, uploading it once.
 
         Args:
@@ -88,6 +93,8 @@ class Renderer:
         import trimesh
         from PIL import Image
 
+        if lighting not in LIGHTS:
+            raise ValueError(f"unknown lighting {lighting!r}: choose one of {', '.join(LIGHTS)}")
         if texture is not None:
             # An explicit material: trimesh's default one carries a diffuse factor of 0.4,
             # which pyrender multiplies into the texture (every render 40% as bright).
@@ -107,23 +114,47 @@ class Renderer:
             mesh = pyrender.Mesh.from_trimesh(tm, material=material, smooth=True)
         else:
             mesh = pyrender.Mesh.from_trimesh(tm, smooth=True)
-        scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(0.35, 0.35, 0.35))
+        ambient, lights = LIGHTS[lighting]
+        scene = pyrender.Scene(bg_color=(0, 0, 0, 0), ambient_light=(ambient,) * 3)
         scene.add(mesh)
         cam = pyrender.OrthographicCamera(xmag=1.0, ymag=1.0, znear=0.01, zfar=20.0)
         cam_node = scene.add(cam, pose=np.eye(4))
-        light_node = scene.add(pyrender.DirectionalLight(intensity=3.0), pose=np.eye(4))
+        light_nodes = [(scene.add(pyrender.DirectionalLight(intensity=intensity),
+                                  pose=np.eye(4)), _toward(direction))
+                       for intensity, direction in lights]
         flags = pyrender.RenderFlags.RGBA | (pyrender.RenderFlags.FLAT if flat else 0)
         out = []
         for view, xmag, ymag, size in views:
             cam.xmag, cam.ymag = float(xmag), float(ymag)
             scene.set_pose(cam_node, view)
-            scene.set_pose(light_node, view)
+            for node, turn in light_nodes:
+                scene.set_pose(node, view @ turn)
             self._r.viewport_width, self._r.viewport_height = int(size[0]), int(size[1])
             colour, depth = self._r.render(scene, flags=flags)
             rgb = colour[..., :3]
             out.append((linear_to_srgb(rgb) if encode else np.ascontiguousarray(rgb),
                         depth > 0, depth))
         return out
+
+
+#: Lighting name -> (ambient, [(intensity, direction the light travels in the camera's frame:
+#: x right, y up, the view along -z)]).
+LIGHTS = {
+    "headlight": (0.35, [(3.0, (0.0, 0.0, -1.0))]),
+    "studio": (0.02, [(1.8, (0.8, -0.55, -0.6)), (0.2, (-0.7, 0.1, -0.7))]),
+}
+
+
+def _toward(direction) -> np.ndarray:
+    """(4, 4) rotation whose -Z axis is ``direction`` (3,) (a directional light shines along
+    its -Z), its X axis horizontal in the camera's frame."""
+    d = np.asarray(direction, np.float64)
+    z = -d / np.linalg.norm(d)
+    x = np.cross((0.0, 1.0, 0.0), z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack((x, np.cross(z, x), z), axis=1)
+    return pose
 
 
 _SRGB = np.clip(255.0 * (np.arange(256) / 255.0) ** (1 / 2.2), 0, 255).astype(np.uint8)

@@ -54,7 +54,7 @@ def main() -> int:
             views = [(look_from(centre, yaw), half, half, (args.size, args.size))
                      for yaw in (0, 45)]
             imgs = [img for img, _, _ in get_renderer().render_views(
-                posed.astype(np.float32), f, views, flat=False)]
+                posed.astype(np.float32), f, views, flat=False, lighting="studio")]
             tile = np.concatenate(imgs, axis=1)
             cv2.putText(tile, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1)
             tiles.append(tile)

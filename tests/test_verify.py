@@ -221,3 +221,25 @@ def test_the_rasterised_silhouette_matches_the_render(tmp_path):
                                             size=(cam.width, cam.height))
     assert fast.shape == reference.shape == (300, 320)
     assert silhouette_iou(fast, reference) > 0.98
+
+
+def test_studio_lighting_shows_the_shape_and_headlight_is_unchanged():
+    """The verification's shaded renders light a sphere from the upper left: its upper-left
+    is brighter than its lower-right by a margin a fold would show; the headlight (the
+    synthetic photos' and the evaluation's) lights it evenly round the view, as before."""
+    import trimesh
+
+    from avatar.render import get_renderer, look_from
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    r = get_renderer()
+    views = dict(size=(128, 128), view=look_from(np.zeros(3), 0), xmag=0.6, ymag=0.6,
+                 flat=False)
+    v, f = np.asarray(s.vertices, np.float32), np.asarray(s.faces)
+    studio = r.render(v, f, lighting="studio", **views)[0][..., 0].astype(int)
+    head = r.render(v, f, **views)[0][..., 0].astype(int)
+    assert studio[32, 32] - studio[96, 96] > 50
+    assert abs(head[32, 32] - head[96, 96]) < 10 and head[64, 64] > head[32, 32]
+    with pytest.raises(ValueError, match="unknown lighting 'sun': choose one of headlight, "
+                                         "studio"):
+        r.render(v, f, lighting="sun", **views)

@@ -119,7 +119,8 @@ def _renders(mesh: AvatarMesh, camera, rgb, size: int):
         uv=uv, texture=mesh.texture, encode=False)
     shaded_front, shaded_side = r.render_views(
         mesh.vertices, mesh.faces, [(look_from(centre, 0), half, half, square),
-                                    (look_from(centre, 90), half, half, square)], flat=False)
+                                    (look_from(centre, 90), half, half, square)], flat=False,
+        lighting="studio")
     out = {"front": front, "overlay": _overlay(rgb, front, front_mask), "side": side[0],
            "back": back[0], "front_shaded": shaded_front[0], "side_shaded": shaded_side[0]}
     return out, front_mask
@@ -144,8 +145,9 @@ def _face_renders(mesh: AvatarMesh, placed, size: int) -> dict:
         out[label] = img
     if "jawOpen" in mesh.morph_names:
         opened = mesh.vertices + mesh.morph_deltas[list(mesh.morph_names).index("jawOpen")]
-        pair = r.render_views(mesh.vertices, mesh.faces, views[:1], flat=False) + \
-            r.render_views(opened, mesh.faces, views[:1], flat=False)
+        pair = r.render_views(mesh.vertices, mesh.faces, views[:1], flat=False,
+                              lighting="studio") + \
+            r.render_views(opened, mesh.faces, views[:1], flat=False, lighting="studio")
         out["face_jaw_open"] = np.concatenate([p[0] for p in pair], axis=1)
     return out
 
