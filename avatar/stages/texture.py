@@ -469,8 +469,9 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     corner = faces[face]  # (N, 3): per texel, not per face (a third of the bake's time)
     points = at_texels(vertices, corner, bary)
     if config.smooth_normals and config.back_fill == "completed":
-        normal = at_texels(vertex_normals(vertices, faces), corner, bary)
-        normal_z = normal[:, 2] / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
+        # The vertex normals' z read linearly across each face (not renormalised: across one
+        # face of a smooth surface the normals differ by a few degrees).
+        normal_z = at_texels(vertex_normals(vertices, faces)[:, 2:3], corner, bary)[:, 0]
     else:
         tri = vertices[faces]
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
