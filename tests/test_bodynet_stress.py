@@ -18,6 +18,7 @@ import pytest
 
 from avatar.body.rig import limit_tears
 from avatar.geometry.mesh import mesh_checks
+from avatar.geometry.topology import genus
 from avatar.stages.bodynet import (BodyNetworkError, available_networks, load_body_network,
                                    parted_surface, reconstruct_body, transfer_skin_weights)
 from avatar.config import BodyNetConfig
@@ -81,7 +82,15 @@ def test_body_network_on_200_random_inputs(body_model):
                 body_model.limb_groups, BodyNetConfig())
             checks = mesh_checks(pv, pf)
             assert checks["watertight"] and checks["components"] == 1, (seed, name, parted)
-            assert len(closest[0]) == len(pv) and len(caps) == parted["caps"]
+            # ... and a sphere: each handle the parting left cut along its shortest loop
+            handles = parted["handles"]
+            assert genus(pf) == handles["genus_after"], (seed, name, handles)
+            assert handles["genus_after"] == 0 or "reason" in handles, (seed, name, handles)
+            # every cap of the handles' cuts is kept; a contact cap a cut ran through is not
+            made = parted["caps"] + handles["caps"]
+            assert len(closest[0]) == len(pv) and handles["caps"] <= len(caps) <= made
+            for loop, centre in caps:
+                assert centre < len(pv) and (loop < len(pv)).all()
             # skinned and relaxed where a turn would tear: valid weights, fewer steep edges
             joints, weights = transfer_skin_weights(
                 pv, pf, person.body_vertices, person.body_faces, body_model.skin_indices,

@@ -101,6 +101,7 @@ def test_torus_cut_into_a_sphere():
     v, f = torus()
     parting, report = remove_handles(v, f, max_length=5.0)
     assert report["genus_before"] == 1 and report["genus_after"] == 0 and report["cut"] == 1
+    assert report["caps"] == 2
     checks = mesh_checks(parting.vertices, parting.faces)
     assert checks["watertight"] and checks["components"] == 1
     assert genus(parting.faces) == 0 and len(parting.caps) == 2
@@ -115,7 +116,7 @@ def test_handle_too_long_is_kept_and_said():
     assert parting is None and report["genus_after"] == 1 and "over 0.5" in report["reason"]
     parting, report = remove_handles(*octahedron(), max_length=1.0)
     assert parting is None and report == {"genus_before": 0, "genus_after": 0, "cut": 0,
-                                           "loop_lengths": []}
+                                           "loop_lengths": [], "caps": 0}
 
 
 def test_mug_handle_is_cut_through_its_thin_ring():

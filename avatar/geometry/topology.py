@@ -290,7 +290,8 @@ def remove_handles(vertices: np.ndarray, faces: np.ndarray, max_length: float,
     Returns:
         (:class:`~avatar.geometry.contact.Parting` of the input, or None when nothing was cut;
         a report: ``genus_before``, ``genus_after``, ``cut`` (loops cut), ``loop_lengths``
-        (each cut loop's length), and ``reason`` when a handle was left).
+        (each cut loop's length), ``caps`` (the caps closing the cuts), and ``reason`` when a
+        handle was left).
     """
     from avatar.geometry.contact import Parting, part_contacts
 
@@ -350,6 +351,7 @@ def remove_handles(vertices: np.ndarray, faces: np.ndarray, max_length: float,
         report["cut"] += 1
         report["loop_lengths"].append(round(loop.length, 4))
     report["genus_after"] = int(current_g)
+    report["caps"] = len(caps)
     if report["cut"] == 0:
         return None, report
     kept_faces = np.zeros(len(f), bool)
