@@ -140,8 +140,10 @@ def dense_weights(joints: np.ndarray, weights: np.ndarray, n_joints: int) -> np.
 
 #: A turn of up to this many degrees is what :func:`tear_potential` bounds.
 TEAR_TURN_DEGREES = 90.0
-#: :func:`limit_tears` relaxes a steep edge to this fraction of the limit.
-TEAR_MARGIN = 0.9
+#: :func:`limit_tears` relaxes a steep edge to this fraction of the limit (0.6 against 0.9:
+#: 10 avatars' edges over 2x at the standard poses fall by a fifth in the same 100 rounds,
+#: benchmarks/body/skin)
+TEAR_MARGIN = 0.6
 
 
 def tear_potential(vertices: np.ndarray, edges: np.ndarray, weights: np.ndarray,
@@ -255,9 +257,8 @@ def limit_tears(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
             if not len(steep):
                 converged = True
                 break
-        # Each end moves towards the other by the share that brings the edge just under
-        # the limit (TEAR_MARGIN below it), no further: the gradient is spread over as few
-        # edges as it needs. Ends of several steep edges take the mean of their moves.
+        # Each end moves towards the other by the share that brings the edge to TEAR_MARGIN
+        # of the limit, no further: the gradient is spread over as few edges as it needs. Ends of several steep edges take the mean of their moves.
         share = (0.5 * (1.0 - TEAR_MARGIN * limit / pot)).astype(np.float32)[:, None]
         ends = edges[steep].T.ravel()  # (2S,) the a ends, then the b ends
         moved, row = np.unique(ends, return_inverse=True)
