@@ -258,7 +258,8 @@ def limit_tears(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
                 converged = True
                 break
         # Each end moves towards the other by the share that brings the edge to TEAR_MARGIN
-        # of the limit, no further: the gradient is spread over as few edges as it needs. Ends of several steep edges take the mean of their moves.
+        # of the limit, no further: the gradient is spread over as few edges as it needs.
+        # Ends of several steep edges take the mean of their moves.
         share = (0.5 * (1.0 - TEAR_MARGIN * limit / pot)).astype(np.float32)[:, None]
         ends = edges[steep].T.ravel()  # (2S,) the a ends, then the b ends
         moved, row = np.unique(ends, return_inverse=True)
