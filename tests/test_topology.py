@@ -131,3 +131,44 @@ def test_mug_handle_is_cut_through_its_thin_ring():
     again, _ = remove_handles(v, f, max_length=1.0)
     np.testing.assert_array_equal(again.faces, parting.faces)
     np.testing.assert_array_equal(again.vertices, parting.vertices)
+
+
+def test_random_blobs_with_rings_stay_one_closed_surface_of_the_genus_reported():
+    """Unions of balls and tori at random (genus 0-6 after marching cubes): cutting handles
+    never opens, splits or miscounts the surface, and leaves few handles (a handle whose
+    shortest loop runs through an earlier cut's cap is left, and said)."""
+    from avatar.errors import MeshError
+    from avatar.geometry.grid import largest
+
+    rng = np.random.default_rng(0)
+    x = np.linspace(-1, 1, 41)
+    p = np.stack(np.meshgrid(x, x, x, indexing="ij"), -1)
+    genera, left = [], 0
+    for _ in range(20):
+        field = np.full(p.shape[:3], np.inf)
+        for _ in range(rng.integers(1, 4)):
+            field = np.minimum(field, np.linalg.norm(p - rng.uniform(-0.4, 0.4, 3), axis=-1)
+                               - rng.uniform(0.15, 0.35))
+        for _ in range(rng.integers(0, 4)):
+            q = p - rng.uniform(-0.4, 0.4, 3)
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            h = q @ axis
+            radial = np.linalg.norm(q - h[..., None] * axis, axis=-1)
+            field = np.minimum(field, np.hypot(radial - rng.uniform(0.2, 0.4), h)
+                               - rng.uniform(0.05, 0.1))
+        try:
+            v, f = grid_surface(-field, np.array([-1.0, -1.0, -1.0]), 2 / 40)
+        except MeshError:
+            continue
+        v, f, _ = vertex_manifold(v, largest(f))
+        genera.append(genus(f))
+        parting, report = remove_handles(v, f, max_length=10.0)
+        out_v, out_f = (v, f) if parting is None else (parting.vertices, parting.faces)
+        checks = mesh_checks(out_v, out_f)
+        assert checks["watertight"] and checks["components"] == 1, report
+        assert genus(out_f) == report["genus_after"] == report["genus_before"] - report["cut"]
+        assert report["genus_after"] == 0 or report["reason"]
+        left += report["genus_after"] > 0
+    assert len(genera) >= 15 and max(genera) >= 3  # the cases do have several handles
+    assert left <= 0.2 * len(genera)
