@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avatar.geometry.mesh import face_components, half_edges, unique_rows
+from avatar.geometry.mesh import face_components, half_edges, unique_edges, unique_rows
 
 
 def euler_characteristic(faces: np.ndarray) -> int:
@@ -36,8 +36,7 @@ def euler_characteristic(faces: np.ndarray) -> int:
     f = np.asarray(faces, np.int64)
     if len(f) == 0:
         return 0
-    edges = unique_rows(np.sort(np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])), 1))
-    return int(len(np.unique(f)) - len(edges) + len(f))
+    return int(len(np.unique(f)) - len(unique_edges(f)) + len(f))
 
 
 def genus(faces: np.ndarray) -> int:
@@ -107,18 +106,16 @@ def vertex_manifold(vertices: np.ndarray, faces: np.ndarray):
         (vertices (V', 3), faces (F', 3) int64, report: ``split`` vertices, ``dropped_faces``).
         A surface without pinches comes back as it was.
     """
+    from avatar.geometry.grid import compact, largest
+
     v, f, split = split_pinched_vertices(vertices, faces)
     report = {"split": split, "dropped_faces": 0}
     if split == 0:
         return np.asarray(vertices), np.asarray(faces, np.int64), report
-    labels = face_components(f)
-    main = labels == np.bincount(labels).argmax()
-    report["dropped_faces"] = int((~main).sum())
-    f = f[main]
-    used = np.unique(f)
-    remap = np.full(len(v), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    return v[used], remap[f], report
+    main = largest(f)
+    report["dropped_faces"] = int(len(f) - len(main))
+    v, f = compact(v, main)
+    return v, f, report
 
 
 @dataclass(frozen=True)
@@ -126,11 +123,11 @@ class _EdgeGraph:
     edges: np.ndarray  # (E, 2) sorted vertex pairs, lexicographic
     length: np.ndarray  # (E,) edge lengths
     edge_faces: np.ndarray  # (E, 2) the two faces holding each edge
-    graph: object  # (V, V) sparse CSR graph weighted by length
+    graph: object  # (V, V) sparse CSR graph weighted by length (contact.body_graph)
 
 
 def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> _EdgeGraph:
-    import scipy.sparse
+    from avatar.geometry.contact import body_graph
 
     f = np.asarray(faces, np.int64)
     v = np.asarray(vertices, np.float64)
@@ -144,11 +141,8 @@ def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> _EdgeGraph:
                          "held by exactly two faces")
     edge_faces = owner[order].reshape(-1, 2)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    n = len(v)
-    graph = scipy.sparse.coo_matrix((np.r_[length, length], (np.r_[edges[:, 0], edges[:, 1]],
-                                                             np.r_[edges[:, 1], edges[:, 0]])),
-                                    shape=(n, n)).tocsr()
-    return _EdgeGraph(edges=edges, length=length, edge_faces=edge_faces, graph=graph)
+    return _EdgeGraph(edges=edges, length=length, edge_faces=edge_faces,
+                      graph=body_graph(v, f))
 
 
 def _edge_index(edges: np.ndarray, a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
