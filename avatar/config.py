@@ -214,6 +214,7 @@ class HairConfig:
 
 
 BACK_FILLS = ("completed", "projected", "mean")
+BAND_COLOURS = ("mode", "trimmed_mean")
 
 
 @dataclass(frozen=True)
@@ -258,8 +259,23 @@ class TextureConfig:
     #: regions meet (an arm against the back) their colours blend over a few triangles instead
     #: of a jagged edge along the triangles
     fill_smooth: int = 3
+    #: each band's colour from its well-seen texels: "mode" (the colour most of them share,
+    #: :func:`avatar.stages.texture.dominant_colours`: a collar, a logo or a hand held in front
+    #: of the body does not tint the band) or "trimmed_mean" (their mean without outliers)
+    band_colour: str = "trimmed_mean"
+    #: where the colours seen this share of a trunk band's half-width or more from its middle
+    #: are another garment than the band's (not the same one shaded: the ratio test of
+    #: :data:`avatar.stages.texture.SHADE_RATIO`), the band takes theirs: the sides say what
+    #: the back is, the front's middle has an open jacket's shirt, a tie, a neckline; 0: off
+    band_sides: float = 0.5
 
     def __post_init__(self):
+        if self.band_colour not in BAND_COLOURS:
+            raise ConfigError(f"unknown texture band_colour {self.band_colour!r}: choose one "
+                              f"of {', '.join(BAND_COLOURS)}")
+        if not 0.0 <= self.band_sides < 1.0:
+            raise ConfigError(f"texture band_sides {self.band_sides!r}: give a share of the "
+                              "band's half-width in [0, 1)")
         if self.back_fill not in BACK_FILLS:
             raise ConfigError(f"unknown texture back_fill {self.back_fill!r}: choose one of "
                               f"{', '.join(BACK_FILLS)}")

@@ -374,3 +374,51 @@ def test_dominant_colour_is_the_mode_not_the_mean():
     assert np.abs(got - navy).max() < 4  # the cap's colour
     assert np.abs(colours.mean(axis=0) - navy).max() > 50  # the mean: a grey of none of them
     np.testing.assert_array_equal(dominant_colour(colours), got)
+
+
+def _trunk(y0, y1, nx=41, ny=120):
+    """Texels on a box-like trunk, front (z > 0) and back: (N, 3) on an x-by-y grid."""
+    x, y = np.meshgrid(np.linspace(-0.2, 0.2, nx), np.linspace(y0, y1, ny))
+    front = np.stack((x.ravel(), y.ravel(), np.full(x.size, 0.1)), axis=1)
+    return np.concatenate([front, front * [1, 1, -1]])
+
+
+def test_the_trunk_is_banded_in_height_across_torso_and_hips():
+    """A top (grey) over trousers (black), hem at y = 1.0. The torso's front is seen down to
+    0.8, the hips' front only above 1.02 (the rest hidden, as a hem over the hips hides it):
+    the back of the hips takes each height's colour from the whole trunk, black below the
+    hem, not the hips' own lowest seen band held down to its end."""
+    grey, black = np.array([180, 180, 180.0]), np.array([15, 15, 15.0])
+    torso, hips = _trunk(0.8, 1.5), _trunk(0.8, 1.05)
+    points = np.concatenate([torso, hips])
+    region = np.repeat([0, 1], [len(torso), len(hips)])
+    colours = np.where((points[:, 1] > 1.0)[:, None], grey, black).astype(np.float32)
+    front = points[:, 2] > 0
+    weight = (front & ((region == 0) | (points[:, 1] > 1.02))).astype(np.float32)
+    out, info = completion_colours(points, region, ("torso", "hips"), colours, weight)
+    back_hips = (region == 1) & ~front
+    assert np.abs(out[back_hips & (points[:, 1] < 0.85)] - black).max() < 12
+    assert np.abs(out[back_hips & (points[:, 1] > 1.04)] - grey).max() < 30
+    assert info["hips"]["source"] == "photo"
+
+
+def test_the_back_of_the_trunk_takes_the_colours_of_its_sides():
+    """An open black jacket over a white shirt: the shirt covers the middle 60% of the front.
+    The back takes the jacket's black, read off the front's sides, not the mix of shirt and
+    jacket that the whole front shows (``band_sides=0``); a garment only shaded darker at
+    its sides keeps the whole band's colour."""
+    white, black = np.array([240, 240, 240.0]), np.array([20, 20, 20.0])
+    points = _trunk(1.0, 1.5)
+    region = np.zeros(len(points), np.int64)
+    colours = np.where((np.abs(points[:, 0]) < 0.12)[:, None], white, black).astype(np.float32)
+    front = points[:, 2] > 0
+    weight = front.astype(np.float32)
+    sides, _ = completion_colours(points, region, ("torso",), colours, weight)
+    middle, _ = completion_colours(points, region, ("torso",), colours, weight, band_sides=0.0)
+    assert np.abs(sides[~front] - black).max() < 5
+    assert np.abs(middle[~front] - black).min() > 60
+    shade = 0.55 + 0.45 * np.cos(np.abs(points[:, 0]) / 0.2 * 1.2)  # darker at the sides
+    lit = (np.array([200, 120, 90.0]) * shade[:, None]).astype(np.float32)
+    shaded, _ = completion_colours(points, region, ("torso",), lit, weight)
+    whole, _ = completion_colours(points, region, ("torso",), lit, weight, band_sides=0.0)
+    np.testing.assert_allclose(shaded[~front], whole[~front])

@@ -14,7 +14,10 @@ The completion (``back_fill="completed"``, :func:`completion_colours`) works per
 (:func:`texture_regions`: head, neck, torso, hips, and each side's upper arm, forearm, hand,
 thigh, shin, foot). A region's well-seen colours are averaged (trimmed) in bands along the
 region's long axis, so a shirt over trousers or a sleeve ending at the elbow carries round to
-the back; a region the photo does not show takes its left/right twin's bands, else its
+the back. The torso and hips are banded together in height (a hem on the front is at the same
+height on the back, whichever part lies there), and where a band's sides show another garment
+than its middle (an open jacket over a shirt, a collar), the back takes the sides' colour. A
+region the photo does not show takes its left/right twin's bands, else its
 neighbour's (a forearm its upper arm's, a shin its thigh's); a region outside the photo takes
 neutral clothing (trousers, shoes; the top's colour for the arms) or the skin tone of the face
 (hands, neck): never a naked body that the photo did not show. The head's unseen texels take
@@ -152,6 +155,8 @@ _SKIN_KINDS = ("hand", "neck")
 _SLEEVE_KINDS = ("upperarm", "lowerarm")
 #: Region kinds without a side: one region each, banded straight down the body.
 _UNSIDED = ("head", "neck", "torso", "hips", "other")
+#: Regions banded together, in height, as one: the first is the group's
+_TRUNK = ("torso", "hips")
 BANDS = 12  #: bands along each region's long axis
 _MIN_SEEN = 0.02  #: a region counts as seen when this share of its texels is well seen
 
@@ -291,8 +296,9 @@ def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) 
 
 
 def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: np.ndarray,
-                       weight: np.ndarray, in_frame: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, dict]:
+                       weight: np.ndarray, in_frame: np.ndarray | None = None,
+                       band_colour: str = TextureConfig.band_colour,
+                       band_sides: float = TextureConfig.band_sides) -> tuple[np.ndarray, dict]:
     """The completion of every texel from the well-seen ones.
 
     Args:
@@ -303,6 +309,10 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
         in_frame: (N,) bool, the texel projects inside the photo (None: all do). An unseen
             region mostly outside the photo (legs below an upper-body frame) takes neutral
             clothing (or the skin tone for hands and neck), not its neighbours' colours.
+        band_colour: each band's colour from its well-seen texels,
+            :attr:`~avatar.config.TextureConfig.band_colour`.
+        band_sides: the trunk's bands read the texels this share of the band's half-width or
+            more from its middle (in x), :attr:`~avatar.config.TextureConfig.band_sides`.
 
     Returns:
         (completion (N, 3) float32 sRGB 0..255, regions: name -> {``seen``: the share of its
@@ -312,16 +322,36 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
         ``default``}).
     """
     n_regions = len(names)
-    t = _region_axes(points, region, names, n_regions)
+    # The trunk's regions share their bands, in height: where the front shows a hem, the
+    # back has it at the same height, whichever of the trunk's parts lies there.
+    group_of = np.arange(n_regions)
+    trunk = [names.index(k) for k in _TRUNK if k in names]
+    group_of[trunk] = trunk[0] if trunk else 0
+    group = group_of[region]
+    t = _region_axes(points, group, names, n_regions)
     band = np.minimum((t * BANDS).astype(np.int64), BANDS - 1)
     good = weight >= 0.5
-    keys = region * BANDS + band
-    means, counts = _trimmed_means(keys[good], colours[good], n_regions * BANDS)
+    keys = group * BANDS + band
+    statistic = dominant_colours if band_colour == "mode" else _trimmed_means
+    means, counts = statistic(keys[good], colours[good], n_regions * BANDS)
+    if trunk and band_sides > 0:
+        # Where the sides show another garment than the whole band (not the same one shaded
+        # darker at the sides), the sides' colour: the back is what the sides are.
+        sub = np.flatnonzero(group == trunk[0])
+        use = sub[good[sub] & _sides(points[sub, 0], band[sub], good[sub], band_sides)]
+        side, side_counts = statistic(keys[use], colours[use], n_regions * BANDS)
+        ratio = (side + SHADE_OFFSET) / (means + SHADE_OFFSET)
+        other = (side_counts > 0) & ((ratio < 1 / SHADE_RATIO) | (ratio > SHADE_RATIO)).any(1)
+        means = np.where(other[:, None], side, means)
+        counts = np.where(other, side_counts, counts)
     means, counts = means.reshape(n_regions, BANDS, 3), counts.reshape(n_regions, BANDS)
     size = np.bincount(region, minlength=n_regions)
     seen_share = np.bincount(region[good], minlength=n_regions) / np.maximum(size, 1)
-    is_seen = (seen_share >= _MIN_SEEN) & (counts.sum(axis=1) > 0)
-    profiles = {r: _band_profile(means[r], counts[r]) for r in np.flatnonzero(is_seen)}
+    group_share = (np.bincount(group[good], minlength=n_regions)
+                   / np.maximum(np.bincount(group, minlength=n_regions), 1))
+    is_seen = ((group_share >= _MIN_SEEN) & (counts.sum(axis=1) > 0))[group_of]
+    profiles = {g: _band_profile(means[g], counts[g]) for g in np.flatnonzero(is_seen)
+                if group_of[g] == g}
     framed = (np.ones(n_regions) if in_frame is None else
               np.bincount(region[in_frame], minlength=n_regions) / np.maximum(size, 1))
 
@@ -355,12 +385,13 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             info[name] = {"seen": float(seen_share[r]), "source": source}
             continue
         chain = [] if not is_seen[r] and framed[r] < 0.5 else [
-            names.index(c) for c in _sources(name) if c in names and is_seen[names.index(c)]]
+            group_of[names.index(c)] for c in _sources(name)
+            if c in names and is_seen[names.index(c)]]
         if chain:
             src = chain[0]
-            # (a seen region is its own first source)
+            # (a seen region is its own first source; the trunk's regions are one)
             out[sel] = along_bands(profiles[src], t[sel])
-            source = ("photo" if src == r else
+            source = ("photo" if src == group_of[r] else
                       f"twin {names[src]}" if names[src].split(".")[0] == kind else
                       f"neighbour {names[src]}")
         elif kind in _SLEEVE_KINDS and torso is not None and is_seen[torso]:
@@ -376,6 +407,37 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
                 source = "default (outside the photo)"
         info[name] = {"seen": float(seen_share[r]), "source": source}
     return out, info
+
+
+#: two colours (sRGB levels) are one garment shaded differently when every channel's
+#: ``(a + SHADE_OFFSET) / (b + SHADE_OFFSET)`` lies within 1 / SHADE_RATIO .. SHADE_RATIO
+SHADE_RATIO = 1.6
+SHADE_OFFSET = 10.0
+#: fewest well-seen texels on a band's sides for :func:`_sides` to prefer them
+_MIN_SIDE_SAMPLES = 50
+
+
+def _sides(x: np.ndarray, keys: np.ndarray, good: np.ndarray, share: float) -> np.ndarray:
+    """Which texels count for their band's colour, (N,) bool: those whose ``x`` (N,) lies
+    ``share`` of the band's half-width or more from the middle of the band's extent in x
+    (over all its texels; ``keys`` (N,) int64 >= 0, the band), in every band where at least
+    :data:`_MIN_SIDE_SAMPLES` such texels are ``good`` (N,) bool; all texels elsewhere. The
+    sides of a torso say what its back is; the middle of its front carries what the front
+    alone has (a print, a tie, an open jacket's shirt, a neckline)."""
+    if not len(keys):
+        return np.zeros(0, bool)
+    order = np.argsort(keys, kind="stable")
+    n = int(keys.max()) + 1
+    start = np.concatenate(([0], np.cumsum(np.bincount(keys, minlength=n))[:-1]))
+    present = np.bincount(keys, minlength=n) > 0
+    lo = np.zeros(n)
+    hi = np.zeros(n)
+    lo[present] = np.minimum.reduceat(x[order], start[present])
+    hi[present] = np.maximum.reduceat(x[order], start[present])
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    side = np.abs(x - mid[keys]) >= share * half[keys]
+    enough = np.bincount(keys[good & side], minlength=n) >= _MIN_SIDE_SAMPLES
+    return side | ~enough[keys]
 
 
 def _sources(name: str) -> list[str]:
@@ -408,19 +470,49 @@ def _hair_share(p: np.ndarray) -> np.ndarray:
 
 
 def dominant_colour(colours: np.ndarray, radius: float = 40.0, rounds: int = 5) -> np.ndarray:
-    """The colour most of ``colours`` (N, 3) sRGB 0..255 share, (3,) float32: the mean of
-    those within ``radius`` of the fullest cell of a 32-level colour histogram, moved to the
-    mean of those within ``radius`` of it ``rounds`` times (a mode, where the mean of a navy
-    cap with a gold badge and a white highlight is a grey no part of it has)."""
+    """The colour most of ``colours`` (N, 3) sRGB 0..255 share, (3,) float32 (N > 0): the
+    mode of :func:`dominant_colours` with a single key (where the mean of a navy cap with a
+    gold badge and a white highlight is a grey no part of it has)."""
+    c = np.asarray(colours, np.float32)
+    return dominant_colours(np.zeros(len(c), np.int64), c, 1, radius, rounds)[0][0]
+
+
+def dominant_colours(keys: np.ndarray, colours: np.ndarray, n: int, radius: float = 40.0,
+                     rounds: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Per key, the colour most of its samples share.
+
+    Args:
+        keys: (N,) int64 in [0, n).
+        colours: (N, 3) sRGB 0..255.
+        n: the number of keys.
+        radius: the mean shift's radius (sRGB levels).
+        rounds: mean-shift rounds.
+
+    Returns:
+        (modes (n, 3) float32, counts (n,) float64): each key's mode starts at the mean of its
+        samples in the fullest cell of a 32-level colour histogram and moves ``rounds`` times
+        to the mean of its samples within ``radius`` of it; counts are those samples (a key
+        without samples: mode 0, count 0).
+    """
+    keys = np.asarray(keys, np.int64)
     c = np.asarray(colours, np.float32)
     cell = np.clip(c // 32, 0, 7).astype(np.int64)
-    key = (cell[:, 0] * 8 + cell[:, 1]) * 8 + cell[:, 2]
-    counts = np.bincount(key, minlength=512)
-    centre = c[key == counts.argmax()].mean(axis=0)
+    cell = (cell[:, 0] * 8 + cell[:, 1]) * 8 + cell[:, 2]
+    hist = np.bincount(keys * 512 + cell, minlength=n * 512).reshape(n, 512)
+    full = keys * 512 + cell == keys * 512 + hist.argmax(axis=1)[keys]
+
+    def means(sel):
+        cnt = np.bincount(keys[sel], minlength=n).astype(np.float64)
+        sums = np.stack([np.bincount(keys[sel], c[sel, k], minlength=n) for k in range(3)], 1)
+        return sums / np.maximum(cnt, 1)[:, None], cnt
+
+    centre, count = means(full)
     for _ in range(rounds):
-        near = np.linalg.norm(c - centre, axis=1) <= radius
-        centre = c[near].mean(axis=0)
-    return centre.astype(np.float32)
+        near = np.linalg.norm(c - centre[keys], axis=1) <= radius
+        moved, cnt = means(near)
+        centre = np.where(cnt[:, None] > 0, moved, centre)
+        count = np.where(cnt > 0, cnt, count)
+    return centre.astype(np.float32), count
 
 
 def _crown(points, colours, good, sel) -> tuple[str, np.ndarray]:
@@ -504,7 +596,8 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         weight = seen_weight(vis, normal_z, edge[vi, ui],
                              max(1.0, config.edge_fraction * person_px),
                              (facing[:, 0], facing[:, 1]))
-        fill, regions = completion_colours(points, region, names, colours, weight, in_frame)
+        fill, regions = completion_colours(points, region, names, colours, weight, in_frame,
+                                           config.band_colour, config.band_sides)
         if config.fill_smooth > 0:
             fill = smoothed_on_surface(fill, faces, corner, bary, len(vertices),
                                        config.fill_smooth)
