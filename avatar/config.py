@@ -93,6 +93,9 @@ class FitConfig:
     shape_network: str | None = None
     w_shape_estimate: float = 0.1  #: the shape prior's weight when it pulls to that estimate
     w_face_head: float = 0.0  #: the face mesh's orientation on the head bone (0: unused)
+    #: MediaPipe's hand points (index and pinky knuckles) against the body's finger bones, in
+    #: the keypoint term, each at this weight (0: unused): they turn the forearm about its axis
+    w_hands: float = 0.3
     iterations_offsets: int = 60  #: stage 3: offsets along the normals (clothes, hair); 0: none
     max_offset: float = 0.06  #: metres outwards
     max_inset: float = 0.015  #: metres inwards

@@ -63,6 +63,10 @@ WORLD_LIMB_BONES = (("upperarm01.L",), ("lowerarm01.L",), ("upperarm01.R",), ("l
                     ("upperleg01.L",), ("lowerleg01.L",), ("upperleg01.R",), ("lowerleg01.R",),
                     ("foot.L",), ("foot.R",), (), (), ("spine02", "spine04"),
                     ("spine02", "spine04"))
+#: MediaPipe's hand landmarks (pose model indices: the pinky's and the index finger's
+#: knuckles) and the bone of the body model whose head stands in for each; the bone heads
+#: nearest to where MediaPipe puts them on synthetic renders (benchmarks/fit)
+HAND_KEYPOINTS = {17: "finger5-1.L", 18: "finger5-1.R", 19: "finger2-1.L", 20: "finger2-1.R"}
 #: Per-keypoint weight of the reprojection term (face and feet points are less reliable).
 KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
                    "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
@@ -323,6 +327,13 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         raise FitError(f"only {(weight > 0).sum()} body keypoints are visible; at least 3 are "
                        "needed to place the body: use a photo showing the head and shoulders")
     seen = np.flatnonzero(weight > 0)
+    hand_bones = [model.bone(b) for b in HAND_KEYPOINTS.values()]
+    hand_target = np.zeros((len(HAND_KEYPOINTS), 2), np.float32)
+    hand_weight = np.zeros(len(HAND_KEYPOINTS), np.float32)
+    for k, idx in enumerate(HAND_KEYPOINTS):
+        if config.w_hands > 0 and visibility[idx] >= 0.5 and np.isfinite(keypoints[idx]).all():
+            hand_target[k], hand_weight[k] = keypoints[idx], config.w_hands
+    t_hand_target, t_hand_weight = torch.from_numpy(hand_target), torch.from_numpy(hand_weight)
     size_px = float(max(np.ptp(target[seen, 1]), np.ptp(target[seen, 0]), 1.0))
     if mask.any():
         rows = np.flatnonzero(mask.any(axis=1))
@@ -335,6 +346,8 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     world = _world_limbs(labels, limb_directions, visibility, config) if config.w_world > 0 \
         else None
     cues = ["keypoints", "silhouette"] + (["world_landmarks"] if world is not None else [])
+    if hand_weight.any():
+        cues.append("hands")
     world_yaw = _world_yaw(world)
     if world_yaw is not None:
         yaw = world_yaw
@@ -428,6 +441,12 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         res = ((uv - t_target) / size_px).pow(2).sum(dim=1)
         terms = {"keypoints": config.w_keypoints * (t_weight * gmof(res, 0.05)).sum()
                  / t_weight.sum() * 100.0}
+        if full and hand_weight.any():
+            hp = out.bone_transforms[0, hand_bones, :3, 3]
+            huv = torch.stack((s * hp[:, 0] + cx, -s * hp[:, 1] + cy), dim=1)
+            res_hand = ((huv - t_hand_target) / size_px).pow(2).sum(dim=1)
+            terms["hands"] = config.w_keypoints * (t_hand_weight * gmof(res_hand, 0.05)).sum() \
+                / t_weight.sum() * 100.0
         if full:
             v = out.vertices[0]
             vuv = torch.stack((s * v[:, 0] + cx, -s * v[:, 1] + cy), dim=1)

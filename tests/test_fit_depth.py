@@ -3,6 +3,8 @@ network), the face's orientation, the detector's left/right check, and their abs
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -201,3 +203,47 @@ def test_left_right_swaps_are_found_through_the_face_mesh():
     hidden[2] = 0.0
     assert not left_right_swapped(kp, hidden, _face((90, 50), (110, 50)), 0.5)
     assert (MIRROR[MIRROR] == np.arange(33)).all() and MIRROR[11] == 12 and MIRROR[0] == 0
+
+
+def _bone_head(model, pose: dict, bone: str) -> np.ndarray:
+    """(3,) world metres: a bone's head on the mean body posed by ``pose`` (rotation vectors)."""
+    import torch
+
+    with torch.no_grad():
+        out = model(torch.full((1, 6), 0.5), model.pose_from_rotvecs(pose))
+    return out.bone_transforms[0, model.bone(bone), :3, 3].numpy()
+
+
+def test_hand_points_turn_the_forearm_about_its_axis(body_model):
+    """A forearm twisted about its own axis moves the hand's knuckles, not the elbow or the
+    wrist: only the hand points see it. With them the fit puts the fingers nearer the truth
+    than without; hand points that are not visible are left out (no ``hands`` cue)."""
+    from avatar.fitting.body import HAND_KEYPOINTS
+    from synthetic import known_body
+
+    camera = Camera(260.0, 256.0, 300.0, 512, 512)
+    pose = {"upperarm01.L": [0.0, 0.0, 1.2], "lowerarm01.L": [0.0, 1.2, 0.0]}
+    data = known_body(body_model, {}, pose, camera, hands=True)
+    data["wrist"] = _bone_head(body_model, pose, "wrist.L")
+    args = (data["keypoints"], data["visibility"], data["mask"])
+    labels = body_model.bone_labels
+    hand = np.flatnonzero([labels[j].startswith(("finger", "metacarpal")) and
+                           labels[j].endswith(".L") for j in body_model.vertex_bone])
+
+    def finger_error(config):
+        """The fit and the mean distance of the left hand's vertices from the truth (metres,
+        both bodies centred on their wrist)."""
+        fit = fit_body(body_model, *args, config)
+        wrist = body_model.bone("wrist.L")
+        got = fit.body_vertices[hand] - fit.bone_transforms[wrist, :3, 3]
+        ref = data["vertices"][hand] - data["wrist"]
+        return fit, float(np.linalg.norm(got - ref, axis=1).mean())
+
+    with_hands, e_with = finger_error(FAST)
+    without, e_without = finger_error(dataclasses.replace(FAST, w_hands=0.0))
+    assert "hands" in with_hands.cues and "hands" not in without.cues
+    assert e_with < e_without, (e_with, e_without)
+    hidden = data["visibility"].copy()
+    hidden[list(HAND_KEYPOINTS)] = 0.0
+    fit = fit_body(body_model, data["keypoints"], hidden, data["mask"], FAST)
+    assert "hands" not in fit.cues
