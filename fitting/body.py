@@ -97,7 +97,7 @@ class BodyFit:
             without the offsets).
         losses: final values of each loss term.
         cues: what the fit read from the photo ("keypoints", "silhouette", "world_landmarks",
-            "face_orientation"); a cue that is missing is left out, never an error.
+            "hands", "face_orientation"); a cue that is missing is left out, never an error.
         iterations: iterations run per stage (and ``rest_expansions``: how often the full
             stage expanded the rest body anew, ``FitConfig.shape_linear_tolerance``).
         seconds: wall time of the fit.
