@@ -271,11 +271,18 @@ class TextureConfig:
     #: :data:`avatar.stages.texture.SHADE_RATIO`), the band takes theirs: the sides say what
     #: the back is, the front's middle has an open jacket's shirt, a tie, a neckline; 0: off
     band_sides: float = 0.5
+    #: the skin of the head where the photo does not show it well: "harmonic" (the colours
+    #: it shows well carried smoothly over the rest of the head: the side of a face continues
+    #: the cheek) or "median" (the face's median skin colour)
+    head_skin: str = "harmonic"
 
     def __post_init__(self):
         if self.band_colour not in BAND_COLOURS:
             raise ConfigError(f"unknown texture band_colour {self.band_colour!r}: choose one "
                               f"of {', '.join(BAND_COLOURS)}")
+        if self.head_skin not in ("harmonic", "median"):
+            raise ConfigError(f"unknown texture head_skin {self.head_skin!r}: choose one of "
+                              "harmonic, median")
         if not 0.0 <= self.band_sides < 1.0:
             raise ConfigError(f"texture band_sides {self.band_sides!r}: give a share of the "
                               "band's half-width in [0, 1)")

@@ -422,3 +422,34 @@ def test_the_back_of_the_trunk_takes_the_colours_of_its_sides():
     shaded, _ = completion_colours(points, region, ("torso",), lit, weight)
     whole, _ = completion_colours(points, region, ("torso",), lit, weight, band_sides=0.0)
     np.testing.assert_allclose(shaded[~front], whole[~front])
+
+
+def test_the_side_of_a_face_continues_the_skin_the_photo_shows():
+    """A head seen from the front: skin shaded from light (its right) to dark (its left), a
+    dark fringe on top. The unseen side continues each edge's own skin (harmonic: no step
+    where the photo stops), stays within the seen skin's range (the fringe seeds nothing), and
+    the seen skin is kept."""
+    import trimesh
+
+    from avatar.stages.texture import head_skin_field
+
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    light, dark = np.array([230, 180, 150.0]), np.array([130, 95, 75.0])
+    share = np.clip((v[:, 0] + 0.1) / 0.2, 0, 1)[:, None]
+    colours = (dark + share * (light - dark)).astype(np.float32)
+    fringe = v[:, 1] > 0.07
+    colours[fringe] = (25, 20, 18)
+    weight = (v[:, 2] > 0.04).astype(np.float32)
+    corner = np.stack([np.arange(len(v))] * 3, axis=1)  # one texel on each vertex
+    bary = np.tile([1.0, 0.0, 0.0], (len(v), 1))
+    field = head_skin_field(v, colours, weight, np.ones(len(v), bool), f, corner, bary, len(v))
+    skin = ~fringe & (weight > 0)
+    np.testing.assert_allclose(field[skin], colours[skin], atol=1e-3)
+    assert (field >= dark - 1e-3).all() and (field <= light + 1e-3).all()
+    side = (np.abs(v[:, 2]) < 0.03) & (np.abs(v[:, 1]) < 0.05)  # just behind the seen edge
+    left, right = side & (v[:, 0] < -0.07), side & (v[:, 0] > 0.07)
+    assert field[left].mean() < field[right].mean() - 40  # each side its own edge's skin
+    none = head_skin_field(v, colours, np.zeros(len(v), np.float32), np.ones(len(v), bool), f,
+                           corner, bary, len(v))
+    assert none is None

@@ -21,7 +21,9 @@ region the photo does not show takes its left/right twin's bands, else its
 neighbour's (a forearm its upper arm's, a shin its thigh's); a region outside the photo takes
 neutral clothing (trousers, shoes; the top's colour for the arms) or the skin tone of the face
 (hands, neck): never a naked body that the photo did not show. The head's unseen texels take
-the crown's colour (hair or scalp) at the top and back, the face's skin on the lower front.
+the crown's colour (hair or scalp) at the top and back, and the face's skin on the lower front
+and the sides: the skin the photo shows well, carried smoothly over the head
+(:func:`head_skin_field`), so the side of a face continues the cheek where the photo stops.
 :attr:`Texture.regions` says which regions were seen and where the others' colours came from.
 
 ``back_fill="projected"`` (the photo colour at the projection of every texel on the person,
@@ -39,7 +41,7 @@ import numpy as np
 
 from avatar.config import TextureConfig
 from avatar.body.rig import Skeleton
-from avatar.geometry.mesh import neighbour_average, vertex_normals
+from avatar.geometry.mesh import harmonic_fill, neighbour_average, vertex_normals
 from avatar.geometry.raster import depth_buffer, rasterize
 from avatar.records import AvatarMesh, Surface
 
@@ -298,7 +300,8 @@ def _region_axes(points: np.ndarray, region: np.ndarray, names, n_regions: int) 
 def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: np.ndarray,
                        weight: np.ndarray, in_frame: np.ndarray | None = None,
                        band_colour: str = TextureConfig.band_colour,
-                       band_sides: float = TextureConfig.band_sides) -> tuple[np.ndarray, dict]:
+                       band_sides: float = TextureConfig.band_sides,
+                       head_skin: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """The completion of every texel from the well-seen ones.
 
     Args:
@@ -313,6 +316,8 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             :attr:`~avatar.config.TextureConfig.band_colour`.
         band_sides: the trunk's bands read the texels this share of the band's half-width or
             more from its middle (in x), :attr:`~avatar.config.TextureConfig.band_sides`.
+        head_skin: (N, 3) the skin colour of each head texel where the face is seen
+            (:func:`head_skin_field`); None: the face's median skin everywhere.
 
     Returns:
         (completion (N, 3) float32 sRGB 0..255, regions: name -> {``seen``: the share of its
@@ -358,13 +363,9 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
     head = names.index("head") if "head" in names else None
     skin, skin_source = np.array(DEFAULT_COLOURS["skin"], np.float32), "default"
     if head is not None and is_seen[head]:
-        # The face: the lower two thirds of the head's seen texels (below the hairline).
-        sel = good & (region == head)
-        y = points[sel, 1]
-        face = sel.copy()
-        face[sel] = y <= y.min() + 0.66 * np.ptp(y)
-        if face.any():
-            skin, skin_source = np.median(colours[face], axis=0), "face skin"
+        seen_skin = face_skin(points, colours, good & (region == head))
+        if seen_skin is not None:
+            skin, skin_source = seen_skin, "face skin"
 
     torso = names.index("torso") if "torso" in names else None
     out = np.zeros((len(points), 3), np.float32)
@@ -378,7 +379,8 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             source, crown = _crown(points, colours, good, sel)
             if skin_source == "face skin":
                 hair = _hair_share(points[sel])[:, None]
-                out[sel] = hair * crown + (1.0 - hair) * skin
+                skin_here = skin if head_skin is None else head_skin[sel]
+                out[sel] = hair * crown + (1.0 - hair) * skin_here
                 source = f"{source} and face skin"
             else:
                 out[sel] = crown
@@ -596,8 +598,14 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         weight = seen_weight(vis, normal_z, edge[vi, ui],
                              max(1.0, config.edge_fraction * person_px),
                              (facing[:, 0], facing[:, 1]))
+        head_skin = None
+        if config.head_skin == "harmonic" and "head" in names:
+            head_skin = head_skin_field(
+                points, colours, weight, np.isin(region, [names.index(k) for k in ("head", "neck")
+                                                  if k in names]),
+                faces, corner, bary, len(vertices))
         fill, regions = completion_colours(points, region, names, colours, weight, in_frame,
-                                           config.band_colour, config.band_sides)
+                                           config.band_colour, config.band_sides, head_skin)
         if config.fill_smooth > 0:
             fill = smoothed_on_surface(fill, faces, corner, bary, len(vertices),
                                        config.fill_smooth)
@@ -644,6 +652,69 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
         layers = None
     return Texture(image=image, uv=gl_uv, face_uv=face_uv, seen_fraction=seen_fraction,
                    regions=regions, seconds=time.perf_counter() - start, layers=layers)
+
+
+def face_skin(points: np.ndarray, colours: np.ndarray, seen: np.ndarray) -> np.ndarray | None:
+    """The face's skin colour, (3,) float: the median colour of the lower two thirds (below
+    the hairline) of the head's well-seen texels ``seen`` (N,) bool, at ``points`` (N, 3) with
+    ``colours`` (N, 3); None when none is seen."""
+    y = points[seen, 1]
+    if not len(y):
+        return None
+    face = seen.copy()
+    face[seen] = y <= y.min() + 0.66 * np.ptp(y)
+    return np.median(colours[face], axis=0) if face.any() else None
+
+
+#: a seen head texel seeds the harmonic skin when each channel of its colour is within this
+#: factor of the face's skin colour (+10 levels): shaded skin does, hair, brows, glasses do not
+SKIN_RATIO = 2.0
+#: ... and when the photo shows it at least this well (:func:`seen_weight`)
+SKIN_SEED_WEIGHT = 0.99
+
+
+def head_skin_field(points: np.ndarray, colours: np.ndarray, weight: np.ndarray,
+                    head: np.ndarray, faces: np.ndarray, corner: np.ndarray, bary: np.ndarray,
+                    n_vertices: int) -> np.ndarray | None:
+    """The skin the photo shows well on the head, carried harmonically over the rest of the
+    head (and the neck): (N, 3) float32 per texel, or None where the face is not seen. The
+    side of a face seen from the front continues the cheek's colour where the photo stops
+    showing it, instead of stepping to one skin colour there; texels of another colour than
+    the face's skin (:data:`SKIN_RATIO`: hair, brows, glasses) do not seed it.
+
+    Args:
+        points: (N, 3) texel positions; colours: (N, 3) the photo's colour per texel;
+        weight: (N,) :func:`seen_weight`; head: (N,) bool the texels of the head and the neck.
+        faces: (F, 3) the surface's triangles; corner: (N, 3) ``faces[face]`` per texel;
+        bary: (N, 3); n_vertices: the surface's vertex count.
+    """
+    at = np.flatnonzero(head)
+    if not len(at):
+        return None
+    colours, corner, bary = colours[at], corner[at], bary[at]
+    good = weight[at] >= SKIN_SEED_WEIGHT
+    skin = face_skin(points[at], colours, good)
+    if skin is None:
+        return None
+    ratio = (colours + 10.0) / (np.asarray(skin, np.float32) + 10.0)
+    good &= ((ratio >= 1.0 / SKIN_RATIO) & (ratio <= SKIN_RATIO)).all(axis=1)
+    if not good.any():
+        return None
+    nearest = corner[np.arange(len(corner)), np.argmax(bary, axis=1)][good]
+    count = np.bincount(nearest, minlength=n_vertices).astype(np.float64)
+    values = np.stack([np.bincount(nearest, colours[good, c], minlength=n_vertices)
+                       for c in range(3)], axis=1) / np.maximum(count, 1)[:, None]
+    inside = np.bincount(corner.ravel(), minlength=n_vertices) > 0
+    free = inside & (count == 0)
+    if free.any():
+        keep = np.flatnonzero(inside)
+        index = np.full(n_vertices, -1, np.int64)
+        index[keep] = np.arange(len(keep))
+        sub = index[faces[inside[faces].all(axis=1)]]
+        values[keep] = harmonic_fill(sub, values[keep], free[keep])
+    out = np.zeros((len(head), 3), np.float32)
+    out[at] = at_texels(values.astype(np.float32), corner, bary.astype(np.float32))
+    return out
 
 
 def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, corner: np.ndarray,
