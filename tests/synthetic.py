@@ -42,9 +42,10 @@ def known_body(model: BodyModel, phenotypes: dict, pose: dict, camera: Camera,
         from avatar.fitting.body import HAND_KEYPOINTS
 
         for idx, bone in HAND_KEYPOINTS.items():
-            keypoints[idx] = camera.project(
-                out.bone_transforms[0, model.bone(bone), :3, 3].numpy()[None])[0]
-            visibility[idx] = 1.0
+            uv = camera.project(out.bone_transforms[0, model.bone(bone), :3, 3].numpy()[None])[0]
+            keypoints[idx] = uv
+            inside = 0 <= uv[0] < camera.width and 0 <= uv[1] < camera.height
+            visibility[idx] = 1.0 if inside else 0.0
     ids = face_id_buffer(camera.project(verts)[model.faces], camera.width, camera.height)
     return {"keypoints": keypoints, "visibility": visibility, "mask": ids >= 0,
             "vertices": verts, "keypoints_2d": kp2}

@@ -106,8 +106,12 @@ def test_stress_random_bodies_never_produce_non_finite_values(body_model):
         pose["root"] = [0, 0, float(rng.uniform(-np.pi, np.pi))]
         cam = Camera(float(rng.uniform(80, 900)), float(rng.uniform(0, 512)),
                      float(rng.uniform(0, 512)), 512, 512)
-        data = known_body(body_model, phen, pose, cam)
-        if (data["visibility"] > 0).sum() < 3:
+        data = known_body(body_model, phen, pose, cam, hands=True)
+        hands = [17, 18, 19, 20]  # the hand points, good or broken as the other cues
+        data["keypoints"][hands] = {0: data["keypoints"][hands], 1: np.nan, 2: np.inf,
+                                    3: rng.uniform(-1e4, 1e4, (4, 2))}[trial % 4]
+        body_seen = np.delete(data["visibility"], hands) > 0  # hands alone place no body
+        if body_seen.sum() < 3:
             with pytest.raises(FitError):
                 fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
             continue
