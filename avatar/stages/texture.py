@@ -314,8 +314,9 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
             clothing (or the skin tone for hands and neck), not its neighbours' colours.
         band_colour: each band's colour from its well-seen texels,
             :attr:`~avatar.config.TextureConfig.band_colour`.
-        band_sides: the trunk's bands read the texels this share of the band's half-width or
-            more from its middle (in x), :attr:`~avatar.config.TextureConfig.band_sides`.
+        band_sides: where the texels this share of a trunk band's half-width or more from
+            its middle (in x) show another garment than the whole band, the band takes their
+            colour, :attr:`~avatar.config.TextureConfig.band_sides` (0: never).
         head_skin: (N, 3) the skin colour of each head texel where the face is seen
             (:func:`head_skin_field`); None: the face's median skin everywhere.
 
@@ -501,7 +502,7 @@ def dominant_colours(keys: np.ndarray, colours: np.ndarray, n: int, radius: floa
     cell = np.clip(c // 32, 0, 7).astype(np.int64)
     cell = (cell[:, 0] * 8 + cell[:, 1]) * 8 + cell[:, 2]
     hist = np.bincount(keys * 512 + cell, minlength=n * 512).reshape(n, 512)
-    full = keys * 512 + cell == keys * 512 + hist.argmax(axis=1)[keys]
+    full = cell == hist.argmax(axis=1)[keys]
 
     def means(sel):
         cnt = np.bincount(keys[sel], minlength=n).astype(np.float64)
