@@ -218,6 +218,7 @@ class HairConfig:
 
 BACK_FILLS = ("completed", "projected", "mean")
 BAND_COLOURS = ("mode", "trimmed_mean")
+HEAD_SKINS = ("harmonic", "median")
 
 
 @dataclass(frozen=True)
@@ -280,9 +281,9 @@ class TextureConfig:
         if self.band_colour not in BAND_COLOURS:
             raise ConfigError(f"unknown texture band_colour {self.band_colour!r}: choose one "
                               f"of {', '.join(BAND_COLOURS)}")
-        if self.head_skin not in ("harmonic", "median"):
+        if self.head_skin not in HEAD_SKINS:
             raise ConfigError(f"unknown texture head_skin {self.head_skin!r}: choose one of "
-                              "harmonic, median")
+                              f"{', '.join(HEAD_SKINS)}")
         if not 0.0 <= self.band_sides < 1.0:
             raise ConfigError(f"texture band_sides {self.band_sides!r}: give a share of the "
                               "band's half-width in [0, 1)")

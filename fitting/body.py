@@ -437,20 +437,23 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         else:
             kp = turned(still_kp, pivot, root)
         s, cx, cy = camera(cam_raw)
-        uv = torch.stack((s * kp[:, 0] + cx, -s * kp[:, 1] + cy), dim=1)
-        res = ((uv - t_target) / size_px).pow(2).sum(dim=1)
-        terms = {"keypoints": config.w_keypoints * (t_weight * gmof(res, 0.05)).sum()
-                 / t_weight.sum() * 100.0}
+
+        def pixels(points):
+            return torch.stack((s * points[:, 0] + cx, -s * points[:, 1] + cy), dim=1)
+
+        def reprojection(points, target, weight):
+            # robust squared distance in the image, a share of the body's size; every point
+            # set is normalised by the body keypoints' total weight
+            res = ((pixels(points) - target) / size_px).pow(2).sum(dim=1)
+            return config.w_keypoints * (weight * gmof(res, 0.05)).sum() / t_weight.sum() * 100.0
+
+        terms = {"keypoints": reprojection(kp, t_target, t_weight)}
         if full and hand_weight.any():
-            hp = out.bone_transforms[0, hand_bones, :3, 3]
-            huv = torch.stack((s * hp[:, 0] + cx, -s * hp[:, 1] + cy), dim=1)
-            res_hand = ((huv - t_hand_target) / size_px).pow(2).sum(dim=1)
-            terms["hands"] = config.w_keypoints * (t_hand_weight * gmof(res_hand, 0.05)).sum() \
-                / t_weight.sum() * 100.0
+            terms["hands"] = reprojection(out.bone_transforms[0, hand_bones, :3, 3],
+                                          t_hand_target, t_hand_weight)
         if full:
             v = out.vertices[0]
-            vuv = torch.stack((s * v[:, 0] + cx, -s * v[:, 1] + cy), dim=1)
-            outside, cover = silhouette(vuv)
+            outside, cover = silhouette(pixels(v))
             terms["silhouette"] = config.w_silhouette * (outside + cover) * 100.0
             rv = limits * torch.tanh(joints_raw / limits)
             # Rotations about anny X (pitch) move points in depth in a frontal photo, where the

@@ -346,8 +346,7 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
         sub = np.flatnonzero(group == trunk[0])
         use = sub[good[sub] & _sides(points[sub, 0], band[sub], good[sub], band_sides)]
         side, side_counts = statistic(keys[use], colours[use], n_regions * BANDS)
-        ratio = (side + SHADE_OFFSET) / (means + SHADE_OFFSET)
-        other = (side_counts > 0) & ((ratio < 1 / SHADE_RATIO) | (ratio > SHADE_RATIO)).any(1)
+        other = (side_counts > 0) & ~_shaded_alike(side, means, SHADE_RATIO)
         means = np.where(other[:, None], side, means)
         counts = np.where(other, side_counts, counts)
     means, counts = means.reshape(n_regions, BANDS, 3), counts.reshape(n_regions, BANDS)
@@ -416,6 +415,14 @@ def completion_colours(points: np.ndarray, region: np.ndarray, names, colours: n
 #: ``(a + SHADE_OFFSET) / (b + SHADE_OFFSET)`` lies within 1 / SHADE_RATIO .. SHADE_RATIO
 SHADE_RATIO = 1.6
 SHADE_OFFSET = 10.0
+def _shaded_alike(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
+    """Whether colours ``a`` (N, 3) and ``b`` (N, 3) or (3,) (sRGB levels) differ only as one
+    surface shaded differently: (N,) bool, every channel's ``(a + SHADE_OFFSET) / (b +
+    SHADE_OFFSET)`` within ``1 / ratio`` .. ``ratio``."""
+    r = (a + SHADE_OFFSET) / (b + SHADE_OFFSET)
+    return ((r >= 1.0 / ratio) & (r <= ratio)).all(axis=1)
+
+
 #: fewest well-seen texels on a band's sides for :func:`_sides` to prefer them
 _MIN_SIDE_SAMPLES = 50
 
@@ -697,14 +704,10 @@ def head_skin_field(points: np.ndarray, colours: np.ndarray, weight: np.ndarray,
     skin = face_skin(points[at], colours, good)
     if skin is None:
         return None
-    ratio = (colours + 10.0) / (np.asarray(skin, np.float32) + 10.0)
-    good &= ((ratio >= 1.0 / SKIN_RATIO) & (ratio <= SKIN_RATIO)).all(axis=1)
+    good &= _shaded_alike(colours, np.asarray(skin, np.float32), SKIN_RATIO)
     if not good.any():
         return None
-    nearest = corner[np.arange(len(corner)), np.argmax(bary, axis=1)][good]
-    count = np.bincount(nearest, minlength=n_vertices).astype(np.float64)
-    values = np.stack([np.bincount(nearest, colours[good, c], minlength=n_vertices)
-                       for c in range(3)], axis=1) / np.maximum(count, 1)[:, None]
+    values, count = _at_nearest_vertices(colours, corner, bary, n_vertices, good)
     inside = np.bincount(corner.ravel(), minlength=n_vertices) > 0
     free = inside & (count == 0)
     if free.any():
@@ -716,6 +719,20 @@ def head_skin_field(points: np.ndarray, colours: np.ndarray, weight: np.ndarray,
     out = np.zeros((len(head), 3), np.float32)
     out[at] = at_texels(values.astype(np.float32), corner, bary.astype(np.float32))
     return out
+
+
+def _at_nearest_vertices(values: np.ndarray, corner: np.ndarray, bary: np.ndarray,
+                         n_vertices: int, select: np.ndarray | None = None):
+    """Texel values (N, C) carried to the surface's vertices: each vertex the mean of the
+    texels (those of ``select`` (N,) bool, None: all) whose nearest triangle corner it is.
+    Returns (means (V, C) float64, 0 where no texel is nearest; counts (V,) float64)."""
+    nearest = corner[np.arange(len(corner)), np.argmax(bary, axis=1)]
+    if select is not None:
+        nearest, values = nearest[select], values[select]
+    count = np.bincount(nearest, minlength=n_vertices).astype(np.float64)
+    means = np.stack([np.bincount(nearest, values[:, c], minlength=n_vertices)
+                      for c in range(values.shape[1])], axis=1) / np.maximum(count, 1)[:, None]
+    return means, count
 
 
 def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, corner: np.ndarray,
@@ -735,11 +752,8 @@ def smoothed_on_surface(values: np.ndarray, faces: np.ndarray, corner: np.ndarra
         one triangle meet another's. A vertex takes the mean of the texels nearest to it
         among its triangles' corners; one that no texel is nearest to, its neighbours'.
     """
-    nearest = corner[np.arange(len(corner)), np.argmax(bary, axis=1)]
-    count = np.bincount(nearest, minlength=n_vertices).astype(np.float64)
+    v, count = _at_nearest_vertices(values, corner, bary, n_vertices)
     known = count > 0
-    v = np.stack([np.bincount(nearest, values[:, c], minlength=n_vertices)
-                  for c in range(values.shape[1])], axis=1) / np.maximum(count, 1)[:, None]
     average = neighbour_average(faces, n_vertices)
     for _ in range(rounds):
         weight = known.astype(np.float64)
