@@ -14,6 +14,7 @@ photo that fails at any stage leaves no output file behind.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import json
@@ -198,8 +199,52 @@ class _StageClock:
         if self.progress is not None:
             self.progress(stage, self.timings[stage])
 
+    def record(self, stage: str, seconds: float) -> None:
+        """A stage timed elsewhere (one that ran on a thread beside another, :class:`_Beside`)."""
+        self.timings[stage] = seconds
+        if self.progress is not None:
+            self.progress(stage, seconds)
+
     def total(self) -> float:
         return time.perf_counter() - self.started
+
+
+class _Beside:
+    """A stage run on a thread beside the next one.
+
+    The skin stage (NumPy, one core) and the texture stage (OpenCV and NumPy, a core and a
+    fraction) do not read each other's results; on two cores they overlap for most of the
+    shorter one (ryota: 0.97 s one after the other, 0.62-0.76 s beside each other). Their
+    own wall times overlap in the report's ``timings_s``; ``total`` is the build's.
+    """
+
+    def __init__(self, fn, *args, name: str):
+        import threading
+
+        self.seconds = 0.0
+        self._result = self._error = None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True,
+                                        name=f"avatar-{name}")
+        self._thread.start()
+
+    def _run(self, fn, args) -> None:
+        start = time.perf_counter()
+        try:
+            self._result = fn(*args)
+        except BaseException as error:  # noqa: BLE001 - raised again on the caller's thread
+            self._error = error
+        self.seconds = time.perf_counter() - start
+
+    def wait(self) -> None:
+        """Wait for the thread, without its result (the caller is raising another error)."""
+        self._thread.join()
+
+    def result(self):
+        """The stage's return value, once it is done; its exception, raised here."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._result
 
 
 def _load_body_model():
@@ -357,19 +402,26 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         with clock("bust"):
             surface, bust = cut_surface(surface, bust_plane(fit, model, fit.camera))
 
-    tears = None
-    if plan.runs("skin"):
+    skin = tears = None
+    if plan.runs("skin"):  # beside the texture, which reads the geometry, not the weights
         from avatar.stages.skin import relax_tears
 
-        with clock("skin"):
-            surface, tears = relax_tears(surface, fit.bone_transforms[:, :3, 3],
-                                         model.bone_parents, config.rig)
-
-    with clock("texture"):
-        skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
-                            transforms=fit.bone_transforms)
-        mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton, fit.camera,
-                                      config=config.texture)
+        skin = _Beside(relax_tears, surface, fit.bone_transforms[:, :3, 3], model.bone_parents,
+                       config.rig, name="skin")
+    try:
+        with clock("texture"):
+            skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
+                                transforms=fit.bone_transforms)
+            mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton,
+                                          fit.camera, config=config.texture)
+    except BaseException:
+        if skin is not None:
+            skin.wait()  # no stage of this build left running behind its error
+        raise
+    if skin is not None:
+        surface, tears = skin.result()
+        clock.record("skin", skin.seconds)
+        mesh = dataclasses.replace(mesh, joints=surface.joints, weights=surface.weights)
     with clock("verify"):
         check_mask = person.mask
         if bust is not None:  # a bust is checked against the person above its base

@@ -109,6 +109,22 @@ def test_reposing_ryota_meets_the_goal(built):
     assert worst["over_2x"] <= 0.002 and worst["over_4x"] == 0.0
     skin = result.report["skin"]
     assert skin["steep_edges_before"] > skin["steep_edges_after"] and skin["vertices_changed"] > 0
+    # The skin stage runs beside the texture: the exported mesh carries the relaxed weights.
+    np.testing.assert_array_equal(result.mesh.weights, result.surface.weights)
+    np.testing.assert_array_equal(result.mesh.joints, result.surface.joints)
+    assert result.report["timings_s"]["skin"] > 0
+
+
+def test_an_error_in_the_skin_stage_reaches_the_caller(monkeypatch):
+    """The skin stage's thread hands its error to the build, which raises it as it was."""
+    import avatar.stages.skin
+
+    def broken(*args, **kwargs):
+        raise FloatingPointError("the skin stage failed")
+
+    monkeypatch.setattr(avatar.stages.skin, "relax_tears", broken)
+    with pytest.raises(FloatingPointError, match="the skin stage failed"):
+        avatar.build(SAMPLE, None, preset("fast"))
 
 
 def test_build_is_deterministic(built, tmp_path):

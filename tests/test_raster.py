@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from avatar.geometry.barycentric import barycentric
+from avatar.geometry.barycentric import barycentric, barycentric_in
 from avatar.geometry.raster import depth_buffer, face_id_buffer, rasterize
 
 
@@ -48,6 +48,21 @@ def test_barycentric_reproduces_points():
     w = rng.dirichlet(np.ones(3), size=50)
     pts = (tri * w[:, :, None]).sum(axis=1)
     np.testing.assert_allclose(barycentric(pts, tri), w, atol=1e-9)
+
+
+@pytest.mark.parametrize("clip", [(0.0, 1.0), (0.0, None), (-0.5, 1.5)])
+def test_barycentric_in_is_barycentric_of_the_gathered_triangles_bit_for_bit(clip):
+    """The rasteriser's fast path (each triangle's terms once) against the plain one, with
+    points outside their triangles and a degenerate triangle among them."""
+    rng = np.random.default_rng(3)
+    tri = rng.uniform(-5, 5, (40, 3, 2))
+    tri[7] = [[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]  # collinear: 1/3 each
+    index = rng.integers(0, len(tri), 2000)
+    index[:5] = 7
+    p = rng.uniform(-6, 6, (2000, 2))
+    fast = barycentric_in(p, tri, index, clip)
+    np.testing.assert_array_equal(fast, barycentric(p, tri[index], clip))
+    np.testing.assert_array_equal(fast[:5], np.full((5, 3), 1 / 3))
 
 
 def test_depth_buffer_keeps_nearest():

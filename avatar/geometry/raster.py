@@ -16,7 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from avatar.geometry.barycentric import barycentric
+from avatar.geometry.barycentric import barycentric_in
 
 _SHIFT = 4  # fractional bits of cv2's fixed-point vertex positions
 
@@ -58,7 +58,7 @@ def rasterize(triangles: np.ndarray, width: int, height: int, order: np.ndarray 
     pixel = np.flatnonzero(buf >= 0)
     face = buf[pixel].astype(np.int64)
     centres = np.stack((pixel % width + 0.5, pixel // width + 0.5), axis=1)
-    return pixel, face, barycentric(centres, np.asarray(triangles)[face], clip=(0.0, None))
+    return pixel, face, barycentric_in(centres, triangles, face, clip=(0.0, None))
 
 
 def depth_buffer(vertices_px: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int,

@@ -208,6 +208,10 @@ class FaceField:
         used = np.unique(face.faces)
         corners = face.vertices[face.faces]
         self._skin_tree = cKDTree(face.vertices[used])
+        from avatar.geometry.closest import MeshTree
+        from avatar.geometry.mesh import as_mesh
+
+        self._head_tree = MeshTree(*as_mesh(face.vertices, face.faces))  # asked once per level
         self._fade_end = 2 * SNAP_DISTANCE + float(np.linalg.norm(
             corners - np.roll(corners, 1, axis=1), axis=2).max())
         self.points = 0  #: points whose signed distance was asked
@@ -225,7 +229,7 @@ class FaceField:
         if len(near):
             near = near[self._skin_tree.query(p[near], workers=-1)[0] < self._fade_end]
         if len(near):
-            d, _, tri, bary, _ = _on_head(p[near], self.face)
+            d, _, tri, bary, _ = _on_head(p[near], self.face, self._head_tree)
             wn = _near_weight(self.face, d, tri, bary, SNAP_DISTANCE)
             ask = near[wn > 1e-6]
             w[near] = wn
@@ -261,14 +265,18 @@ def midpoint_skin(joints: np.ndarray, weights: np.ndarray, edges: np.ndarray):
 
 # -- closest points --------------------------------------------------------------------------
 
-def _on_head(points: np.ndarray, face: PlacedFace):
+def _on_head(points: np.ndarray, face: PlacedFace, tree=None):
     """Closest points of ``points`` (N, 3) on the placed head: (distance (N,), closest (N, 3),
     vertex index (N, 3), barycentric (N, 3), in a pocket (N,) bool: the closest face is of the
-    mouth or an eye pocket, where a closed surface must not be pulled in)."""
+    mouth or an eye pocket, where a closed surface must not be pulled in). ``tree``: the
+    head's :class:`~avatar.geometry.closest.MeshTree` when the caller asks repeatedly."""
     from avatar.geometry.barycentric import barycentric
     from avatar.geometry.closest import closest_points
 
-    dist, fi, cp = closest_points(points, face.vertices, face.faces)
+    if tree is None:
+        dist, fi, cp = closest_points(points, face.vertices, face.faces)
+    else:
+        dist, fi, cp = tree.closest(np.ascontiguousarray(points, np.float64))
     tri_idx = face.faces[fi]
     bary = barycentric(cp, face.vertices[tri_idx])
     return dist, cp, tri_idx, bary, face.pocket[fi]
