@@ -184,6 +184,50 @@ class _Silhouette:
         self.pixels = torch.from_numpy(
             np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32) / self.factor)
         self.scale_px = max(h, w)
+        self._outside_np = outside.astype(np.float32).astype(np.float64)
+        self._pixels_np = self.pixels.numpy().astype(np.float64)
+
+    def terms(self, uv: np.ndarray) -> tuple[float, float, np.ndarray]:
+        """:meth:`__call__`'s two terms and their gradient, in numpy float64.
+
+        ``uv``: (N, 2) projected vertex pixels. Returns (outside, cover, (N, 2) gradient of
+        ``outside + cover`` with respect to ``uv``): the same bilinear read of the distance map
+        as ``grid_sample`` (border padding, ``align_corners=False``: no gradient where a point
+        is clamped to the border) and the same nearest-vertex choice for the outline samples.
+        """
+        from scipy.spatial import cKDTree
+
+        uv = np.asarray(uv, np.float64)
+        sh, sw = self.size
+        dist_map = self._outside_np
+        small = uv * self.factor
+        inside = ((small[:, 0] >= 0) & (small[:, 0] <= sw) & (small[:, 1] >= 0)
+                  & (small[:, 1] <= sh)).astype(np.float64)
+        ix, iy = small[:, 0] - 0.5, small[:, 1] - 0.5  # grid_sample's source pixel
+        free_x = (ix >= 0) & (ix <= sw - 1)
+        free_y = (iy >= 0) & (iy <= sh - 1)
+        ix, iy = np.clip(ix, 0, sw - 1), np.clip(iy, 0, sh - 1)
+        x0, y0 = np.floor(ix).astype(np.int64), np.floor(iy).astype(np.int64)
+        tx, ty = ix - x0, iy - y0
+        x1, y1 = np.minimum(x0 + 1, sw - 1), np.minimum(y0 + 1, sh - 1)  # weight 0 when clamped
+        v00, v01 = dist_map[y0, x0], dist_map[y0, x1]
+        v10, v11 = dist_map[y1, x0], dist_map[y1, x1]
+        top, bottom = v00 + tx * (v01 - v00), v10 + tx * (v11 - v10)
+        dist = top + ty * (bottom - top)
+        d_ix = ((v01 - v00) * (1 - ty) + (v11 - v10) * ty) * free_x
+        d_iy = (bottom - top) * free_y
+        unit = self.factor * self.scale_px
+        norm = inside.sum() + 1.0
+        outside = float((inside * (dist / unit) ** 2).sum() / norm)
+        g_dist = 2.0 * inside * dist / unit ** 2 / norm
+        grad = np.stack((g_dist * d_ix, g_dist * d_iy), axis=1) * self.factor
+        if len(self._pixels_np) == 0:
+            return outside, 0.0, grad
+        nearest = cKDTree(uv).query(self._pixels_np)[1]
+        diff = self._pixels_np - uv[nearest]
+        cover = float((diff * diff).sum(axis=1).mean() / self.scale_px ** 2)
+        np.add.at(grad, nearest, -2.0 * diff / (self.scale_px ** 2 * len(nearest)))
+        return outside, cover, grad
 
     def __call__(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """uv: (N, 2) projected vertex pixels -> (outside term, coverage term), normalised."""
@@ -553,10 +597,8 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         seconds=time.perf_counter() - start, stage_seconds=stage_seconds)
 
 
-def _uniform_laplacian(faces: np.ndarray, n: int):
-    """The uniform graph Laplacian ``I - D^-1 A`` of the mesh edges, as a function of (n,) or
-    (n, 1) torch values (a gather and an ``index_add``: ~10x cheaper, with its gradient, than
-    torch's sparse product)."""
+def uniform_laplacian(faces: np.ndarray, n: int):
+    """The uniform graph Laplacian ``I - D^-1 A`` of the mesh edges: (n, n) scipy CSR."""
     import scipy.sparse
 
     e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
@@ -564,17 +606,42 @@ def _uniform_laplacian(faces: np.ndarray, n: int):
     adj = scipy.sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
     adj.data[:] = 1.0
     deg = np.asarray(adj.sum(axis=1)).ravel()
-    lap = (scipy.sparse.eye(n) - scipy.sparse.diags(1.0 / np.maximum(deg, 1)) @ adj).tocoo()
-    rows = torch.from_numpy(lap.row.astype(np.int64))
-    cols = torch.from_numpy(lap.col.astype(np.int64))
-    vals = torch.from_numpy(lap.data.astype(np.float32))
+    return (scipy.sparse.eye(n) - scipy.sparse.diags(1.0 / np.maximum(deg, 1)) @ adj).tocsr()
 
-    def apply(x: torch.Tensor) -> torch.Tensor:
-        flat = x.reshape(n, -1)
-        out = torch.zeros_like(flat).index_add(0, rows, vals[:, None] * flat[cols])
-        return out.reshape(x.shape)
 
-    return apply
+def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, rim: np.ndarray,
+                      camera: Camera, silhouette: _Silhouette, lap, config: FitConfig):
+    """The offset fit's loss and its gradient with respect to ``raw``.
+
+    Args:
+        raw: (V,) float64 unbounded parameters; the offsets are
+            ``lo + (hi - lo) * sigmoid(raw)`` with ``lo = -config.max_inset``,
+            ``hi = config.max_offset`` (metres along the outward normals).
+        base, normals: (V, 3) the posed body and its unit vertex normals (world).
+        rim: (R,) int the vertices that can move the outline (normal near the image plane).
+        camera: the fitted orthographic camera. silhouette: the fit's silhouette terms.
+        lap: (V, V) sparse uniform Laplacian (:func:`uniform_laplacian`).
+        config: the weights.
+
+    Returns:
+        (loss float, gradient (V,) float64, offsets (V,) metres).
+    """
+    lo, hi = -config.max_inset, config.max_offset
+    sig = 1.0 / (1.0 + np.exp(-raw))
+    off = lo + (hi - lo) * sig
+    n = len(off)
+    v = base[rim] + off[rim, None] * normals[rim]
+    uv = np.stack((camera.scale * v[:, 0] + camera.cx, -camera.scale * v[:, 1] + camera.cy), 1)
+    outside, cover, g_uv = silhouette.terms(uv)
+    lo_off = lap @ off
+    smooth = float((lo_off * lo_off).mean()) / 0.002 ** 2
+    size = float(((off / 0.01) ** 2).mean())
+    w_sil = config.w_offset_silhouette * 100.0
+    loss = w_sil * (outside + cover) + config.w_offset_smooth * smooth + config.w_offset_size * size
+    g_off = (2.0 * config.w_offset_smooth / (n * 0.002 ** 2)) * (lap.T @ lo_off)
+    g_off += (2.0 * config.w_offset_size / (n * 0.01 ** 2)) * off
+    g_off[rim] += w_sil * camera.scale * (g_uv[:, 0] * normals[rim, 0] - g_uv[:, 1] * normals[rim, 1])
+    return loss, g_off * (hi - lo) * sig * (1.0 - sig), off
 
 
 def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhouette: _Silhouette,
@@ -583,7 +650,9 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhoue
 
     Only vertices on the silhouette's outline move the outline, so offsets elsewhere are set by
     the smoothness term (a sleeve grows all around). Offsets are bounded to
-    [-``max_inset``, ``max_offset``] metres.
+    [-``max_inset``, ``max_offset``] metres. The objective (:func:`offsets_objective`) and its
+    analytic gradient are numpy float64; Adam (:class:`~avatar.fitting.optim.ArrayAdam`, lr
+    0.1) with the gradient's norm clipped, as the other fits.
 
     Args:
         vertices: (V, 3) posed body, world metres. faces: (F, 3).
@@ -592,33 +661,25 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhoue
 
     Returns:
         (V,) float32 offsets in metres along the outward vertex normals.
+
+    Raises:
+        FitError: the objective became non-finite.
     """
-    n = len(vertices)
-    normals = torch.from_numpy(vertex_normals(vertices, faces))
-    base = torch.from_numpy(vertices.astype(np.float32))
-    lap = _uniform_laplacian(faces, n)
+    from avatar.fitting.optim import ArrayAdam, clip_grad_norm
+
+    base = np.asarray(vertices, np.float32).astype(np.float64)
+    normals = np.asarray(vertex_normals(vertices, faces), np.float32).astype(np.float64)
+    lap = uniform_laplacian(np.asarray(faces), len(base))
     lo, hi = -config.max_inset, config.max_offset
-    raw = torch.full((n,), math.log(-lo / hi), requires_grad=True)  # offset 0 at the start
-    optimiser = Adam([raw], lr=0.1)
-
-    def offsets_of(raw):
-        return lo + (hi - lo) * torch.sigmoid(raw)
-
+    raw = np.full(len(base), math.log(-lo / hi))  # offset 0 at the start
+    optimiser = ArrayAdam({"raw": raw}, lr=0.1)
     # Only vertices whose normal is near the image plane can move the outline.
-    rim = torch.from_numpy(np.flatnonzero(np.abs(normals[:, 2].numpy()) < 0.5))
+    rim = np.flatnonzero(np.abs(normals[:, 2]) < 0.5)
     for it in range(config.iterations_offsets):
-        optimiser.zero_grad()
-        off = offsets_of(raw)
-        v = base[rim] + off[rim, None] * normals[rim]
-        uv = torch.stack((camera.scale * v[:, 0] + camera.cx, -camera.scale * v[:, 1] + camera.cy), 1)
-        outside, cover = silhouette(uv)
-        smooth = lap(off).pow(2).mean() / 0.002 ** 2
-        loss = config.w_offset_silhouette * (outside + cover) * 100.0 + config.w_offset_smooth * smooth \
-            + config.w_offset_size * (off / 0.01).pow(2).mean()
-        if not torch.isfinite(loss):
+        loss, grad, _ = offsets_objective(raw, base, normals, rim, camera, silhouette, lap,
+                                          config)
+        if not np.isfinite(loss):
             raise FitError(f"the offset fit diverged at iteration {it}; refusing to write a "
                            "broken mesh: please report the photo")
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_([raw], config.grad_clip * 10)
-        optimiser.step()
-    return offsets_of(raw).detach().numpy().astype(np.float32)
+        optimiser.step(clip_grad_norm({"raw": grad}, config.grad_clip * 10))
+    return (lo + (hi - lo) / (1.0 + np.exp(-raw))).astype(np.float32)

@@ -157,3 +157,79 @@ def test_profile_view_starts_from_the_right_side(body_model, yaw, facing):
     fit = fit_body(body_model, data["keypoints"], data["visibility"], data["mask"], FAST)
     assert fit.facing == facing
     assert abs(fit.pose["root"][2] - yaw) < 0.5
+
+
+def _offset_case(border: bool = False):
+    """A sphere of 0.2 m seen through a disc mask of 0.23 m (a garment around a limb), the
+    disc touching the photo's edge when ``border``: the offset fit's inputs."""
+    import trimesh
+
+    from avatar.fitting.body import _Silhouette, uniform_laplacian
+    from avatar.geometry.mesh import vertex_normals
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    camera = Camera(scale=400.0, cx=40.0 if border else 128.0, cy=128.0, width=256, height=256)
+    yy, xx = np.mgrid[:256, :256]
+    mask = (xx + 0.5 - camera.cx) ** 2 + (yy + 0.5 - 128) ** 2 < (0.23 * 400) ** 2
+    silhouette = _Silhouette(mask, 128, 400, np.random.default_rng(0))
+    normals = np.asarray(vertex_normals(v, f), np.float32).astype(np.float64)
+    rim = np.flatnonzero(np.abs(normals[:, 2]) < 0.5)
+    return v, f, normals, rim, camera, silhouette, uniform_laplacian(f, len(v))
+
+
+@pytest.mark.parametrize("border", [False, True])
+def test_offset_objective_and_gradient_match_torch_autograd(border):
+    """The numpy offset objective against the same terms in torch (float64, autograd):
+    grid_sample's bilinear read with border padding, the outline's nearest vertices, the
+    uniform Laplacian, the size term."""
+    import torch
+    import torch.nn.functional as F
+
+    from avatar.fitting.body import offsets_objective
+
+    v, f, normals, rim, camera, sil, lap = _offset_case(border)
+    config = FitConfig()
+    raw = np.random.default_rng(1).normal(-0.5, 1.5, len(v))
+    loss, grad, _ = offsets_objective(raw, v, normals, rim, camera, sil, lap, config)
+
+    t_raw = torch.tensor(raw, requires_grad=True)
+    lo, hi = -config.max_inset, config.max_offset
+    off = lo + (hi - lo) * torch.sigmoid(t_raw)
+    r = torch.from_numpy(rim)
+    p = torch.from_numpy(v)[r] + off[r, None] * torch.from_numpy(normals)[r]
+    uv = torch.stack((camera.scale * p[:, 0] + camera.cx, -camera.scale * p[:, 1] + camera.cy), 1)
+    sh, sw = sil.size
+    small = uv * sil.factor
+    inside = ((small[:, 0] >= 0) & (small[:, 0] <= sw) & (small[:, 1] >= 0)
+              & (small[:, 1] <= sh)).double()
+    grid = torch.stack((small[:, 0] / sw * 2 - 1, small[:, 1] / sh * 2 - 1), dim=1)
+    dist = F.grid_sample(sil.outside.double(), grid[None, None], mode="bilinear",
+                         padding_mode="border", align_corners=False)[0, 0, 0]
+    outside = (inside * (dist / (sil.factor * sil.scale_px)) ** 2).sum() / (inside.sum() + 1)
+    from scipy.spatial import cKDTree
+
+    pixels = sil.pixels.double()
+    nearest = torch.from_numpy(cKDTree(uv.detach().numpy()).query(pixels.numpy())[1])
+    cover = ((pixels - uv[nearest]) ** 2).sum(dim=1).mean() / sil.scale_px ** 2
+    smooth = (torch.from_numpy(lap.toarray()) @ off).pow(2).mean() / 0.002 ** 2
+    total = (config.w_offset_silhouette * (outside + cover) * 100.0
+             + config.w_offset_smooth * smooth + config.w_offset_size * (off / 0.01).pow(2).mean())
+    total.backward()
+    assert float(inside.sum()) < len(rim) or not border  # the border case clips some points
+    np.testing.assert_allclose(loss, float(total.detach()), rtol=1e-12)
+    np.testing.assert_allclose(grad, t_raw.grad.numpy(), rtol=0, atol=1e-12 * np.abs(grad).max())
+
+
+def test_offset_fit_fills_the_silhouette_within_its_bounds():
+    """The sphere grows to the disc: its rim's offsets approach 0.03 m, none beyond the
+    bounds; the same inputs give the same offsets."""
+    from avatar.fitting.body import fit_offsets
+
+    v, f, normals, rim, camera, sil, _ = _offset_case()
+    config = FitConfig(iterations_offsets=60)
+    off = fit_offsets(v, f, camera, sil, config)
+    assert off.dtype == np.float32 and off.shape == (len(v),)
+    assert off.min() >= -config.max_inset - 1e-6 and off.max() <= config.max_offset + 1e-6
+    assert 0.015 < float(np.median(off[rim])) < 0.045
+    np.testing.assert_array_equal(off, fit_offsets(v, f, camera, sil, config))
