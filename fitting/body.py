@@ -154,7 +154,7 @@ def _facing(target: np.ndarray, weight: np.ndarray, labels) -> str:
     return "back" if ls[0] < rs[0] else "front"
 
 
-class _Silhouette:
+class Silhouette:
     """Silhouette terms at a reduced resolution.
 
     ``outside``: squared distance to the mask of the projected vertices that fall off it.
@@ -422,7 +422,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     root = torch.tensor([[0.0, 0.0, yaw]], requires_grad=True)  # yaw about the vertical axis
     joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
 
-    silhouette = _Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
+    silhouette = Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
     vsub = np.sort(rng.choice(model.num_vertices, size=min(config.vertex_samples,
                                                           model.num_vertices), replace=False))
     # The steps see only the keypoints and these vertices (BodyModel.sampled: ~22 ms a
@@ -610,7 +610,7 @@ def uniform_laplacian(faces: np.ndarray, n: int):
 
 
 def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, rim: np.ndarray,
-                      camera: Camera, silhouette: _Silhouette, lap, config: FitConfig):
+                      camera: Camera, silhouette: Silhouette, lap, config: FitConfig):
     """The offset fit's loss and its gradient with respect to ``raw``.
 
     Args:
@@ -644,8 +644,8 @@ def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, ri
     return loss, g_off * (hi - lo) * sig * (1.0 - sig), off
 
 
-def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera, silhouette: _Silhouette,
-                config: FitConfig) -> np.ndarray:
+def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
+                silhouette: Silhouette, config: FitConfig) -> np.ndarray:
     """Displace the posed body along its normals to fill the silhouette (clothes, hair).
 
     Only vertices on the silhouette's outline move the outline, so offsets elsewhere are set by

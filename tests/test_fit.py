@@ -164,7 +164,7 @@ def _offset_case(border: bool = False):
     disc touching the photo's edge when ``border``: the offset fit's inputs."""
     import trimesh
 
-    from avatar.fitting.body import _Silhouette, uniform_laplacian
+    from avatar.fitting.body import Silhouette, uniform_laplacian
     from avatar.geometry.mesh import vertex_normals
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
@@ -172,7 +172,7 @@ def _offset_case(border: bool = False):
     camera = Camera(scale=400.0, cx=40.0 if border else 128.0, cy=128.0, width=256, height=256)
     yy, xx = np.mgrid[:256, :256]
     mask = (xx + 0.5 - camera.cx) ** 2 + (yy + 0.5 - 128) ** 2 < (0.23 * 400) ** 2
-    silhouette = _Silhouette(mask, 128, 400, np.random.default_rng(0))
+    silhouette = Silhouette(mask, 128, 400, np.random.default_rng(0))
     normals = np.asarray(vertex_normals(v, f), np.float32).astype(np.float64)
     rim = np.flatnonzero(np.abs(normals[:, 2]) < 0.5)
     return v, f, normals, rim, camera, silhouette, uniform_laplacian(f, len(v))
