@@ -640,7 +640,8 @@ def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, ri
     loss = w_sil * (outside + cover) + config.w_offset_smooth * smooth + config.w_offset_size * size
     g_off = (2.0 * config.w_offset_smooth / (n * 0.002 ** 2)) * (lap.T @ lo_off)
     g_off += (2.0 * config.w_offset_size / (n * 0.01 ** 2)) * off
-    g_off[rim] += w_sil * camera.scale * (g_uv[:, 0] * normals[rim, 0] - g_uv[:, 1] * normals[rim, 1])
+    g_off[rim] += w_sil * camera.scale * (g_uv[:, 0] * normals[rim, 0]
+                                          - g_uv[:, 1] * normals[rim, 1])
     return loss, g_off * (hi - lo) * sig * (1.0 - sig), off
 
 
