@@ -15,7 +15,8 @@ from avatar.config import FitConfig
 from avatar.fitting.body import (FITTED_BONES, HINGES, WORLD_LIMB_BONES, WORLD_LIMBS, fit_body,
                                   pitch_prior_factors)
 from avatar.geometry.camera import Camera
-from avatar.stages.detect import MIRROR, Face, left_right_swapped, mirrored_landmarks
+from avatar.stages.detect import (MIRROR, Face, face_yaw_degrees, left_right_swapped,
+                                  mirrored_landmarks, sides_swapped)
 from synthetic import known_body  # tests/synthetic.py
 
 CAMERA = Camera(260.0, 256.0, 300.0, 512, 512)
@@ -203,6 +204,51 @@ def test_left_right_swaps_are_found_through_the_face_mesh():
     hidden[2] = 0.0
     assert not left_right_swapped(kp, hidden, _face((90, 50), (110, 50)), 0.5)
     assert (MIRROR[MIRROR] == np.arange(33)).all() and MIRROR[11] == 12 and MIRROR[0] == 0
+
+
+def _turned_face(yaw_degrees: float) -> Face:
+    """A face mesh whose eye line turns ``yaw_degrees`` out of the image plane."""
+    lm = np.zeros((478, 3), np.float32)
+    a = np.radians(yaw_degrees)
+    lm[33] = (100 - 10 * np.cos(a), 50, 10 * np.sin(a))  # the right eye's outer corner
+    lm[263] = (100 + 10 * np.cos(a), 50, -10 * np.sin(a))
+    return Face(box=np.array([80, 30, 120, 80], np.float32), score=1.0, landmarks=lm)
+
+
+def test_a_frontal_face_over_a_torso_seen_from_the_back_is_a_side_swap():
+    """The pose model's eyes fall together (its eye test cannot tell) and its shoulders and
+    hips say the person is seen from the back, while the face mesh sees the face from the
+    front: no neck turns that far, the sides are swapped. A profile face over the same torso
+    (a person looking over the shoulder) is left as it is."""
+    kp = np.zeros((33, 2), np.float32)
+    vis = np.ones(33, np.float32)
+    kp[2] = kp[5] = (100, 50)  # the pose's eyes on one point
+    kp[11], kp[12], kp[23], kp[24] = (70, 100), (130, 100), (85, 220), (115, 220)
+    assert face_yaw_degrees(_turned_face(20)) == pytest.approx(20, abs=1e-4)
+    assert face_yaw_degrees(None) is None
+    assert left_right_swapped(kp, vis, _turned_face(20), 0.5)
+    assert not left_right_swapped(kp, vis, _turned_face(80), 0.5)  # looking over a shoulder
+    facing_us = kp[MIRROR]  # the sides labelled as a person facing the camera has them
+    assert not left_right_swapped(facing_us, vis, _turned_face(20), 0.5)
+    hidden = vis.copy()
+    hidden[23] = 0.0  # a hip out of sight: the torso is not clearly turned away
+    assert not left_right_swapped(kp, hidden, _turned_face(20), 0.5)
+
+
+def test_swapped_sides_mirror_the_world_landmarks_in_depth():
+    """After the swap each landmark holds its twin's pixels; the world landmarks are the
+    person seen from the other side: the face that was behind the head is in front of it."""
+    rng = np.random.default_rng(2)
+    kp, vis, world = rng.uniform(0, 100, (33, 2)), rng.random(33), rng.normal(size=(33, 3))
+    k, v, w = sides_swapped(kp, vis, world)
+    np.testing.assert_array_equal(k[11], kp[12])
+    np.testing.assert_array_equal(v[12], vis[11])
+    np.testing.assert_array_equal(w[11], world[12] * [1, 1, -1])
+    assert w[0, 2] == -world[0, 2]  # the nose: no twin, mirrored in depth
+    back = sides_swapped(k, v, w)
+    for a, b in zip(back, (kp, vis, world)):
+        np.testing.assert_array_equal(a, b)
+    assert sides_swapped(kp, vis, None)[2] is None
 
 
 def _bone_head(model, pose: dict, bone: str) -> np.ndarray:

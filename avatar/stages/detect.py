@@ -583,18 +583,71 @@ def face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
                   face=face, source="face")
 
 
+#: Face-mesh landmarks at the outer corners of the person's right and left eyes.
+FACE_MESH_EYE_CORNERS = (33, 263)
+#: A face whose eye line turns less than this from the image plane (degrees) faces the camera.
+FRONTAL_FACE_DEGREES = 50.0
+
+
+def face_yaw_degrees(face: Face | None) -> float | None:
+    """How far the face mesh's eye line (right eye's outer corner to the left's) turns out of
+    the image plane, degrees in [0, 180]: near 0 for a face looking at the camera, 90 in
+    profile; None without a face mesh. The mesh's z is in pixels, like u and v."""
+    if face is None or face.landmarks is None:
+        return None
+    right, left = np.asarray(face.landmarks, np.float64)[list(FACE_MESH_EYE_CORNERS)]
+    across = left - right
+    if not np.isfinite(across).all() or not across.any():
+        return None
+    return float(np.degrees(np.arctan2(abs(across[2]), across[0])))
+
+
+def torso_turned_away(kp: np.ndarray, vis: np.ndarray, min_vis: float) -> bool:
+    """Whether the pose landmarks show a torso seen from the back, clearly: both the left
+    shoulder and the left hip on the image's left of their right twins, the shoulders apart by
+    more than a third of the torso's length (not a profile)."""
+    if min(vis[i] for i in (11, 12, 23, 24)) < min_vis:
+        return False
+    ls, rs, lh, rh = kp[11], kp[12], kp[23], kp[24]
+    torso = float(np.linalg.norm((ls + rs) / 2 - (lh + rh) / 2))
+    return bool(ls[0] < rs[0] and lh[0] < rh[0] and rs[0] - ls[0] > torso / 3)
+
+
 def left_right_swapped(kp: np.ndarray, vis: np.ndarray, face: Face | None, min_vis: float
                         ) -> bool:
     """Whether the pose model took a person facing the camera for one seen from the back (or
-    the other way round): its eye landmarks lie on the face mesh's eyes, but each on the other
-    one. The face mesh only finds faces that face the camera and never confuses the eyes."""
-    if face is None or face.landmarks is None or min(vis[2], vis[5]) < min_vis:
+    the other way round). The face mesh only finds faces that face the camera and never
+    confuses the eyes; so the pose model's sides are swapped where
+
+    * its eye landmarks lie on the face mesh's eyes, but each on the other one, or
+    * the face mesh sees the face from the front (its eye line within
+      :data:`FRONTAL_FACE_DEGREES` of the image plane) while the pose landmarks show the
+      torso clearly from the back: no neck turns the head that far (where the pose model's
+      eyes fall together, the first test cannot tell).
+    """
+    if face is None or face.landmarks is None:
         return False
-    mesh_left, mesh_right = face.landmarks[list(FACE_MESH_EYES), :2]
-    pose_left, pose_right = kp[2], kp[5]
-    kept = np.linalg.norm(pose_left - mesh_left) + np.linalg.norm(pose_right - mesh_right)
-    swapped = np.linalg.norm(pose_left - mesh_right) + np.linalg.norm(pose_right - mesh_left)
-    return bool(swapped < 0.5 * kept)
+    if min(vis[2], vis[5]) >= min_vis:
+        mesh_left, mesh_right = face.landmarks[list(FACE_MESH_EYES), :2]
+        pose_left, pose_right = kp[2], kp[5]
+        kept = np.linalg.norm(pose_left - mesh_left) + np.linalg.norm(pose_right - mesh_right)
+        swapped = np.linalg.norm(pose_left - mesh_right) + np.linalg.norm(pose_right - mesh_left)
+        if swapped < 0.5 * kept:
+            return True
+    yaw = face_yaw_degrees(face)
+    return yaw is not None and yaw < FRONTAL_FACE_DEGREES and torso_turned_away(kp, vis, min_vis)
+
+
+def sides_swapped(kp: np.ndarray, vis: np.ndarray, world: np.ndarray | None):
+    """The pose landmarks of a person whose sides the pose model swapped: each landmark takes
+    its twin's place (:data:`MIRROR`), and the world landmarks are mirrored in depth too (the
+    model put the face behind the head: its 3D is the person seen from the other side). The
+    photo's pixels do not move. Returns new (keypoints, visibility, world or None)."""
+    w = None
+    if world is not None:
+        w = np.asarray(world)[MIRROR].copy()
+        w[:, 2] *= -1
+    return np.asarray(kp)[MIRROR].copy(), np.asarray(vis)[MIRROR].copy(), w
 
 
 def _make_person(kp, vis, mask, faces, min_vis, world=None) -> Person:
@@ -613,7 +666,6 @@ def _make_person(kp, vis, mask, faces, min_vis, world=None) -> Person:
     prominence = area * float(np.mean(vis[list(_TORSO)]) + 0.1)
     face = next((f for f in faces if _face_explained(f, kp, vis)), None)
     if left_right_swapped(kp, vis, face, min_vis):
-        kp, vis = kp[MIRROR], vis[MIRROR]
-        world = None if world is None else world[MIRROR]
+        kp, vis, world = sides_swapped(kp, vis, world)
     return Person(keypoints=kp, visibility=vis, mask=mask, box=box.astype(np.float32),
                   prominence=prominence, face=face, world_landmarks=world)
