@@ -206,20 +206,21 @@ def test_left_right_swaps_are_found_through_the_face_mesh():
     assert (MIRROR[MIRROR] == np.arange(33)).all() and MIRROR[11] == 12 and MIRROR[0] == 0
 
 
-def _turned_face(yaw_degrees: float) -> Face:
+def _turned_face(yaw_degrees: float, score: float = 0.9) -> Face:
     """A face mesh whose eye line turns ``yaw_degrees`` out of the image plane."""
     lm = np.zeros((478, 3), np.float32)
     a = np.radians(yaw_degrees)
     lm[33] = (100 - 10 * np.cos(a), 50, 10 * np.sin(a))  # the right eye's outer corner
     lm[263] = (100 + 10 * np.cos(a), 50, -10 * np.sin(a))
-    return Face(box=np.array([80, 30, 120, 80], np.float32), score=1.0, landmarks=lm)
+    return Face(box=np.array([80, 30, 120, 80], np.float32), score=score, landmarks=lm)
 
 
 def test_a_frontal_face_over_a_torso_seen_from_the_back_is_a_side_swap():
     """The pose model's eyes fall together (its eye test cannot tell) and its shoulders and
     hips say the person is seen from the back, while the face mesh sees the face from the
     front: no neck turns that far, the sides are swapped. A profile face over the same torso
-    (a person looking over the shoulder) is left as it is."""
+    (a person looking over the shoulder), or a face the detector is unsure of, is left as
+    it is."""
     kp = np.zeros((33, 2), np.float32)
     vis = np.ones(33, np.float32)
     kp[2] = kp[5] = (100, 50)  # the pose's eyes on one point
@@ -228,6 +229,8 @@ def test_a_frontal_face_over_a_torso_seen_from_the_back_is_a_side_swap():
     assert face_yaw_degrees(None) is None
     assert left_right_swapped(kp, vis, _turned_face(20), 0.5)
     assert not left_right_swapped(kp, vis, _turned_face(80), 0.5)  # looking over a shoulder
+    # a face the detector is unsure of: the mesh may have fitted one to the back of a head
+    assert not left_right_swapped(kp, vis, _turned_face(20, score=0.6), 0.5)
     facing_us = kp[MIRROR]  # the sides labelled as a person facing the camera has them
     assert not left_right_swapped(facing_us, vis, _turned_face(20), 0.5)
     hidden = vis.copy()

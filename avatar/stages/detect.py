@@ -587,6 +587,10 @@ def face_person(face: Face, mask: np.ndarray, size: tuple[int, int]) -> Person:
 FACE_MESH_EYE_CORNERS = (33, 263)
 #: A face whose eye line turns less than this from the image plane (degrees) faces the camera.
 FRONTAL_FACE_DEGREES = 50.0
+#: ... when the face detector is at least this sure of it: the face mesh fits a face to a head
+#: seen from behind and aside as well (a synthetic view from behind, the head turned: eye line
+#: 18 degrees, detector 0.64; the person facing the camera it was made for: 32 degrees, 0.85)
+FRONTAL_FACE_SCORE = 0.8
 
 
 def face_yaw_degrees(face: Face | None) -> float | None:
@@ -620,10 +624,10 @@ def left_right_swapped(kp: np.ndarray, vis: np.ndarray, face: Face | None, min_v
     confuses the eyes; so the pose model's sides are swapped where
 
     * its eye landmarks lie on the face mesh's eyes, but each on the other one, or
-    * the face mesh sees the face from the front (its eye line within
-      :data:`FRONTAL_FACE_DEGREES` of the image plane) while the pose landmarks show the
-      torso clearly from the back: no neck turns the head that far (where the pose model's
-      eyes fall together, the first test cannot tell).
+    * the face detector is sure of the face (:data:`FRONTAL_FACE_SCORE`) and the face mesh
+      sees it from the front (its eye line within :data:`FRONTAL_FACE_DEGREES` of the image
+      plane) while the pose landmarks show the torso clearly from the back: no neck turns the
+      head that far (where the pose model's eyes fall together, the first test cannot tell).
     """
     if face is None or face.landmarks is None:
         return False
@@ -634,6 +638,8 @@ def left_right_swapped(kp: np.ndarray, vis: np.ndarray, face: Face | None, min_v
         swapped = np.linalg.norm(pose_left - mesh_right) + np.linalg.norm(pose_right - mesh_left)
         if swapped < 0.5 * kept:
             return True
+    if face.score < FRONTAL_FACE_SCORE:
+        return False
     yaw = face_yaw_degrees(face)
     return yaw is not None and yaw < FRONTAL_FACE_DEGREES and torso_turned_away(kp, vis, min_vis)
 
