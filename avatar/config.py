@@ -74,6 +74,12 @@ class FitConfig:
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.02
     w_upright: float = 1.0
+    #: the upright prior leaves free this share of the lean (sin squared of its angle from the
+    #: vertical) that the world landmarks give the torso's sides: a person bending forward
+    #: leans from the hips, which the prior on the pelvis would hold up; 0: upright always
+    #: (60 held-out people: vertex error 4.43 / 4.69 -> 4.25 / 4.63 cm, the 11 bending ones
+    #: 5.26 -> 4.97; benchmarks/fit)
+    upright_world_lean: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
     #: the same on the bones whose limb the world-landmark term directs (arms, legs, feet,
     #: spine; the clavicles, neck and head keep ``depth_prior_factor``; benchmarks/fit)

@@ -337,6 +337,23 @@ def _world_yaw(world) -> float | None:
     return float(torch.atan2(facing[0], facing[2]))
 
 
+def world_lean(world) -> float:
+    """The torso's lean in the world landmarks: sin squared of the angle between the vertical
+    and the mean of its sides' directions (hip to shoulder, each weighted); 0 without them."""
+    if world is None:
+        return 0.0
+    _, dirs, weights = world
+    sides = range(len(WORLD_LIMBS) - 2, len(WORLD_LIMBS))  # left and right hip -> shoulder
+    total = sum(float(weights[k]) for k in sides)
+    if total <= 0:
+        return 0.0
+    mean = sum(weights[k] * dirs[k] for k in sides) / total
+    n = float(mean.norm())
+    if n < 0.5:
+        return 0.0
+    return float((mean[0] ** 2 + mean[2] ** 2) / n ** 2)  # world x and z: the horizontal
+
+
 def face_rotation(face_landmarks: np.ndarray | None) -> np.ndarray | None:
     """(3, 3) the head frame -> world rotation that aligns the face model's mean face to the
     face mesh's 478 landmarks (closed form, :func:`avatar.fitting.face.similarity_start`), or
@@ -393,6 +410,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     if hand_weight.any():
         cues.append("hands")
     world_yaw = _world_yaw(world)
+    lean_free = config.upright_world_lean * world_lean(world)
     if world_yaw is not None:
         yaw = world_yaw
     head_rot = face_rotation(face_landmarks) if config.w_face_head > 0 else None
@@ -527,7 +545,7 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
             terms["face_orientation"] = config.w_face_head * gmof(res_h, 0.5) * 100.0
         # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
         up = rotvec_to_matrix(root)[0, :, 2]  # the body's up axis, anny frame
-        terms["upright"] = config.w_upright * (up[0] ** 2 + up[1] ** 2)
+        terms["upright"] = config.w_upright * F.relu(up[0] ** 2 + up[1] ** 2 - lean_free)
         return terms
 
     stages = (("camera", [cam_raw, root], config.iterations_camera, False),

@@ -296,3 +296,27 @@ def test_hand_points_turn_the_forearm_about_its_axis(body_model):
     hidden[list(HAND_KEYPOINTS)] = 0.0
     fit = fit_body(body_model, data["keypoints"], hidden, data["mask"], FAST)
     assert "hands" not in fit.cues
+
+
+def test_world_lean_is_the_torso_sides_lean_from_the_vertical():
+    """sin squared of the torso's lean, from the world term's hip -> shoulder directions
+    (weighted); 0 without usable sides, so the upright prior is then what it always was."""
+    import torch
+
+    from avatar.fitting.body import world_lean
+
+    n = len(WORLD_LIMBS)
+    dirs = torch.zeros(n, 3)
+    weights = torch.zeros(n)
+    a = np.radians(60.0)
+    dirs[n - 2] = torch.tensor([0.0, np.cos(a), np.sin(a)])  # leaning towards the camera
+    dirs[n - 1] = torch.tensor([0.0, np.cos(a), np.sin(a)])
+    assert world_lean(None) == 0.0
+    assert world_lean((None, dirs, weights)) == 0.0  # the sides unusable
+    weights[n - 2] = weights[n - 1] = 1.0
+    assert world_lean((None, dirs, weights)) == pytest.approx(np.sin(a) ** 2, abs=1e-6)
+    dirs[n - 1] = torch.tensor([0.0, 1.0, 0.0])  # one side upright, weighted 3x
+    weights[n - 1] = 3.0
+    mean = (np.array([0, np.cos(a), np.sin(a)]) + 3 * np.array([0, 1, 0])) / 4
+    assert world_lean((None, dirs, weights)) == pytest.approx(
+        mean[2] ** 2 / (mean ** 2).sum(), abs=1e-6)
