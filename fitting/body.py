@@ -616,15 +616,21 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
 
 
 def uniform_laplacian(faces: np.ndarray, n: int):
-    """The uniform graph Laplacian ``I - D^-1 A`` of the mesh edges: (n, n) scipy CSR."""
+    """The uniform graph Laplacian ``I - D^-1 A`` of the mesh edges: (n, n) scipy CSR
+    (:func:`avatar.geometry.mesh.neighbour_average` is ``D^-1 A``)."""
     import scipy.sparse
 
-    e = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
-    e = np.concatenate((e, e[:, ::-1]))
-    adj = scipy.sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    adj.data[:] = 1.0
-    deg = np.asarray(adj.sum(axis=1)).ravel()
-    return (scipy.sparse.eye(n) - scipy.sparse.diags(1.0 / np.maximum(deg, 1)) @ adj).tocsr()
+    from avatar.geometry.mesh import neighbour_average
+
+    return (scipy.sparse.eye(n) - neighbour_average(faces, n)).tocsr()
+
+
+def _offsets_of(raw: np.ndarray, config: FitConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets (V,) metres, sigmoid(raw) (V,)): ``raw`` mapped into
+    [-``config.max_inset``, ``config.max_offset``]."""
+    lo, hi = -config.max_inset, config.max_offset
+    sig = 1.0 / (1.0 + np.exp(-raw))
+    return lo + (hi - lo) * sig, sig
 
 
 def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, rim: np.ndarray,
@@ -644,9 +650,7 @@ def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, ri
     Returns:
         (loss float, gradient (V,) float64, offsets (V,) metres).
     """
-    lo, hi = -config.max_inset, config.max_offset
-    sig = 1.0 / (1.0 + np.exp(-raw))
-    off = lo + (hi - lo) * sig
+    off, sig = _offsets_of(raw, config)
     n = len(off)
     v = base[rim] + off[rim, None] * normals[rim]
     uv = np.stack((camera.scale * v[:, 0] + camera.cx, -camera.scale * v[:, 1] + camera.cy), 1)
@@ -660,7 +664,7 @@ def offsets_objective(raw: np.ndarray, base: np.ndarray, normals: np.ndarray, ri
     g_off += (2.0 * config.w_offset_size / (n * 0.01 ** 2)) * off
     g_off[rim] += w_sil * camera.scale * (g_uv[:, 0] * normals[rim, 0]
                                           - g_uv[:, 1] * normals[rim, 1])
-    return loss, g_off * (hi - lo) * sig * (1.0 - sig), off
+    return loss, g_off * (config.max_offset + config.max_inset) * sig * (1.0 - sig), off
 
 
 def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
@@ -689,8 +693,7 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
     base = np.asarray(vertices, np.float32).astype(np.float64)
     normals = np.asarray(vertex_normals(vertices, faces), np.float32).astype(np.float64)
     lap = uniform_laplacian(np.asarray(faces), len(base))
-    lo, hi = -config.max_inset, config.max_offset
-    raw = np.full(len(base), math.log(-lo / hi))  # offset 0 at the start
+    raw = np.full(len(base), math.log(config.max_inset / config.max_offset))  # offset 0
     optimiser = ArrayAdam({"raw": raw}, lr=0.1)
     # Only vertices whose normal is near the image plane can move the outline.
     rim = np.flatnonzero(np.abs(normals[:, 2]) < 0.5)
@@ -701,4 +704,4 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
             raise FitError(f"the offset fit diverged at iteration {it}; refusing to write a "
                            "broken mesh: please report the photo")
         optimiser.step(clip_grad_norm({"raw": grad}, config.grad_clip * 10))
-    return (lo + (hi - lo) / (1.0 + np.exp(-raw))).astype(np.float32)
+    return _offsets_of(raw, config)[0].astype(np.float32)
