@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml Makefile scripts/setup_system.sh tools/gltf-validator/p
 	# roma 1.6 over the 1.7+ that anny asks for: 1.7+ imports torch's compiler on import (over a
 	# second of every build); 1.6 has every function anny 0.6.2 calls (tests/test_runtime.py)
 	$(BIN)/pip install -q --no-deps roma==1.6
-	# checks the environment, then makes the body model's one-time cache (about a minute)
+	# checks the environment, then makes the body model's one-time caches (about a minute)
 	$(BIN)/python -m avatar.doctor --prepare
 	npm ci --prefix tools/gltf-validator --no-audit --no-fund --loglevel=error
 	# playwright-core drives Debian's Chromium in the viewer's browser test

@@ -145,7 +145,7 @@ def _config(args, **fields):
 def _build(args) -> int:
     from avatar.pipeline import build, preload_body_model
 
-    preload_body_model()  # torch's import overlaps the rest of the start-up and detection
+    preload_body_model()  # the body's arrays load beside the rest of the start-up and detection
     config = _config(args, person=args.person)
 
     def progress(stage: str, seconds: float) -> None:

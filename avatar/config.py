@@ -57,7 +57,7 @@ class FitConfig:
     """Body fit (Anny phenotypes, pose and an orthographic camera)."""
 
     seed: int = 0
-    threads: int | None = 1  #: torch threads of the fit (None: leave torch's setting)
+    threads: int | None = 1  #: BLAS threads of the fit's array maths (None: leave the setting)
     iterations_camera: int = 40  #: stage 1: camera and global orientation
     iterations_full: int = 100  #: stage 2: everything
     learning_rate: float = 0.03

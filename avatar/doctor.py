@@ -76,20 +76,30 @@ def notes() -> list[str]:
 
 
 def prepare() -> None:
-    """Make the body model's one-time cache if it is missing, saying so and what it took."""
+    """Make the body model's one-time caches if they are missing (anny's own, then the
+    toolkit's numpy arrays of it, :mod:`avatar.body.arrays`), saying so and what it took."""
     import time
 
+    from avatar.body.arrays import arrays_path, make_arrays_cache
     from avatar.body.model import BodyModel, cache_dir, cache_ready
 
     if cache_ready():
         print(f"doctor: the body model's cache is ready ({cache_dir()})", file=sys.stderr)
+    else:
+        print(f"doctor: making the body model's one-time cache in {cache_dir()} (~1.2 GB, "
+              "about a minute)...", file=sys.stderr, flush=True)
+        start = time.perf_counter()
+        BodyModel()
+        print(f"doctor: body model cache made in {time.perf_counter() - start:.0f} s",
+              file=sys.stderr)
+    path = arrays_path()
+    if path.is_file():
+        print(f"doctor: the body model's arrays are ready ({path})", file=sys.stderr)
         return
-    print(f"doctor: making the body model's one-time cache in {cache_dir()} (~1.2 GB, about a "
-          "minute)...", file=sys.stderr, flush=True)
     start = time.perf_counter()
-    BodyModel()
-    print(f"doctor: body model cache made in {time.perf_counter() - start:.0f} s",
-          file=sys.stderr)
+    make_arrays_cache()
+    print(f"doctor: the body model's arrays made in {time.perf_counter() - start:.1f} s "
+          f"({path})", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -248,15 +248,16 @@ class _Beside:
 
 
 def _load_body_model():
-    """The body model, imported and loaded on the caller's thread (torch and anny: ~1.6 s of
-    imports and ~0.3 s of loading on a cold start, about a minute more while anny makes its
+    """The body model's arrays (:class:`~avatar.body.arrays.BodyArrays`, numpy: no torch),
+    loaded on the caller's thread from their cache file (~0.1 s; made from anny once when
+    missing, which imports torch and anny, and about a minute more while anny makes its own
     one-time cache). Returns (model, the report's ``body_model`` entry: whether this build
     loaded it, the seconds that took, imports included, and whether it made the cache)."""
     start = time.perf_counter()
-    from avatar.body.model import load_body_model
+    from avatar.body.arrays import load_body_arrays
 
-    loaded = load_body_model.cache_info().currsize == 0
-    model = load_body_model()
+    loaded = load_body_arrays.cache_info().currsize == 0
+    model = load_body_arrays()
     return model, {"loaded": loaded, "seconds": round(time.perf_counter() - start, 4),
                    "made_cache": bool(loaded and model.made_cache)}
 
@@ -265,10 +266,10 @@ _PRELOAD: list = []  # the body-model future of preload_body_model, taken by the
 
 
 def preload_body_model() -> None:
-    """Start loading the body model (torch's and anny's imports, the model) on a thread now,
-    for the next :func:`build` of this process to take: a command-line build calls it first
-    thing, so that torch's import overlaps the rest of the start-up as well as detection.
-    Calling it again while a load is pending does nothing."""
+    """Start loading the body model's arrays on a thread now, for the next :func:`build` of
+    this process to take: a command-line build calls it first thing, so that the load overlaps
+    the rest of the start-up as well as detection. Calling it again while a load is pending
+    does nothing."""
     if _PRELOAD:
         return
     import threading
@@ -291,9 +292,7 @@ def _detect(photo, config: BuildConfig):
     earlier by :func:`preload_body_model`). Returns (detections, body model, the report's
     ``body_model`` entry).
 
-    torch is imported on that thread, not here: its imports (Python) overlap with the
-    detectors' inference (native code, without the GIL). Nothing on this thread may import
-    torch before the detections are made, or it waits for the loader's import."""
+    The arrays load on that thread (file reads, without the GIL) while the detectors run."""
     preload_body_model()
     body_model = _PRELOAD.pop()
     detections = get_detector(config.detect).detect(photo.rgb, photo.alpha)

@@ -1,14 +1,28 @@
-"""Process-level helpers: thread counts, memory, file hashes.
+"""Process-level helpers: thread counts, memory, file hashes, and telling torch tensors apart
+without importing torch.
 
-Nothing here changes global state at import; each helper changes only what its name says.
+Nothing here changes global state at import (torch is imported only by the helpers that set
+its threads); each helper changes only what its name says.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import os
 import resource
+import sys
+
+
+def is_tensor(x) -> bool:
+    """Whether ``x`` is a torch tensor (``isinstance(x, torch.Tensor)``), without importing torch.
+
+    If torch was never imported, nothing can be a tensor: code that takes numpy or torch inputs
+    calls this to keep its numpy paths free of torch's import (~1.5 s on 2 cores).
+    """
+    tensor = getattr(sys.modules.get("torch"), "Tensor", None)
+    return tensor is not None and isinstance(x, tensor)
 
 
 def sha256_file(path: str | os.PathLike) -> str:
@@ -67,9 +81,31 @@ def limit_threads(threads: int) -> None:
     """
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
-    import torch
+    torch = sys.modules.get("torch")  # not imported yet: it reads OMP_NUM_THREADS when it is
+    if torch is not None:
+        torch.set_num_threads(threads)
 
-    torch.set_num_threads(threads)
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+@contextlib.contextmanager
+def blas_threads(n: int | None):
+    """Run numpy's and scipy's BLAS (OpenBLAS) with ``n`` threads, restoring them afterwards.
+
+    The body fit's arrays are small (a few thousand vertices by ~100 bones): one thread is as
+    fast as two on an idle machine and twice as fast when another process loads the cores
+    (OpenBLAS threads spin waiting for each other). ``None`` leaves the setting alone.
+    """
+    if n is None:
+        yield
+        return
+    with _blas_controller().limit(limits=n, user_api="blas"):
+        yield
 
 
 @contextlib.contextmanager
@@ -93,4 +129,4 @@ def torch_threads(n: int | None):
         torch.set_num_threads(previous)
 
 
-__all__ = ["sha256_file", "peak_rss_mb", "current_rss_mb", "limit_threads", "torch_threads"]
+__all__ = ["blas_threads", "is_tensor", "sha256_file", "peak_rss_mb", "current_rss_mb", "limit_threads", "torch_threads"]

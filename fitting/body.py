@@ -18,18 +18,15 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
-from avatar.body.model import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, BodyModel
+from avatar.body.arrays import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, RestArrays, as_arrays
 from avatar.config import FitConfig
 from avatar.errors import FitError
 from avatar.geometry.camera import Camera
 from avatar.geometry.frames import ANNY_TO_WORLD
-from avatar.geometry.rotations import rotvec_to_matrix
-from avatar.fitting.losses import gmof
-from avatar.fitting.optim import Adam
-from avatar.system import torch_threads
+from avatar.geometry.rotations import rodrigues_with_derivative
+from avatar.fitting.optim import ArrayAdam, clip_grad_norm
+from avatar.system import blas_threads
 from avatar.geometry.mesh import vertex_normals
 
 log = logging.getLogger(__name__)
@@ -173,7 +170,8 @@ class Silhouette:
         outside = cv2.distanceTransform((~small).astype(np.uint8), cv2.DIST_L2, 3)
         if self.empty:  # no silhouette: it constrains nothing
             outside = np.zeros_like(outside)
-        self.outside = torch.from_numpy(outside.astype(np.float32))[None, None]
+        #: (sh, sw) float32 distance (small pixels) from each pixel to the mask
+        self.outside = outside.astype(np.float32)
         self.size = (sh, sw)
         # Coverage samples: the mask's outline, except where the photo's border cuts it.
         outline = small & (cv2.erode(small.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0)
@@ -181,14 +179,15 @@ class Silhouette:
         outline[:, [0, -1]] = False
         rows, cols = np.nonzero(outline)
         pick = rng.choice(len(rows), size=min(samples, len(rows)), replace=False) if len(rows) else []
-        self.pixels = torch.from_numpy(
-            np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32) / self.factor)
+        #: (P, 2) float32 photo pixels of the outline samples
+        self.pixels = (np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32)
+                       / self.factor).astype(np.float32)
         self.scale_px = max(h, w)
-        self._outside_np = outside.astype(np.float32).astype(np.float64)
-        self._pixels_np = self.pixels.numpy().astype(np.float64)
+        self._outside_np = self.outside.astype(np.float64)
+        self._pixels_np = self.pixels.astype(np.float64)
 
     def terms(self, uv: np.ndarray) -> tuple[float, float, np.ndarray]:
-        """:meth:`__call__`'s two terms and their gradient, in numpy float64.
+        """The two terms and their gradient, in numpy float64.
 
         ``uv``: (N, 2) projected vertex pixels. Returns (outside, cover, (N, 2) gradient of
         ``outside + cover`` with respect to ``uv``): the same bilinear read of the distance map
@@ -229,35 +228,16 @@ class Silhouette:
         np.add.at(grad, nearest, -2.0 * diff / (self.scale_px ** 2 * len(nearest)))
         return outside, cover, grad
 
-    def __call__(self, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """uv: (N, 2) projected vertex pixels -> (outside term, coverage term), normalised."""
-        sh, sw = self.size
-        small = uv * self.factor
-        inside_frame = ((small[:, 0] >= 0) & (small[:, 0] <= sw) & (small[:, 1] >= 0)
-                        & (small[:, 1] <= sh)).float()
-        grid = torch.stack((small[:, 0] / sw * 2 - 1, small[:, 1] / sh * 2 - 1), dim=1)
-        dist = F.grid_sample(self.outside, grid[None, None], mode="bilinear",
-                             padding_mode="border", align_corners=False)[0, 0, 0]
-        outside = (inside_frame * (dist / (self.factor * self.scale_px)) ** 2).sum() / (
-            inside_frame.sum() + 1.0)
-        if len(self.pixels) == 0:
-            return outside, torch.zeros(())
-        from scipy.spatial import cKDTree
 
-        # Nearest projected vertex of each outline sample (a choice, not differentiated).
-        nearest = cKDTree(uv.detach().numpy()).query(self.pixels.numpy())[1]
-        d2 = (self.pixels - uv[torch.from_numpy(nearest)]).pow(2).sum(dim=1) / self.scale_px ** 2
-        return outside, d2.mean()
-
-
-def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
+def fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
              config: FitConfig = FitConfig(), limb_directions: np.ndarray | None = None,
              face_landmarks: np.ndarray | None = None,
              phenotypes: np.ndarray | None = None) -> BodyFit:
     """Fit the body model to one detected person.
 
     Args:
-        model: the loaded :class:`~avatar.body.model.BodyModel`.
+        model: the body model: :class:`~avatar.body.arrays.BodyArrays` (a build's, numpy), or
+            a loaded :class:`~avatar.body.model.BodyModel` (its arrays are taken once).
         keypoints: (33, 2) MediaPipe pose landmarks, pixels.
         visibility: (33,) in [0, 1]; values below ``config``'s threshold are ignored.
         mask: (H, W) bool person silhouette.
@@ -280,12 +260,12 @@ def fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, ma
         FitError: too few keypoints to place the body, or the optimisation produced a
             non-finite value.
     """
-    with torch_threads(config.threads):
+    with blas_threads(config.threads):
         return _fit_body(model, keypoints, visibility, mask, config, limb_directions,
                          face_landmarks, phenotypes)
 
 
-def _world_limbs(labels, limb_directions, visibility, config: FitConfig):
+def world_limbs(labels, limb_directions, visibility, config: FitConfig):
     """The world term's data: body keypoint index pairs (L, 2), the unit limb directions
     (L, 3), and per-limb weights (L,) (the lower visibility of the two ends; 0 where a
     direction is unusable), or None when no limb is usable."""
@@ -302,8 +282,8 @@ def _world_limbs(labels, limb_directions, visibility, config: FitConfig):
         weights.append(vis if ok and vis >= config.world_min_visibility else 0.0)
     if sum(weights) == 0:
         return None
-    return (torch.tensor(pairs), torch.tensor(np.array(dirs), dtype=torch.float32),
-            torch.tensor(weights, dtype=torch.float32))
+    return (np.array(pairs, np.int64), np.array(dirs, np.float64),
+            np.array(weights, np.float64))
 
 
 def pitch_prior_factors(world, config: FitConfig) -> np.ndarray:
@@ -311,12 +291,13 @@ def pitch_prior_factors(world, config: FitConfig) -> np.ndarray:
     about anny X, which swings a limb in depth).
 
     The world term says where a limb points in depth: the bones of a limb it directs (a
-    :data:`WORLD_LIMBS` entry of weight > 0, ``world`` from :func:`_world_limbs`) take
+    :data:`WORLD_LIMBS` entry of weight > 0, ``world`` from :func:`world_limbs`) take
     ``config.depth_prior_factor_world``; the others (no usable world direction; always the
     clavicles, neck and head) keep ``config.depth_prior_factor``. Hinges (the knees): 1.
     """
     directed = set() if world is None else \
-        {b for bones, w in zip(WORLD_LIMB_BONES, world[2].tolist()) if w > 0 for b in bones}
+        {b for bones, w in zip(WORLD_LIMB_BONES, np.asarray(world[2]).tolist()) if w > 0
+         for b in bones}
     return np.array([1.0 if n in HINGES else config.depth_prior_factor_world if n in directed
                      else config.depth_prior_factor for n in FITTED_BONES])
 
@@ -327,14 +308,14 @@ def _world_yaw(world) -> float | None:
     (left - right) x up, from the shoulders and the hips; None when they are unusable."""
     if world is None:
         return None
-    pairs, dirs, weights = world
-    across = torch.zeros(3)
+    _, dirs, weights = (np.asarray(x, np.float64) for x in world)
+    across = np.zeros(3)
     for k in (len(WORLD_LIMBS) - 4, len(WORLD_LIMBS) - 3):  # right->left shoulders, hips
         across += weights[k] * dirs[k]
-    if float(across[[0, 2]].norm()) < 0.3:
+    if float(np.linalg.norm(across[[0, 2]])) < 0.3:
         return None
-    facing = torch.linalg.cross(across, torch.tensor([0.0, 1.0, 0.0]))
-    return float(torch.atan2(facing[0], facing[2]))
+    facing = np.cross(across, np.array([0.0, 1.0, 0.0]))
+    return float(math.atan2(facing[0], facing[2]))
 
 
 def world_lean(world) -> float:
@@ -342,13 +323,13 @@ def world_lean(world) -> float:
     and the mean of its sides' directions (hip to shoulder, each weighted); 0 without them."""
     if world is None:
         return 0.0
-    _, dirs, weights = world
+    _, dirs, weights = (np.asarray(x, np.float64) for x in world)
     sides = range(len(WORLD_LIMBS) - 2, len(WORLD_LIMBS))  # left and right hip -> shoulder
     total = sum(float(weights[k]) for k in sides)
     if total <= 0:
         return 0.0
     mean = sum(weights[k] * dirs[k] for k in sides) / total
-    n = float(mean.norm())
+    n = float(np.linalg.norm(mean))
     if n < 0.5:
         return 0.0
     return float((mean[0] ** 2 + mean[2] ** 2) / n ** 2)  # world x and z: the horizontal
@@ -368,15 +349,15 @@ def face_rotation(face_landmarks: np.ndarray | None) -> np.ndarray | None:
     return np.asarray(similarity_start(load_face_model(), face_landmarks).rotation, np.float64)
 
 
-def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
+def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray,
               config: FitConfig, limb_directions=None, face_landmarks=None,
               phenotypes=None) -> BodyFit:
-    """The fit itself, run under :func:`torch_threads`."""
+    """The fit itself: numpy float64, analytic gradients (:class:`FitObjective`)."""
     start = time.perf_counter()
     h, w = mask.shape
     rng = np.random.default_rng(config.seed)
-    torch.manual_seed(config.seed)
-    labels = model.keypoint_labels
+    arrays = as_arrays(model)
+    labels = arrays.keypoint_labels
     target = np.full((len(labels), 2), np.nan, np.float32)
     weight = np.zeros(len(labels), np.float32)
     for k, name in enumerate(labels):
@@ -388,43 +369,29 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
         raise FitError(f"only {(weight > 0).sum()} body keypoints are visible; at least 3 are "
                        "needed to place the body: use a photo showing the head and shoulders")
     seen = np.flatnonzero(weight > 0)
-    hand_bones = [model.bone(b) for b in HAND_KEYPOINTS.values()]
     hand_target = np.zeros((len(HAND_KEYPOINTS), 2), np.float32)
     hand_weight = np.zeros(len(HAND_KEYPOINTS), np.float32)
     for k, idx in enumerate(HAND_KEYPOINTS):
         if config.w_hands > 0 and visibility[idx] >= 0.5 and np.isfinite(keypoints[idx]).all():
             hand_target[k], hand_weight[k] = keypoints[idx], config.w_hands
-    t_hand_target, t_hand_weight = torch.from_numpy(hand_target), torch.from_numpy(hand_weight)
     size_px = float(max(np.ptp(target[seen, 1]), np.ptp(target[seen, 0]), 1.0))
     if mask.any():
         rows = np.flatnonzero(mask.any(axis=1))
         size_px = max(size_px, float(rows[-1] - rows[0]))
-    t_target = torch.from_numpy(np.nan_to_num(target))
-    t_weight = torch.from_numpy(weight)
 
     facing = _facing(target, weight, labels)
     yaw = {"front": 0.0, "back": math.pi, "right": math.pi / 2, "left": -math.pi / 2}[facing]
-    world = _world_limbs(labels, limb_directions, visibility, config) if config.w_world > 0 \
+    world = world_limbs(labels, limb_directions, visibility, config) if config.w_world > 0 \
         else None
     cues = ["keypoints", "silhouette"] + (["world_landmarks"] if world is not None else [])
     if hand_weight.any():
         cues.append("hands")
     world_yaw = _world_yaw(world)
-    lean_free = config.upright_world_lean * world_lean(world)
     if world_yaw is not None:
         yaw = world_yaw
     head_rot = face_rotation(face_landmarks) if config.w_face_head > 0 else None
     if head_rot is not None:
         cues.append("face_orientation")
-        head_rot = torch.from_numpy(head_rot.astype(np.float32))
-        head_bone = model.bone("head")
-
-    bones = [model.bone(name) for name in FITTED_BONES]
-    limits = torch.tensor([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
-    prior_w = torch.tensor([FITTED_BONES[n][1] for n in FITTED_BONES])
-    hinge = torch.tensor([n in HINGES for n in FITTED_BONES])
-    axis_w = torch.ones(len(FITTED_BONES), 3)
-    axis_w[:, 0] = torch.from_numpy(pitch_prior_factors(world, config)).float()
 
     centre = np.full(len(PHENOTYPES), 0.5)
     if phenotypes is not None:
@@ -434,46 +401,20 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
                              f"({', '.join(PHENOTYPES)}) was expected")
         centre = np.where(np.isfinite(given), np.clip(given, 0.02, 0.98), 0.5)
         cues.append("phenotypes")
-    shape_centre = torch.tensor(centre[None], dtype=torch.float32)
-    shape_weight = config.w_shape_prior if phenotypes is None else config.w_shape_estimate
-    phen_raw = torch.logit(shape_centre).clone().requires_grad_(True)
-    root = torch.tensor([[0.0, 0.0, yaw]], requires_grad=True)  # yaw about the vertical axis
-    joints_raw = torch.zeros(len(bones), 3, requires_grad=True)
 
     silhouette = Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
-    vsub = np.sort(rng.choice(model.num_vertices, size=min(config.vertex_samples,
-                                                          model.num_vertices), replace=False))
-    # The steps see only the keypoints and these vertices (BodyModel.sampled: ~22 ms a
-    # step instead of ~30, forward and backward).
-    sampled = model.sampled(vsub)
-
-    # The full stage's steps take the rest body (phenotypes -> rest vertices, bones and
-    # keypoint rows, half of a step's time) from its first-order expansion, made again
-    # whenever the phenotypes have moved config.shape_linear_tolerance from where it was made.
-    linear: list = [None]
-
-    def forward(phen_raw, root, joints_raw, body=sampled):
-        rot = rotvec_to_matrix(torch.cat((root, limits * torch.tanh(joints_raw / limits))))
-        pose = model.identity_pose().clone()
-        pose[0, [0] + bones, :3, :3] = rot
-        if body is sampled and linear[0] is not None:
-            return sampled.posed(linear[0](torch.sigmoid(phen_raw)), pose)
-        return body(torch.sigmoid(phen_raw), pose)
-
-    a2w = torch.from_numpy(ANNY_TO_WORLD.astype(np.float32))
-
-    def turned(points, pivot, root):
-        """Points of the body at root rotation 0 as the root rotation ``root`` places them:
-        the root bone turns the whole body about its joint, in anny's axes."""
-        r = a2w @ rotvec_to_matrix(root)[0] @ a2w.T
-        return (points - pivot) @ r.T + pivot
+    vsub = np.sort(rng.choice(arrays.num_vertices, size=min(config.vertex_samples,
+                                                           arrays.num_vertices), replace=False))
+    objective = FitObjective(
+        arrays, arrays.sampled(vsub), config, silhouette, target, weight, hand_target,
+        hand_weight, size_px, max(h, w), world, head_rot, centre,
+        config.w_shape_prior if phenotypes is None else config.w_shape_estimate)
+    params = {"camera": np.zeros(3), "root": np.array([0.0, 0.0, yaw]),
+              "joints": np.zeros((len(FITTED_BONES), 3)),
+              "phenotypes": np.log(centre / (1.0 - centre))}
 
     # Camera initialisation: least squares of the rest body's keypoints onto the detections.
-    # The camera stage moves only the root and the camera: its body is computed once.
-    with torch.no_grad():
-        still = forward(phen_raw, torch.zeros(1, 3), joints_raw)
-        still_kp, pivot = still.keypoints[0], still.bone_transforms[0, 0, :3, 3]
-        kp0 = turned(still_kp, pivot, root).numpy()
+    kp0 = objective.turned(params["root"])[0]
     a = np.zeros((2 * len(seen), 3))
     a[0::2, 0], a[0::2, 1] = kp0[seen, 0], 1.0
     a[1::2, 0], a[1::2, 2] = -kp0[seen, 1], 1.0
@@ -484,135 +425,287 @@ def _fit_body(model: BodyModel, keypoints: np.ndarray, visibility: np.ndarray, m
     if not np.isfinite(scale0) or scale0 <= 1e-3:
         scale0 = size_px / 1.7  # keypoints degenerate (e.g. all on one point): use the body size
         sol[1:] = target[seen].mean(axis=0)
-    cam_raw = torch.tensor([math.log(scale0), sol[1] / max(h, w), sol[2] / max(h, w)],
-                           dtype=torch.float32, requires_grad=True)
+    params["camera"][:] = [math.log(scale0), sol[1] / max(h, w), sol[2] / max(h, w)]
 
-    def camera(cam_raw):
-        return torch.exp(cam_raw[0]), cam_raw[1] * max(h, w), cam_raw[2] * max(h, w)
-
-    losses: dict = {}
-
-    def objective(full: bool, world_scale: float = 1.0):
-        if full:
-            out = forward(phen_raw, root, joints_raw)
-            kp = out.keypoints[0]
-        else:
-            kp = turned(still_kp, pivot, root)
-        s, cx, cy = camera(cam_raw)
-
-        def pixels(points):
-            return torch.stack((s * points[:, 0] + cx, -s * points[:, 1] + cy), dim=1)
-
-        def reprojection(points, target, weight):
-            # robust squared distance in the image, a share of the body's size; every point
-            # set is normalised by the body keypoints' total weight
-            res = ((pixels(points) - target) / size_px).pow(2).sum(dim=1)
-            return config.w_keypoints * (weight * gmof(res, 0.05)).sum() / t_weight.sum() * 100.0
-
-        terms = {"keypoints": reprojection(kp, t_target, t_weight)}
-        if full and hand_weight.any():
-            terms["hands"] = reprojection(out.bone_transforms[0, hand_bones, :3, 3],
-                                          t_hand_target, t_hand_weight)
-        if full:
-            v = out.vertices[0]
-            outside, cover = silhouette(pixels(v))
-            terms["silhouette"] = config.w_silhouette * (outside + cover) * 100.0
-            rv = limits * torch.tanh(joints_raw / limits)
-            # Rotations about anny X (pitch) move points in depth in a frontal photo, where the
-            # keypoints barely see them: the prior holds them harder.
-            terms["pose_prior"] = config.w_pose_prior * (
-                prior_w[:, None] * axis_w * rv.pow(2)).sum()
-            terms["hinge"] = 10.0 * config.w_pose_prior * (
-                rv[hinge, 1:].pow(2).sum() + F.relu(-rv[hinge, 0]).pow(2).sum())
-            terms["shape_prior"] = shape_weight * (
-                torch.sigmoid(phen_raw) - shape_centre).pow(2).sum()
-        if world is not None:
-            pairs, dirs, lw = world
-            if not full:  # the limbs are not fitted yet: the torso sets the orientation
-                lw = lw * torch.tensor([0.0] * (len(WORLD_LIMBS) - 4) + [1.0] * 4)
-            d = kp[pairs[:, 1]] - kp[pairs[:, 0]]
-            d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-6)
-            # The image-plane part of a limb's direction is the 2D keypoints' to set: only its
-            # depth (the unit direction's z) is compared (config.world_depth_only).
-            res_w = (d[:, 2] - dirs[:, 2]).pow(2) if config.world_depth_only else \
-                (d - dirs).pow(2).sum(dim=1)
-            terms["world_landmarks"] = world_scale * config.w_world * (
-                lw * gmof(res_w, config.world_rho)).sum() / lw.sum().clamp_min(1e-6) * 100.0
-        if head_rot is not None and full:
-            posed = out.bone_transforms[0, head_bone, :3, :3]
-            rest = out.rest_bone_transforms[0, head_bone, :3, :3]
-            res_h = (posed @ rest.T - head_rot).pow(2).sum()
-            terms["face_orientation"] = config.w_face_head * gmof(res_h, 0.5) * 100.0
-        # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
-        up = rotvec_to_matrix(root)[0, :, 2]  # the body's up axis, anny frame
-        terms["upright"] = config.w_upright * F.relu(up[0] ** 2 + up[1] ** 2 - lean_free)
-        return terms
-
-    stages = (("camera", [cam_raw, root], config.iterations_camera, False),
-              ("full", [cam_raw, root, joints_raw, phen_raw], config.iterations_full, True))
-    stage_seconds = {}
-    linearisations = 0
-    for stage, params, iterations, full in stages:
+    stages = (("camera", ("camera", "root"), config.iterations_camera, False),
+              ("full", ("camera", "root", "joints", "phenotypes"), config.iterations_full, True))
+    stage_seconds, losses = {}, {}
+    for stage, names, iterations, full in stages:
         t_stage = time.perf_counter()
-        optimiser = Adam(
-            [{"params": [q for q in params if q is not phen_raw]},
-             {"params": [q for q in params if q is phen_raw],
-              "lr": config.learning_rate * config.shape_lr_factor}], lr=config.learning_rate)
+        pose_names = [n for n in names if n != "phenotypes"]
+        optimisers = [ArrayAdam({n: params[n] for n in pose_names}, lr=config.learning_rate)]
+        if "phenotypes" in names:
+            optimisers.append(ArrayAdam({"phenotypes": params["phenotypes"]},
+                                        lr=config.learning_rate * config.shape_lr_factor))
         for it in range(iterations):
-            optimiser.zero_grad()
-            if full and config.shape_linear_tolerance > 0:
-                p = torch.sigmoid(phen_raw.detach())
-                if linear[0] is None or float((p - linear[0].origin).abs().max()) \
-                        > config.shape_linear_tolerance:
-                    linear[0] = sampled.linearised(p)
-                    linearisations += 1
             # The limb directions choose each limb's side in depth early; their weight then
             # falls to config.world_final (x its start) so that the last steps fit the 2D
             # keypoints, which are more precise, within that choice.
             frac = it / max(iterations - 1, 1) if full else 0.0
-            terms = objective(full, 1.0 - (1.0 - config.world_final) * frac)
+            terms, grads = objective(params, full, 1.0 - (1.0 - config.world_final) * frac)
             loss = sum(terms.values())
-            if not torch.isfinite(loss):
+            if not np.isfinite(loss):
                 raise FitError(f"the body fit diverged in stage {stage!r} at iteration {it} "
-                               f"(terms: { {k: float(v.detach()) for k, v in terms.items()} }); "
-                               "this is a bug or a degenerate detection: please report the photo")
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-            optimiser.step()
-        losses = {k: float(v.detach()) for k, v in terms.items()} if iterations else losses
+                               f"(terms: {terms}); this is a bug or a degenerate detection: "
+                               "please report the photo")
+            grads = clip_grad_norm({n: grads[n] for n in names}, config.grad_clip)
+            for optimiser in optimisers:
+                optimiser.step({n: grads[n] for n in optimiser.params})
+        losses = dict(terms) if iterations else losses
         stage_seconds[stage] = time.perf_counter() - t_stage
 
-    with torch.no_grad():
-        out = forward(phen_raw, root, joints_raw, body=model)
-        s, cx, cy = (float(x) for x in camera(cam_raw))
-        vertices = out.vertices[0].numpy()
-        kp3 = out.keypoints[0].numpy()
-        rv = (limits * torch.tanh(joints_raw / limits)).numpy()
+    full_body = arrays.sampled(None)
+    phen = _sigmoid(params["phenotypes"])
+    rest = full_body.rest(phen[None])
+    out, _ = full_body.posed(RestArrays(*(x[0] for x in rest.fields())),
+                             objective.deltas(params)[0])
+    s, cx, cy = objective.camera(params["camera"])
+    vertices = out.vertices
+    kp3 = out.keypoints
     cam = Camera(s, cx, cy, w, h)
     naked = vertices.astype(np.float32)
     offsets = np.zeros(len(vertices), np.float32)
     if config.iterations_offsets > 0:
         t_stage = time.perf_counter()
-        offsets = fit_offsets(vertices, model.faces, cam, silhouette, config)
+        offsets = fit_offsets(vertices, arrays.faces, cam, silhouette, config)
         stage_seconds["offsets"] = time.perf_counter() - t_stage
-        normals = vertex_normals(vertices, model.faces)
+        normals = vertex_normals(vertices, arrays.faces)
         vertices = vertices + offsets[:, None] * normals
     if not (np.isfinite(vertices).all() and np.isfinite([s, cx, cy]).all()):
         raise FitError("the body fit produced non-finite vertices; refusing to write a broken mesh")
-    pose = {"root": root.detach().numpy()[0].tolist()}
+    rv = objective.rotations(params["joints"])
+    pose = {"root": params["root"].tolist()}
     pose.update({name: rv[i].tolist() for i, name in enumerate(FITTED_BONES)})
     return BodyFit(
-        vertices=vertices.astype(np.float32), faces=model.faces,
-        bone_transforms=out.bone_transforms[0].numpy().astype(np.float64),
+        vertices=vertices.astype(np.float32), faces=arrays.faces,
+        bone_transforms=out.bone_transforms.astype(np.float64),
         keypoints_3d=kp3.astype(np.float32), keypoints_2d=cam.project(kp3).astype(np.float32),
         target_2d=target, target_weight=weight,
-        phenotypes={n: float(v) for n, v in zip(PHENOTYPES, torch.sigmoid(phen_raw).detach()[0])},
+        phenotypes={n: float(v) for n, v in zip(PHENOTYPES, phen)},
         pose=pose, camera=cam, facing=facing, losses=losses, cues=tuple(cues),
         iterations={"camera": config.iterations_camera, "full": config.iterations_full,
                     "offsets": config.iterations_offsets,
-                    "rest_expansions": linearisations},
+                    "rest_expansions": objective.expansions},
         offsets=offsets, body_vertices=naked,
         seconds=time.perf_counter() - start, stage_seconds=stage_seconds)
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _gmof_and_slope(residual_sq: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~avatar.fitting.losses.gmof` and its derivative with respect to the residual."""
+    r2 = rho ** 2
+    return r2 * residual_sq / (residual_sq + r2), (r2 / (residual_sq + r2)) ** 2
+
+
+class FitObjective:
+    """The body fit's loss terms and their gradients with respect to the parameters.
+
+    Parameters (a dict of float64 arrays): ``camera`` (3,) log scale and the image centre as
+    shares of the photo's larger side; ``root`` (3,) the root's rotation vector (anny axes);
+    ``joints`` (len(FITTED_BONES), 3) unbounded, mapped to rotation vectors by
+    ``limit * tanh(raw / limit)``; ``phenotypes`` (6,) logits.
+
+    The camera stage (``full=False``) moves only the camera and the root, over the rest body's
+    keypoints at the start's shape; the full stage poses the sampled body from the rest
+    state's first-order expansion in the phenotypes, made again whenever they have moved
+    ``config.shape_linear_tolerance`` from where it was made (every step when it is 0).
+    """
+
+    def __init__(self, arrays, sampled, config: FitConfig, silhouette: Silhouette,
+                 target, weight, hand_target, hand_weight, size_px: float, side_px: int,
+                 world, head_rot, centre: np.ndarray, shape_weight: float):
+        self.arrays, self.sampled, self.config, self.silhouette = arrays, sampled, config, silhouette
+        self.target = np.nan_to_num(np.asarray(target, np.float64))
+        self.weight = np.asarray(weight, np.float64)
+        self.hand_target = np.asarray(hand_target, np.float64)
+        self.hand_weight = np.asarray(hand_weight, np.float64)
+        self.hand_bones = [arrays.bone(b) for b in HAND_KEYPOINTS.values()]
+        self.size_px, self.side_px = size_px, side_px
+        self.world, self.head_rot = world, head_rot
+        self.head_bone = arrays.bone("head")
+        self.centre, self.shape_weight = centre, shape_weight
+        self.bones = [arrays.bone(name) for name in FITTED_BONES]
+        self.limits = np.array([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
+        self.prior_w = np.array([FITTED_BONES[n][1] for n in FITTED_BONES])
+        self.hinge = np.array([n in HINGES for n in FITTED_BONES])
+        self.axis_w = np.ones((len(FITTED_BONES), 3))
+        self.axis_w[:, 0] = pitch_prior_factors(world, config)
+        self.lean_free = config.upright_world_lean * world_lean(world)
+        self.linear = None
+        self.expansions = 0
+        # The camera stage's body: the rest pose at the start's shape, turned by the root.
+        still_rest = sampled.rest(centre[None])
+        still, _ = sampled.posed(RestArrays(*(x[0] for x in still_rest.fields())),
+                                 np.broadcast_to(np.eye(3), (arrays.num_bones, 3, 3)).copy())
+        self.still_kp = still.keypoints
+        self.pivot = still.bone_transforms[0, :3, 3]
+
+    def camera(self, raw: np.ndarray) -> tuple[float, float, float]:
+        """(scale px per metre, cx, cy) of the camera parameters."""
+        return float(math.exp(raw[0])), float(raw[1] * self.side_px), float(raw[2] * self.side_px)
+
+    def rotations(self, raw: np.ndarray) -> np.ndarray:
+        """(len(FITTED_BONES), 3) the fitted bones' rotation vectors of their parameters."""
+        return self.limits * np.tanh(raw / self.limits)
+
+    def deltas(self, params: dict):
+        """The pose's per-bone rotations (J, 3, 3) and the derivatives: the root's (3, 3, 3)
+        and the fitted bones' (len(FITTED_BONES), 3, 3, 3) per rotation-vector component."""
+        r_root, d_root = rodrigues_with_derivative(params["root"][None])
+        r_joints, d_joints = rodrigues_with_derivative(self.rotations(params["joints"]))
+        deltas = np.broadcast_to(np.eye(3), (self.arrays.num_bones, 3, 3)).copy()
+        deltas[0] = r_root[0]
+        deltas[self.bones] = r_joints
+        return deltas, d_root[0], d_joints
+
+    def turned(self, root: np.ndarray):
+        """The camera stage's keypoints (K, 3) at root rotation ``root`` and the function that
+        takes their gradient (K, 3) to the root's (3,)."""
+        r_anny, d_anny = rodrigues_with_derivative(np.asarray(root)[None])
+        a2w = ANNY_TO_WORLD
+        r = a2w @ r_anny[0] @ a2w.T
+        rel = self.still_kp - self.pivot
+        kp = rel @ r.T + self.pivot
+
+        def backward(g_kp: np.ndarray) -> np.ndarray:
+            g_r = g_kp.T @ rel  # d kp / d r: kp_i = r rel_i
+            g_anny = a2w.T @ g_r @ a2w
+            return np.einsum("ab,iab->i", g_anny, d_anny[0])
+        return kp, backward
+
+    def __call__(self, params: dict, full: bool, world_scale: float = 1.0):
+        """(terms {name: float}, gradients {parameter: array}) at ``params``."""
+        config = self.config
+        grads = {n: np.zeros_like(v) for n, v in params.items()}
+        s, cx, cy = self.camera(params["camera"])
+        g_cam = np.zeros(3)  # d / d (s, cx, cy)
+        if full:
+            phen = _sigmoid(params["phenotypes"])
+            tol = config.shape_linear_tolerance
+            if self.linear is None or tol <= 0 or \
+                    float(np.abs(phen - self.linear.origin).max()) > tol:
+                self.linear = self.sampled.linearised(phen)
+                self.expansions += 1
+            deltas, d_root, d_joints = self.deltas(params)
+            out, saved = self.sampled.posed(self.linear(phen), deltas)
+            kp = out.keypoints
+            g_vertices = np.zeros_like(out.vertices)
+            g_bones = np.zeros_like(out.bone_transforms)
+            g_rest_bones = None
+        else:
+            kp, turned_backward = self.turned(params["root"])
+        g_kp = np.zeros_like(kp)
+
+        def pixels(points):
+            return np.stack((s * points[:, 0] + cx, -s * points[:, 1] + cy), axis=1)
+
+        def pixel_backward(points, g_pix, g_points):
+            """Accumulate a gradient on pixels into the points' and the camera's."""
+            g_points[:, 0] += s * g_pix[:, 0]
+            g_points[:, 1] -= s * g_pix[:, 1]
+            g_cam[0] += float((g_pix[:, 0] * points[:, 0] - g_pix[:, 1] * points[:, 1]).sum())
+            g_cam[1] += float(g_pix[:, 0].sum())
+            g_cam[2] += float(g_pix[:, 1].sum())
+
+        def reprojection(points, target, weight, g_points):
+            # robust squared distance in the image, a share of the body's size; every point
+            # set is normalised by the body keypoints' total weight
+            diff = (pixels(points) - target) / self.size_px
+            res = (diff * diff).sum(axis=1)
+            value, slope = _gmof_and_slope(res, 0.05)
+            coef = config.w_keypoints / self.weight.sum() * 100.0
+            g_pix = (coef * weight * slope)[:, None] * 2.0 * diff / self.size_px
+            pixel_backward(points, g_pix, g_points)
+            return coef * float((weight * value).sum())
+
+        terms = {"keypoints": reprojection(kp, self.target, self.weight, g_kp)}
+        if full and self.hand_weight.any():
+            g_heads = np.zeros((len(self.hand_bones), 3))
+            terms["hands"] = reprojection(out.bone_transforms[self.hand_bones, :3, 3],
+                                          self.hand_target, self.hand_weight, g_heads)
+            g_bones[self.hand_bones, :3, 3] += g_heads
+        if full:
+            v = out.vertices
+            outside, cover, g_uv = self.silhouette.terms(pixels(v))
+            w_sil = config.w_silhouette * 100.0
+            terms["silhouette"] = w_sil * (outside + cover)
+            pixel_backward(v, w_sil * g_uv, g_vertices)
+            rv = self.rotations(params["joints"])
+            prior = config.w_pose_prior * self.prior_w[:, None] * self.axis_w
+            # Rotations about anny X (pitch) move points in depth in a frontal photo, where the
+            # keypoints barely see them: the prior holds them harder.
+            terms["pose_prior"] = float((prior * rv * rv).sum())
+            g_rv = 2.0 * prior * rv
+            hw = 10.0 * config.w_pose_prior
+            bent = np.maximum(-rv[self.hinge, 0], 0.0)
+            terms["hinge"] = hw * float((rv[self.hinge, 1:] ** 2).sum() + (bent ** 2).sum())
+            g_rv[self.hinge, 1:] += 2.0 * hw * rv[self.hinge, 1:]
+            g_rv[self.hinge, 0] -= 2.0 * hw * bent
+            dp = phen - self.centre
+            terms["shape_prior"] = self.shape_weight * float((dp * dp).sum())
+            g_phen = 2.0 * self.shape_weight * dp
+        if self.world is not None:
+            pairs, dirs, lw = self.world
+            if not full:  # the limbs are not fitted yet: the torso sets the orientation
+                lw = lw * np.array([0.0] * (len(WORLD_LIMBS) - 4) + [1.0] * 4)
+            d = kp[pairs[:, 1]] - kp[pairs[:, 0]]
+            norm = np.linalg.norm(d, axis=1)
+            n = np.maximum(norm, 1e-6)
+            unit = d / n[:, None]
+            # The image-plane part of a limb's direction is the 2D keypoints' to set: only its
+            # depth (the unit direction's z) is compared (config.world_depth_only).
+            if config.world_depth_only:
+                res = (unit[:, 2] - dirs[:, 2]) ** 2
+                g_unit = np.zeros_like(unit)
+                g_unit[:, 2] = 2.0 * (unit[:, 2] - dirs[:, 2])
+            else:
+                res = ((unit - dirs) ** 2).sum(axis=1)
+                g_unit = 2.0 * (unit - dirs)
+            value, slope = _gmof_and_slope(res, config.world_rho)
+            coef = world_scale * config.w_world * 100.0 / max(float(lw.sum()), 1e-6)
+            terms["world_landmarks"] = coef * float((lw * value).sum())
+            g_unit *= (coef * lw * slope)[:, None]
+            # d unit / d d = (I - unit unit^T) / n where the norm is not clamped
+            g_d = (g_unit - unit * (g_unit * unit).sum(axis=1, keepdims=True)) / n[:, None]
+            g_d[norm < 1e-6] = g_unit[norm < 1e-6] / 1e-6
+            np.add.at(g_kp, pairs[:, 1], g_d)
+            np.add.at(g_kp, pairs[:, 0], -g_d)
+        if self.head_rot is not None and full:
+            posed = out.bone_transforms[self.head_bone, :3, :3]
+            rest = out.rest_bone_transforms[self.head_bone, :3, :3]
+            diff = posed @ rest.T - self.head_rot
+            value, slope = _gmof_and_slope(float((diff * diff).sum()), 0.5)
+            terms["face_orientation"] = config.w_face_head * value * 100.0
+            g = config.w_face_head * 100.0 * slope * 2.0 * diff
+            g_bones[self.head_bone, :3, :3] += g @ rest
+            g_rest_bones = np.zeros_like(out.rest_bone_transforms)
+            g_rest_bones[self.head_bone, :3, :3] = g.T @ posed
+        # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
+        r_root, d_root_up = rodrigues_with_derivative(params["root"][None])
+        up = r_root[0, :, 2]  # the body's up axis, anny frame
+        tilt = up[0] ** 2 + up[1] ** 2 - self.lean_free
+        terms["upright"] = config.w_upright * max(float(tilt), 0.0)
+        if tilt > 0:
+            g_up = np.zeros((3, 3))
+            g_up[0, 2], g_up[1, 2] = 2.0 * up[0], 2.0 * up[1]
+            grads["root"] += config.w_upright * np.einsum("ab,iab->i", g_up, d_root_up[0])
+
+        grads["camera"] = g_cam * np.array([s, self.side_px, self.side_px])
+        if full:
+            g_deltas, g_rest = self.sampled.posed_backward(saved, g_vertices, g_kp, g_bones,
+                                                           g_rest_bones)
+            grads["root"] += np.einsum("ab,iab->i", g_deltas[0], d_root)
+            g_rv += np.einsum("jab,jiab->ji", g_deltas[self.bones], d_joints)
+            th = np.tanh(params["joints"] / self.limits)
+            grads["joints"] = g_rv * (1.0 - th * th)
+            g_phen += self.linear.backward(g_rest)
+            grads["phenotypes"] = g_phen * phen * (1.0 - phen)
+        else:
+            grads["root"] += turned_backward(g_kp)
+        return {k: float(v) for k, v in terms.items()}, grads
 
 
 def uniform_laplacian(faces: np.ndarray, n: int):
@@ -688,7 +781,6 @@ def fit_offsets(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
     Raises:
         FitError: the objective became non-finite.
     """
-    from avatar.fitting.optim import ArrayAdam, clip_grad_norm
 
     base = np.asarray(vertices, np.float32).astype(np.float64)
     normals = np.asarray(vertex_normals(vertices, faces), np.float32).astype(np.float64)

@@ -1,8 +1,12 @@
-"""Robust losses shared by the body and face fits (torch, differentiable)."""
+"""Robust losses shared by the body and face fits (torch tensors, differentiable, or numpy
+arrays: plain arithmetic, so this module does not import torch)."""
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 
 def gmof(residual_sq: torch.Tensor, rho: float) -> torch.Tensor:

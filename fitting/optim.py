@@ -5,15 +5,19 @@
 anything. This Adam is the single-tensor update that ``torch.optim.Adam`` runs on CPU tensors
 (no weight decay, no AMSGrad), so a fit gives the same numbers with either; the tests check
 that step for step, bit for bit. :class:`ArrayAdam` is the same update for fits whose
-gradients are analytic numpy arrays.
+gradients are analytic numpy arrays. torch is imported when an :class:`Adam` steps, not at
+import: the numpy fits run without it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 
 class Adam:
@@ -47,28 +51,30 @@ class Adam:
             for p in group["params"]:
                 p.grad = None
 
-    @torch.no_grad()
     def step(self) -> None:
-        """One Adam update of every parameter that has a gradient."""
+        """One Adam update of every parameter that has a gradient (under ``torch.no_grad()``)."""
+        import torch
+
         beta1, beta2 = self.betas
-        for group in self.param_groups:
-            lr = group["lr"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self._state.get(id(p))
-                if state is None:
-                    state = (torch.zeros_like(p), torch.zeros_like(p), [0])
-                    self._state[id(p)] = state
-                exp_avg, exp_avg_sq, count = state
-                count[0] += 1
-                step = count[0]
-                grad = p.grad
-                exp_avg.lerp_(grad, 1 - beta1)
-                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-                step_size = lr / (1 - beta1 ** step)
-                denom = (exp_avg_sq.sqrt() / (1 - beta2 ** step) ** 0.5).add_(self.eps)
-                p.addcdiv_(exp_avg, denom, value=-step_size)
+        with torch.no_grad():
+            for group in self.param_groups:
+                lr = group["lr"]
+                for p in group["params"]:
+                    if p.grad is None:
+                        continue
+                    state = self._state.get(id(p))
+                    if state is None:
+                        state = (torch.zeros_like(p), torch.zeros_like(p), [0])
+                        self._state[id(p)] = state
+                    exp_avg, exp_avg_sq, count = state
+                    count[0] += 1
+                    step = count[0]
+                    grad = p.grad
+                    exp_avg.lerp_(grad, 1 - beta1)
+                    exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+                    step_size = lr / (1 - beta1 ** step)
+                    denom = (exp_avg_sq.sqrt() / (1 - beta2 ** step) ** 0.5).add_(self.eps)
+                    p.addcdiv_(exp_avg, denom, value=-step_size)
 
 
 class ArrayAdam:

@@ -204,12 +204,12 @@ def test_offset_objective_and_gradient_match_torch_autograd(border):
     inside = ((small[:, 0] >= 0) & (small[:, 0] <= sw) & (small[:, 1] >= 0)
               & (small[:, 1] <= sh)).double()
     grid = torch.stack((small[:, 0] / sw * 2 - 1, small[:, 1] / sh * 2 - 1), dim=1)
-    dist = F.grid_sample(sil.outside.double(), grid[None, None], mode="bilinear",
+    dist = F.grid_sample(torch.from_numpy(sil.outside).double()[None, None], grid[None, None], mode="bilinear",
                          padding_mode="border", align_corners=False)[0, 0, 0]
     outside = (inside * (dist / (sil.factor * sil.scale_px)) ** 2).sum() / (inside.sum() + 1)
     from scipy.spatial import cKDTree
 
-    pixels = sil.pixels.double()
+    pixels = torch.from_numpy(sil.pixels).double()
     nearest = torch.from_numpy(cKDTree(uv.detach().numpy()).query(pixels.numpy())[1])
     cover = ((pixels - uv[nearest]) ** 2).sum(dim=1).mean() / sil.scale_px ** 2
     smooth = (torch.from_numpy(lap.toarray()) @ off).pow(2).mean() / 0.002 ** 2

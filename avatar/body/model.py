@@ -23,19 +23,7 @@ from avatar.geometry.mesh import largest_component
 
 log = logging.getLogger(__name__)
 
-#: MediaPipe pose landmark index for each of Anny's regressed keypoints (None: not detected).
-MEDIAPIPE_FOR_KEYPOINT: dict[str, int | None] = {
-    "nose": 0, "left_eye": 2, "right_eye": 5, "left_ear": 7, "right_ear": 8,
-    "left_shoulder": 11, "right_shoulder": 12, "left_elbow": 13, "right_elbow": 14,
-    "left_wrist": 15, "right_wrist": 16, "left_hip": 23, "right_hip": 24,
-    "left_knee": 25, "right_knee": 26, "left_ankle": 27, "right_ankle": 28,
-    "left_big_toe": 31, "right_big_toe": 32, "left_small_toe": None, "right_small_toe": None,
-    "left_heel": 29, "right_heel": 30,
-}
-
-PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
-#: Names of :attr:`BodyModel.limb_groups` values.
-LIMB_GROUPS = ("head", "torso", "arm.L", "arm.R", "leg.L", "leg.R")
+from avatar.body.arrays import LIMB_GROUPS, MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -111,17 +99,9 @@ class BodyModel:
     def limb_groups(self) -> np.ndarray:
         """(V,) int8 the limb each vertex belongs to, by its main bone: :data:`LIMB_GROUPS`
         index (0: head and neck, which no gap separates)."""
-        def group(name: str) -> int:
-            side = 1 if name.endswith(".L") else 2 if name.endswith(".R") else 0
-            if name.startswith(("upperarm", "lowerarm", "wrist", "finger", "metacarpal")):
-                return 1 + side  # arm.L 2, arm.R 3
-            if name.startswith(("upperleg", "lowerleg", "foot", "toe")):
-                return 3 + side  # leg.L 4, leg.R 5
-            if name.startswith(("spine", "pelvis", "clavicle", "shoulder", "root")):
-                return 1
-            return 0
-        table = np.array([group(n) for n in self.bone_labels], np.int8)
-        return table[self.vertex_bone]
+        from avatar.body.arrays import limb_groups_of
+
+        return limb_groups_of(self.bone_labels, self.vertex_bone)
 
     @property
     def num_bones(self) -> int:

@@ -35,7 +35,7 @@ rotation (linear blend skinning with :attr:`FaceModel.jaw_weights`), then the ey
 Identity and expression are exact linear maps of the coefficients; the rotations are not.
 
 Every array method takes numpy or torch inputs and returns the same kind: numpy float32, or
-torch float32 on the inputs' device (differentiable).
+torch float32 on the inputs' device (differentiable). torch is imported only for torch inputs.
 """
 
 from __future__ import annotations
@@ -45,13 +45,17 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from avatar.errors import DependencyError
 from avatar.geometry.rotations import rotvec_to_matrix
 from avatar.registry import models_dir
+from avatar.system import is_tensor
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -233,7 +237,7 @@ class FaceModel:
             not rotated: the jaw and eye pivots).
         """
         args = (identity, expression, jaw, eyes)
-        if any(isinstance(a, torch.Tensor) for a in args):
+        if any(is_tensor(a) for a in args):
             return self._points_torch(*args)
         return self._points_numpy(*args)
 
@@ -256,7 +260,9 @@ class FaceModel:
             (B, 478, 3) or (478, 3), same type and dtype as ``vertices``.
         """
         f = self.faces[self.landmark_face]
-        if isinstance(vertices, torch.Tensor):
+        if is_tensor(vertices):
+            import torch
+
             w = self._tensor("landmark_bary", vertices)
             idx = torch.as_tensor(f, device=vertices.device)
             return (vertices[..., idx, :] * w[..., None]).sum(dim=-2)
@@ -278,12 +284,12 @@ class FaceModel:
         Returns:
             (B, Ki) float32 (zeros beyond ``components``), same type as ``vertices``.
         """
-        as_torch = isinstance(vertices, torch.Tensor)
+        as_torch = is_tensor(vertices)
         v = vertices.detach().cpu().numpy() if as_torch else np.asarray(vertices)
         v = self._check(v, "vertices", (self.num_vertices, 3)).astype(np.float64)
         target = v - self.mean[None, :self.num_vertices]
         if expression is not None:
-            e = expression.detach().cpu().numpy() if isinstance(expression, torch.Tensor) \
+            e = expression.detach().cpu().numpy() if is_tensor(expression) \
                 else np.asarray(expression)
             e = self._check(e, "expression", (self.num_expression,))
             target = target - np.einsum("be,evc->bvc", e.astype(np.float64),
@@ -300,7 +306,11 @@ class FaceModel:
                                    target[:, rows].reshape(len(v), -1).T, rcond=None)
         out = np.zeros((len(v), self.num_identity), np.float32)
         out[:, :k] = coef.T
-        return torch.from_numpy(out).to(vertices.device) if as_torch else out
+        if not as_torch:
+            return out
+        import torch
+
+        return torch.from_numpy(out).to(vertices.device)
 
     # -- implementation --------------------------------------------------------------------------
     def _batch(self, args) -> int:
@@ -352,7 +362,9 @@ class FaceModel:
         return np.concatenate((v, joints), axis=1).astype(np.float32)
 
     def _points_torch(self, identity, expression, jaw, eyes) -> torch.Tensor:
-        ref = next(a for a in (identity, expression, jaw, eyes) if isinstance(a, torch.Tensor))
+        import torch
+
+        ref = next(a for a in (identity, expression, jaw, eyes) if is_tensor(a))
         args = [None if a is None else torch.as_tensor(a, dtype=torch.float32, device=ref.device)
                 for a in (identity, expression, jaw, eyes)]
         b = self._batch(args)
@@ -384,6 +396,8 @@ class FaceModel:
         """A float32 tensor of an array attribute on ``like``'s device (made once per device)."""
         key = (name, str(like.device))
         if key not in self._tensors:
+            import torch
+
             self._tensors[key] = torch.as_tensor(np.asarray(getattr(self, name), np.float32),
                                                  device=like.device)
         return self._tensors[key]
@@ -403,7 +417,9 @@ def head_to_world(bone_transforms, rest_bone_transforms, head: int):
         ``world = M[:, :3, :3] @ p + M[:, :3, 3]`` for head-frame points ``p``; numpy or torch
         as the inputs.
     """
-    if isinstance(bone_transforms, torch.Tensor):
+    if is_tensor(bone_transforms):
+        import torch
+
         rest = torch.as_tensor(rest_bone_transforms, dtype=bone_transforms.dtype,
                                device=bone_transforms.device)[:, head]
         shift = torch.eye(4, dtype=rest.dtype, device=rest.device).repeat(len(rest), 1, 1)

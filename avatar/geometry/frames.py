@@ -10,12 +10,20 @@ Frames used in the toolkit:
 
 The camera of a fit is orthographic and looks down world -Z: a world point (x, y, z) lands at
 pixel ``u = scale * x + cx``, ``v = -scale * y + cy``.
+
+Each function takes numpy arrays or torch tensors; torch is imported only for tensors.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+from avatar.system import is_tensor
+
+if TYPE_CHECKING:
+    import torch
 
 #: Rotation taking anny coordinates to world coordinates: (x, y, z) -> (x, z, -y).
 ANNY_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -30,7 +38,9 @@ def anny_to_world_points(points: np.ndarray | torch.Tensor) -> np.ndarray | torc
     Returns:
         (..., 3) metres, world frame, same type, dtype and device as the input.
     """
-    if isinstance(points, torch.Tensor):
+    if is_tensor(points):
+        import torch
+
         return torch.stack((points[..., 0], points[..., 2], -points[..., 1]), dim=-1)
     points = np.asarray(points)
     return np.stack((points[..., 0], points[..., 2], -points[..., 1]), axis=-1)
@@ -47,7 +57,9 @@ def anny_to_world_transforms(transforms: np.ndarray | torch.Tensor) -> np.ndarra
         (..., 4, 4) matrices mapping the same bone-local coordinates to the world frame: a
         float64 array for an array, a tensor of the input's dtype and device for a tensor.
     """
-    if isinstance(transforms, torch.Tensor):
+    if is_tensor(transforms):
+        import torch
+
         c = torch.eye(4, dtype=transforms.dtype, device=transforms.device)
         c[:3, :3] = torch.from_numpy(ANNY_TO_WORLD).to(transforms.dtype)
         return c @ transforms
@@ -67,7 +79,9 @@ def project_orthographic(points: np.ndarray | torch.Tensor, scale, cx, cy):
     Returns:
         (..., 2) pixel coordinates (u, v), same type as ``points``.
     """
-    if isinstance(points, torch.Tensor):
+    if is_tensor(points):
+        import torch
+
         return torch.stack((scale * points[..., 0] + cx, -scale * points[..., 1] + cy), dim=-1)
     points = np.asarray(points)
     return np.stack((scale * points[..., 0] + cx, -scale * points[..., 1] + cy), axis=-1)

@@ -1,12 +1,17 @@
 """Rotation vectors to rotation matrices, for torch tensors (differentiable) and numpy arrays
-(with the derivative, for analytic gradients)."""
+(with the derivative, for analytic gradients). torch is imported only for torch inputs."""
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+from avatar.system import is_tensor
+
+if TYPE_CHECKING:
+    import torch
 
 
 def rotvec_to_matrix(rotvec):
@@ -19,12 +24,14 @@ def rotvec_to_matrix(rotvec):
     Returns:
         (..., 3, 3) rotation matrices.
     """
-    if isinstance(rotvec, torch.Tensor):
+    if is_tensor(rotvec):
         return _torch(rotvec)
     return _numpy(rotvec)
 
 
 def _torch(rotvec: torch.Tensor) -> torch.Tensor:
+    import torch
+
     theta2 = (rotvec * rotvec).sum(dim=-1, keepdim=True)[..., None]  # (B, 1, 1)
     small = theta2 < 1e-8
     safe2 = torch.where(small, torch.ones_like(theta2), theta2)

@@ -11,7 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from avatar.body.model import BodyModel
+from avatar.body.arrays import BodyArrays
 from avatar.body.rig import top_k_weights
 from avatar.config import FitConfig
 from avatar.fitting.body import BodyFit, fit_body
@@ -19,7 +19,7 @@ from avatar.records import Surface
 from avatar.stages.detect import Person
 
 
-def fit_person(model: BodyModel, person: Person, config: FitConfig = FitConfig()) -> BodyFit:
+def fit_person(model: BodyArrays, person: Person, config: FitConfig = FitConfig()) -> BodyFit:
     """Fit the body model to a detected person and stand it on the ground.
 
     Returns:
@@ -54,7 +54,7 @@ def translate_fit(fit: BodyFit, offset: np.ndarray) -> BodyFit:
                    camera=fit.camera.translated(offset))
 
 
-def body_surface(fit: BodyFit, model: BodyModel, naked: bool = False) -> Surface:
+def body_surface(fit: BodyFit, model: BodyArrays, naked: bool = False) -> Surface:
     """The fitted body as a :class:`~avatar.records.Surface`: the body model's topology, UVs,
     body parts (the bone of highest weight at each face's first corner) and its 4 strongest
     skin weights per vertex.
