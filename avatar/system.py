@@ -1,8 +1,9 @@
 """Process-level helpers: thread counts, memory, file hashes, and telling torch tensors apart
 without importing torch.
 
-Nothing here changes global state at import (torch is imported only by the helpers that set
-its threads); each helper changes only what its name says.
+Nothing here changes global state at import (nothing here imports torch: ``limit_threads``
+sets its threads only where it is imported already); each helper changes only what its name
+says.
 """
 
 from __future__ import annotations
@@ -108,25 +109,4 @@ def blas_threads(n: int | None):
         yield
 
 
-@contextlib.contextmanager
-def torch_threads(n: int | None):
-    """Run torch ops with ``n`` intra-op threads, restoring the previous count afterwards.
-
-    The fits' tensors are small (13k vertices): one thread is about as fast as two on an idle
-    machine, and an order of magnitude faster when other processes load the cores (OpenMP
-    threads spin waiting for each other). ``None`` leaves torch's setting alone.
-    """
-    if n is None:
-        yield
-        return
-    import torch
-
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
-__all__ = ["blas_threads", "is_tensor", "sha256_file", "peak_rss_mb", "current_rss_mb", "limit_threads", "torch_threads"]
+__all__ = ["blas_threads", "is_tensor", "sha256_file", "peak_rss_mb", "current_rss_mb", "limit_threads"]

@@ -29,7 +29,7 @@ from avatar.fitting.optim import ArrayAdam, clip_grad_norm
 from avatar.geometry.frames import (anny_to_world_points, anny_to_world_transforms,
                                     project_orthographic)
 from avatar.geometry.rotations import rodrigues_with_derivative, rotvec_to_matrix
-from avatar.system import is_tensor, torch_threads
+from avatar.system import blas_threads, is_tensor
 
 rv = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0]])
 assert rotvec_to_matrix(rv).shape == (2, 3, 3)
@@ -43,7 +43,7 @@ params = {"x": np.ones(3)}
 opt = ArrayAdam(params, lr=0.1)
 opt.step(clip_grad_norm({"x": np.ones(3)}, 1.0))
 assert params["x"][0] < 1.0 and not is_tensor(params["x"])
-with torch_threads(None):
+with blas_threads(1):
     pass
 
 fm = load_face_model()

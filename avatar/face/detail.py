@@ -209,13 +209,13 @@ def detail_domain(width: int = MAP_SIZE[0], height: int = MAP_SIZE[1]) -> Detail
     import scipy.sparse
     from scipy.sparse.csgraph import connected_components
 
-    from avatar.body.model import load_body_model
+    from avatar.body.arrays import load_body_arrays
     from avatar.face.model import SKIN, load_face_model
 
     if width < 16 or height < 16 or width % 8 or height % 8:
         raise ValueError(f"the map must be at least 16 x 16 and a multiple of 8, got "
                          f"{width} x {height}")
-    fm, body = load_face_model(), load_body_model()
+    fm, body = load_face_model(), load_body_arrays()
     fh = len(fm.body_face)
     uv_index = body.face_uv[fm.body_face]  # (Fh, 3)
     corner_uv = body.uv[uv_index].astype(np.float64)
