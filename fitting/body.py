@@ -8,6 +8,13 @@ returned.
 
 Truncation and occlusion: a keypoint outside the photo or below the visibility threshold
 constrains nothing; vertices projecting outside the photo are not pulled by the silhouette.
+
+Arithmetic: numpy float64 on the body model's arrays (:mod:`avatar.body.arrays`), every term's
+gradient analytic (:class:`FitObjective`; tests hold it to central differences) and Adam as
+``torch.optim.Adam``'s (:class:`~avatar.fitting.optim.ArrayAdam`), so a fit imports no torch.
+It is the algorithm the fit ran in torch (float32, autograd) until 2026-12-24: the two agree
+to float32 rounding over the first steps and then part as Adam amplifies the rounding
+(``benchmarks/fit/README.md``).
 """
 
 from __future__ import annotations
