@@ -67,7 +67,8 @@ class FitConfig:
     silhouette_samples: int = 800  #: mask pixels sampled for the coverage term
     vertex_samples: int = 2500  #: body vertices used by the silhouette terms
     #: the full stage's rest body from a first-order expansion in the phenotypes, made again
-    #: when they move this far (max abs change); 0: made again at every step
+    #: when they move this far (max abs change); 0: made again at every step (the value then
+    #: exact, the phenotypes' gradient from its forward differences)
     shape_linear_tolerance: float = 0.05
     w_keypoints: float = 1.0
     w_silhouette: float = 1.0

@@ -81,7 +81,7 @@ def prepare() -> None:
     import time
 
     from avatar.body.arrays import arrays_path, make_arrays_cache
-    from avatar.body.model import BodyModel, cache_dir, cache_ready
+    from avatar.body.model import cache_dir, cache_ready, load_body_model
 
     if cache_ready():
         print(f"doctor: the body model's cache is ready ({cache_dir()})", file=sys.stderr)
@@ -89,7 +89,7 @@ def prepare() -> None:
         print(f"doctor: making the body model's one-time cache in {cache_dir()} (~1.2 GB, "
               "about a minute)...", file=sys.stderr, flush=True)
         start = time.perf_counter()
-        BodyModel()
+        load_body_model()  # the arrays below are taken from this one
         print(f"doctor: body model cache made in {time.perf_counter() - start:.0f} s",
               file=sys.stderr)
     path = arrays_path()

@@ -258,8 +258,12 @@ def _load_body_model():
 
     loaded = load_body_arrays.cache_info().currsize == 0
     model = load_body_arrays()
-    return model, {"loaded": loaded, "seconds": round(time.perf_counter() - start, 4),
-                   "made_cache": bool(loaded and model.made_cache)}
+    entry = {"loaded": loaded, "seconds": round(time.perf_counter() - start, 4),
+             "made_cache": bool(loaded and model.made_cache)}
+    # The fit's first nearest-neighbour query would import scipy.spatial (~0.5 s) on the
+    # build's thread; here it overlaps with detection's native inference.
+    import scipy.spatial  # noqa: F401
+    return model, entry
 
 
 _PRELOAD: list = []  # the body-model future of preload_body_model, taken by the next build

@@ -9,7 +9,6 @@ says.
 from __future__ import annotations
 
 import contextlib
-import functools
 import hashlib
 import os
 import resource
@@ -87,16 +86,11 @@ def limit_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-@functools.lru_cache(maxsize=1)
-def _blas_controller():
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
-
-
 @contextlib.contextmanager
 def blas_threads(n: int | None):
-    """Run numpy's and scipy's BLAS (OpenBLAS) with ``n`` threads, restoring them afterwards.
+    """Run the BLAS libraries loaded now (numpy's OpenBLAS, and scipy's once ``scipy.linalg``
+    is imported) with ``n`` threads, restoring them afterwards. The setting is the process's:
+    a caller on another thread sees it too.
 
     The body fit's arrays are small (a few thousand vertices by ~100 bones): one thread is as
     fast as two on an idle machine and twice as fast when another process loads the cores
@@ -105,7 +99,9 @@ def blas_threads(n: int | None):
     if n is None:
         yield
         return
-    with _blas_controller().limit(limits=n, user_api="blas"):
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=n, user_api="blas"):
         yield
 
 

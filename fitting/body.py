@@ -26,12 +26,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from avatar.body.arrays import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, RestArrays, as_arrays
+from avatar.body.arrays import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, RestState, as_arrays
 from avatar.config import FitConfig
 from avatar.errors import FitError
 from avatar.geometry.camera import Camera
 from avatar.geometry.frames import ANNY_TO_WORLD
 from avatar.geometry.rotations import rodrigues_with_derivative
+from avatar.fitting.losses import gmof_and_slope
 from avatar.fitting.optim import ArrayAdam, clip_grad_norm
 from avatar.system import blas_threads
 from avatar.geometry.mesh import vertex_normals
@@ -177,8 +178,8 @@ class Silhouette:
         outside = cv2.distanceTransform((~small).astype(np.uint8), cv2.DIST_L2, 3)
         if self.empty:  # no silhouette: it constrains nothing
             outside = np.zeros_like(outside)
-        #: (sh, sw) float32 distance (small pixels) from each pixel to the mask
-        self.outside = outside.astype(np.float32)
+        #: (sh, sw) float64 distance (small pixels) from each pixel to the mask
+        self.outside = outside.astype(np.float32).astype(np.float64)
         self.size = (sh, sw)
         # Coverage samples: the mask's outline, except where the photo's border cuts it.
         outline = small & (cv2.erode(small.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0)
@@ -186,12 +187,10 @@ class Silhouette:
         outline[:, [0, -1]] = False
         rows, cols = np.nonzero(outline)
         pick = rng.choice(len(rows), size=min(samples, len(rows)), replace=False) if len(rows) else []
-        #: (P, 2) float32 photo pixels of the outline samples
+        #: (P, 2) float64 photo pixels of the outline samples
         self.pixels = (np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32)
-                       / self.factor).astype(np.float32)
+                       / self.factor).astype(np.float32).astype(np.float64)
         self.scale_px = max(h, w)
-        self._outside_np = self.outside.astype(np.float64)
-        self._pixels_np = self.pixels.astype(np.float64)
 
     def terms(self, uv: np.ndarray) -> tuple[float, float, np.ndarray]:
         """The two terms and their gradient, in numpy float64.
@@ -205,7 +204,7 @@ class Silhouette:
 
         uv = np.asarray(uv, np.float64)
         sh, sw = self.size
-        dist_map = self._outside_np
+        dist_map = self.outside
         small = uv * self.factor
         inside = ((small[:, 0] >= 0) & (small[:, 0] <= sw) & (small[:, 1] >= 0)
                   & (small[:, 1] <= sh)).astype(np.float64)
@@ -227,10 +226,10 @@ class Silhouette:
         outside = float((inside * (dist / unit) ** 2).sum() / norm)
         g_dist = 2.0 * inside * dist / unit ** 2 / norm
         grad = np.stack((g_dist * d_ix, g_dist * d_iy), axis=1) * self.factor
-        if len(self._pixels_np) == 0:
+        if len(self.pixels) == 0:
             return outside, 0.0, grad
-        nearest = cKDTree(uv).query(self._pixels_np)[1]
-        diff = self._pixels_np - uv[nearest]
+        nearest = cKDTree(uv).query(self.pixels)[1]
+        diff = self.pixels - uv[nearest]
         cover = float((diff * diff).sum(axis=1).mean() / self.scale_px ** 2)
         np.add.at(grad, nearest, -2.0 * diff / (self.scale_px ** 2 * len(nearest)))
         return outside, cover, grad
@@ -254,7 +253,7 @@ def fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndar
             They set the start's yaw and each limb's direction in depth (the world term).
         face_landmarks: (478, 3) face-mesh landmarks in pixels, or None: they set the head's
             orientation (the face-orientation term).
-        phenotypes: (6,) values in [0, 1] (:data:`~avatar.body.model.PHENOTYPES` order), e.g.
+        phenotypes: (6,) values in [0, 1] (:data:`~avatar.body.arrays.PHENOTYPES` order), e.g.
             the shape network's estimate (:func:`avatar.body.shape.estimate_phenotypes`): the
             fit starts from them and its shape prior pulls towards them
             (``config.w_shape_estimate``); non-finite entries take 0.5. None: the population's
@@ -464,7 +463,7 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
     full_body = arrays.sampled(None)
     phen = _sigmoid(params["phenotypes"])
     rest = full_body.rest(phen[None])
-    out, _ = full_body.posed(RestArrays(*(x[0] for x in rest.fields())),
+    out, _ = full_body.posed(RestState(*(x[0] for x in rest.fields())),
                              objective.deltas(params)[0])
     s, cx, cy = objective.camera(params["camera"])
     vertices = out.vertices
@@ -499,12 +498,6 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
-
-
-def _gmof_and_slope(residual_sq: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~avatar.fitting.losses.gmof` and its derivative with respect to the residual."""
-    r2 = rho ** 2
-    return r2 * residual_sq / (residual_sq + r2), (r2 / (residual_sq + r2)) ** 2
 
 
 class FitObjective:
@@ -543,9 +536,10 @@ class FitObjective:
         self.lean_free = config.upright_world_lean * world_lean(world)
         self.linear = None
         self.expansions = 0
-        # The camera stage's body: the rest pose at the start's shape, turned by the root.
+        # The camera stage's body: anny's reference pose (identity deltas) at the start's
+        # shape, turned by the root.
         still_rest = sampled.rest(centre[None])
-        still, _ = sampled.posed(RestArrays(*(x[0] for x in still_rest.fields())),
+        still, _ = sampled.posed(RestState(*(x[0] for x in still_rest.fields())),
                                  np.broadcast_to(np.eye(3), (arrays.num_bones, 3, 3)).copy())
         self.still_kp = still.keypoints
         self.pivot = still.bone_transforms[0, :3, 3]
@@ -622,7 +616,7 @@ class FitObjective:
             # set is normalised by the body keypoints' total weight
             diff = (pixels(points) - target) / self.size_px
             res = (diff * diff).sum(axis=1)
-            value, slope = _gmof_and_slope(res, 0.05)
+            value, slope = gmof_and_slope(res, 0.05)
             coef = config.w_keypoints / self.weight.sum() * 100.0
             g_pix = (coef * weight * slope)[:, None] * 2.0 * diff / self.size_px
             pixel_backward(points, g_pix, g_points)
@@ -671,7 +665,7 @@ class FitObjective:
             else:
                 res = ((unit - dirs) ** 2).sum(axis=1)
                 g_unit = 2.0 * (unit - dirs)
-            value, slope = _gmof_and_slope(res, config.world_rho)
+            value, slope = gmof_and_slope(res, config.world_rho)
             coef = world_scale * config.w_world * 100.0 / max(float(lw.sum()), 1e-6)
             terms["world_landmarks"] = coef * float((lw * value).sum())
             g_unit *= (coef * lw * slope)[:, None]
@@ -684,7 +678,7 @@ class FitObjective:
             posed = out.bone_transforms[self.head_bone, :3, :3]
             rest = out.rest_bone_transforms[self.head_bone, :3, :3]
             diff = posed @ rest.T - self.head_rot
-            value, slope = _gmof_and_slope(float((diff * diff).sum()), 0.5)
+            value, slope = gmof_and_slope(float((diff * diff).sum()), 0.5)
             terms["face_orientation"] = config.w_face_head * value * 100.0
             g = config.w_face_head * 100.0 * slope * 2.0 * diff
             g_bones[self.head_bone, :3, :3] += g @ rest

@@ -31,6 +31,7 @@ from avatar.errors import FitError
 from avatar.face.model import EYE_LEFT, EYE_RIGHT, MEDIAPIPE_LANDMARKS, NUM_LANDMARKS, FaceModel
 from avatar.geometry.rotations import rodrigues_with_derivative
 from avatar.face.params import FaceParams
+from avatar.fitting.losses import gmof_and_slope
 from avatar.fitting.optim import ArrayAdam, clip_grad_norm
 
 #: Landmarks of the inner face (eyes, nose, mouth, brows: MediaPipe's own inner points) have a
@@ -332,14 +333,6 @@ def _fit(model, lm, start, config, scale, iod) -> FaceFit:
                    seconds=time.perf_counter() - t0, start=kind)
 
 
-def _gmof(residual_sq: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """Geman-McClure ``rho^2 r / (r + rho^2)`` of squared residuals ``r`` and its derivative
-    in ``r`` (:func:`avatar.fitting.losses.gmof` in numpy)."""
-    rho2 = rho * rho
-    den = residual_sq + rho2
-    return rho2 * residual_sq / den, (rho2 / den) ** 2
-
-
 class LandmarkObjective:
     """The landmark fit's terms and their analytic gradient (float64 numpy).
 
@@ -376,10 +369,10 @@ class LandmarkObjective:
         q = (pts @ rot.T) * s
         uv = np.stack((q[:, 0], -q[:, 1]), axis=1) + x["translation"]
         diff = uv - self.target
-        pen, d_pen = _gmof((diff * diff).sum(axis=1), self.rho)
+        pen, d_pen = gmof_and_slope((diff * diff).sum(axis=1), self.rho)
         z = q[:, 2] - (self.w_share * q[:, 2]).sum()
         dz = z - self.target_z
-        pen_z, d_pen_z = _gmof(dz * dz, self.rho)
+        pen_z, d_pen_z = gmof_and_slope(dz * dz, self.rho)
         id_off = x["identity"] - self.prior_centre
         parts = {"landmarks": float((self.alpha * pen).sum()),
                  "depth": float(self.w_depth * (self.alpha * pen_z).sum()),

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from avatar.body.arrays import (PHENOTYPES, BodyArrays, RestArrays, arrays_path, as_arrays,
-                                export_arrays, load_body_arrays)
+from avatar.body.arrays import (PHENOTYPES, RestState, arrays_path, as_arrays, export_arrays,
+                                load_body_arrays)
 from avatar.errors import DependencyError
 from avatar.geometry.rotations import rodrigues_with_derivative
 
@@ -19,8 +19,8 @@ def arrays(body_model):
     return as_arrays(body_model)
 
 
-def _one(rest: RestArrays) -> RestArrays:
-    return RestArrays(*(x[0] for x in rest.fields()))
+def _one(rest: RestState) -> RestState:
+    return RestState(*(x[0] for x in rest.fields()))
 
 
 def test_rest_and_pose_match_anny(body_model, arrays):
@@ -98,12 +98,26 @@ def test_pose_gradients_match_central_differences(arrays):
         assert abs(g_p[i] - num) <= 1e-6 * max(1.0, abs(num)), i
 
 
-def test_the_rest_expansion_is_exact_at_its_origin(arrays):
-    sampled = arrays.sampled(np.arange(0, arrays.num_vertices, 97))
-    p = np.array([0.3, 0.7, 0.5, 0.2, 0.9, 0.5])
-    exact = _one(sampled.rest(p[None]))
-    for got, want in zip(sampled.linearised(p)(p).fields(), exact.fields()):
+def test_the_rest_expansion_is_exact_at_its_origin_and_first_order_away(arrays):
+    """The fit's rest body between re-expansions: equal to the rest body at its origin, its
+    error falling with the square of the step away from it. Anny interpolates its blend
+    shapes piecewise linearly between anchor phenotypes (age 0, 1/3, 2/3, 1, ...): at a kink
+    the expansion is first-order wrong, so the origin lies clear of them."""
+    sampled = arrays.sampled(np.arange(0, arrays.num_vertices, 37))
+    p0 = np.array([0.3, 0.45, 0.55, 0.6, 0.4, 0.45])
+    linear = sampled.linearised(p0)
+    for got, want in zip(linear(p0).fields(), _one(sampled.rest(p0[None])).fields()):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    r, _ = rodrigues_with_derivative(np.random.default_rng(2).normal(0, 0.3, (arrays.num_bones, 3)))
+    direction = np.array([1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
+    errors = []
+    for step in (0.04, 0.02):
+        p = p0 + step * direction
+        approx, _ = sampled.posed(linear(p), r)
+        exact, _ = sampled.posed(_one(sampled.rest(p[None])), r)
+        errors.append(float(np.abs(approx.vertices - exact.vertices).max()))
+    assert errors[0] < 1e-3  # metres, at a change of 0.04 in every phenotype
+    assert errors[1] < 0.4 * errors[0]
 
 
 def test_cache_file_round_trip_and_errors(body_model, tmp_path, monkeypatch):
@@ -116,7 +130,8 @@ def test_cache_file_round_trip_and_errors(body_model, tmp_path, monkeypatch):
         assert path.parent == tmp_path and "anny" in path.name
         loaded = load_body_arrays()
         assert path.is_file() and loaded.made_cache
-        assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
+        # no temporary left (the lock file stays beside the cache)
+        assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, path.name + ".lock"]
         want = export_arrays(body_model)
         for key, value in want.items():
             np.testing.assert_array_equal(loaded.data[key], value)
@@ -124,9 +139,16 @@ def test_cache_file_round_trip_and_errors(body_model, tmp_path, monkeypatch):
         np.testing.assert_array_equal(loaded.limb_groups, body_model.limb_groups)
         load_body_arrays.cache_clear()
         assert not load_body_arrays().made_cache
-        path.write_bytes(b"not an npz file")
+        whole = path.read_bytes()
+        for broken in (b"not an npz file", b"", whole[:len(whole) // 2]):
+            path.write_bytes(broken)
+            load_body_arrays.cache_clear()
+            with pytest.raises(DependencyError, match="delete it and run the build again"):
+                load_body_arrays()
+        stale = {k: v for k, v in want.items() if k != "kp_mass"}  # a layout without one
+        np.savez(path, **stale)
         load_body_arrays.cache_clear()
-        with pytest.raises(DependencyError, match="delete it and run the build again"):
+        with pytest.raises(DependencyError, match="missing: kp_mass"):
             load_body_arrays()
     finally:
         load_body_arrays.cache_clear()

@@ -54,53 +54,6 @@ def test_phenotype_order():
     assert PHENOTYPES == ("gender", "age", "muscle", "weight", "height", "proportions")
 
 
-def test_sampled_body_is_the_full_forward_at_its_vertices(body_model):
-    import torch
-
-    vertices = np.sort(np.random.default_rng(0).choice(body_model.num_vertices, 500, replace=False))
-    sampled = body_model.sampled(vertices)
-    phenotypes = torch.tensor([[0.2, 0.7, 0.4, 0.6, 0.3, 0.55]])
-    pose = body_model.pose_from_rotvecs({"upperarm01.L": [0.3, 0.2, 0.5],
-                                         "lowerleg01.R": [0.6, 0.0, 0.0], "spine02": [0.1, 0.2, 0]})
-    full, part = body_model(phenotypes, pose), sampled(phenotypes, pose)
-    np.testing.assert_allclose(part.vertices[0].numpy(), full.vertices[0, vertices].numpy(),
-                               atol=1e-6)
-    np.testing.assert_allclose(part.keypoints.numpy(), full.keypoints.numpy(), atol=5e-5)
-    np.testing.assert_array_equal(part.bone_transforms.numpy(), full.bone_transforms.numpy())
-
-
-def test_linearised_rest_is_the_rest_at_its_origin_and_first_order_away(body_model):
-    import torch
-
-    vertices = np.sort(np.random.default_rng(1).choice(body_model.num_vertices, 400, replace=False))
-    sampled = body_model.sampled(vertices)
-    # Anny interpolates its blend shapes piecewise linearly between anchor phenotypes (age
-    # 0, 1/3, 2/3, 1, ...): at a kink the expansion is first-order wrong, so p0 lies
-    # clear of them.
-    p0 = torch.tensor([[0.3, 0.45, 0.55, 0.6, 0.4, 0.45]])
-    pose = body_model.pose_from_rotvecs({"upperarm01.L": [0.3, 0.2, 0.5], "spine02": [0.1, 0.2, 0]})
-    lin = sampled.linearised(p0)
-    exact, at_origin = sampled.rest(p0), lin(p0)
-    for a, b in ((exact.vertices, at_origin.vertices), (exact.bone_poses, at_origin.bone_poses),
-                 (exact.keypoint_rows, at_origin.keypoint_rows)):
-        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-6)  # a batch's rounding
-    np.testing.assert_array_equal(sampled.posed(exact, pose).vertices.numpy(),
-                                  sampled(p0, pose).vertices.numpy())
-    # The error of the expansion falls with the square of the step (first order exact).
-    direction = torch.tensor([[1.0, -1.0, 1.0, 1.0, -1.0, -1.0]])
-    errors = []
-    for step in (0.04, 0.02):
-        p = p0 + step * direction
-        errors.append(float((sampled.posed(lin(p), pose).vertices
-                             - sampled(p, pose).vertices).abs().max()))
-    assert errors[0] < 1e-3  # metres, at a change of 0.04 in every phenotype
-    assert errors[1] < 0.4 * errors[0]
-    # Differentiable: the fit's gradient reaches the phenotypes through the expansion.
-    p = p0.clone().requires_grad_(True)
-    sampled.posed(lin(p), pose).keypoints.sum().backward()
-    assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
-
-
 def test_cache_ready_reads_this_anny_versions_folder(tmp_path):
     from anny.models.model_data import CURRENT_DATA_VERSION
     from anny.paths import get_anny_cache_path, set_anny_cache_path

@@ -11,7 +11,7 @@ from avatar.config import FaceConfig
 from avatar.face.model import load_face_model
 from avatar.fitting import face as face_fit
 from avatar.fitting.losses import gmof
-from avatar.fitting.optim import Adam, ArrayAdam, clip_grad_norm
+from avatar.fitting.optim import ArrayAdam, clip_grad_norm
 from avatar.geometry.rotations import rodrigues_with_derivative, rotvec_to_matrix
 
 
@@ -97,7 +97,7 @@ def test_array_adam_is_torch_adam_with_clipping():
     mine = {"a": start[0].copy(), "b": start[1].copy()}
     theirs = [torch.tensor(start[0], requires_grad=True), torch.tensor(start[1],
                                                                         requires_grad=True)]
-    opt_mine, opt_theirs = ArrayAdam(mine, lr=0.05), Adam(theirs, lr=0.05)
+    opt_mine, opt_theirs = ArrayAdam(mine, lr=0.05), torch.optim.Adam(theirs, lr=0.05)
     for step in range(20):
         grads = {"a": 3.0 * mine["a"] ** 3, "b": np.sin(mine["b"]) * 4.0}
         opt_mine.lr = opt_theirs.param_groups[0]["lr"] = 0.05 * (1 - step / 40)

@@ -90,6 +90,9 @@ def test_importing_the_numpy_modules_does_not_import_torch():
 
 
 def test_the_numpy_paths_do_not_import_torch():
+    from avatar.body.arrays import load_body_arrays
+
+    load_body_arrays()  # the arrays' cache made here if missing (that imports torch), not there
     assert _fresh(_NUMPY_PATHS) == "", "torch imported by a numpy path"
 
 

@@ -18,9 +18,9 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import time
+import threading
+import zipfile
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -54,11 +54,20 @@ _INTERPOLATED = ("age", "gender", "muscle", "weight", "height", "proportions", "
                  "firmness")
 _C = np.eye(4)
 _C[:3, :3] = ANNY_TO_WORLD
+#: The arrays a cache file holds (:func:`export_arrays`); a file without one of them is stale.
+KEYS = frozenset(
+    ("format", "template", "blendshapes", "weights", "heads_template", "heads_blend",
+     "orient_template", "orient_blend", "reference", "chain_parent", "chain_level", "mask",
+     "projection", "kp_template", "kp_blend", "kp_mass", "faces", "uv", "face_uv",
+     "skin_indices", "skin_weights", "bone_parents", "bone_labels", "keypoint_labels")
+    + tuple(f"anchors_{f}" for f in _INTERPOLATED))
 
 
 def arrays_path() -> Path:
     """The cache file of the body arrays: ``$AVATAR_CACHE_DIR`` (default ``~/.cache/avatar``)
     / ``body_arrays_f<FORMAT>_anny<version>.npz``; another anny version makes another file."""
+    from importlib import metadata  # ~0.08 s of imports: only where the cache is looked up
+
     try:
         version = metadata.version("anny")
     except metadata.PackageNotFoundError as exc:
@@ -76,11 +85,19 @@ def export_arrays(model) -> dict[str, np.ndarray]:
     import torch
 
     a = model.anny
-    anny_module = sys.modules[type(a).__module__]
-    variations = anny_module.PHENOTYPE_VARIATIONS
-    if tuple(variations) != _FEATURES:
-        raise DependencyError(f"this anny's phenotype variations {tuple(variations)} are not "
-                              f"the ones the toolkit was written for {_FEATURES}")
+    variations = getattr(sys.modules[type(a).__module__], "PHENOTYPE_VARIATIONS", None)
+    if variations is None or tuple(variations) != _FEATURES:
+        raise DependencyError(f"this anny's phenotype variations ({variations}) are not the ones "
+                              f"the toolkit was written for {_FEATURES}: pin the anny version "
+                              "of pyproject.toml")
+    if a.rest_orientation_refiner is not None or a.root_identity_orientation \
+            or a.bone_orientation != "cached" or a.extrapolate_phenotypes \
+            or a.local_change_labels or a.facial_action_labels \
+            or a.pose_parameterization != "local-ref" or a.reference_bone_orientations is None:
+        raise DependencyError("this anny's rest model is not the one the toolkit's numpy body "
+                              "reproduces (cached bone orientations, reference orientations, "
+                              "'local-ref' poses, no refiner, local changes or facial actions): "
+                              "pin the anny version of pyproject.toml")
     index = model.vertex_index.numpy()
 
     def f64(t) -> np.ndarray:
@@ -115,13 +132,6 @@ def export_arrays(model) -> dict[str, np.ndarray]:
     }
     for feature in _INTERPOLATED:
         out[f"anchors_{feature}"] = f64(a.anchors[feature])
-    if a.rest_orientation_refiner is not None or a.root_identity_orientation \
-            or a.bone_orientation != "cached" or a.extrapolate_phenotypes \
-            or a.local_change_labels or a.facial_action_labels:
-        raise DependencyError("this anny's rest model is not the one the toolkit's numpy body "
-                              "reproduces (cached bone orientations, no refiner, no local "
-                              "changes or facial actions): pin the anny version of "
-                              "pyproject.toml")
     return out
 
 
@@ -149,8 +159,9 @@ def _interpolation(value: np.ndarray, anchors: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class RestArrays:
-    """The body's rest state for some phenotypes (anny frame, batch B; float64).
+class RestState:
+    """The body's rest state for some phenotypes (anny frame, batch B): float64 arrays here,
+    float32 torch tensors in :meth:`avatar.body.model.SampledBody.rest`.
 
     Attributes:
         vertices: (B, S, 3) rest positions of the evaluated vertices, metres.
@@ -164,6 +175,7 @@ class RestArrays:
     keypoint_rows: np.ndarray
 
     def fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The three arrays, in attribute order."""
         return (self.vertices, self.bone_poses, self.keypoint_rows)
 
 
@@ -179,17 +191,42 @@ class PosedArrays:
     rest_bone_transforms: np.ndarray
 
 
-class BodyArrays:
+class BodyParts:
+    """What :class:`BodyArrays` and :class:`~avatar.body.model.BodyModel` share: bones by
+    name and the limb of each vertex, from ``bone_labels`` (J names) and ``vertex_bone``
+    (V,) the bone of highest weight per vertex."""
+
+    bone_labels: tuple[str, ...]
+    vertex_bone: np.ndarray
+
+    @functools.cached_property
+    def limb_groups(self) -> np.ndarray:
+        """(V,) int8 the limb each vertex belongs to, by its main bone: :data:`LIMB_GROUPS`
+        index (0: head and neck, which no gap separates)."""
+        return limb_groups_of(self.bone_labels, self.vertex_bone)
+
+    @property
+    def num_bones(self) -> int:
+        return len(self.bone_labels)
+
+    def bone(self, name: str) -> int:
+        """Index of a bone by name (``KeyError`` names the known bones when unknown)."""
+        try:
+            return self.bone_labels.index(name)
+        except ValueError:
+            raise KeyError(f"unknown bone {name!r}; known: {', '.join(self.bone_labels)}") from None
+
+
+class BodyArrays(BodyParts):
     """Anny's body as numpy arrays (see the module docstring).
 
     Attributes (as :class:`~avatar.body.model.BodyModel`'s):
         faces (F, 3) int64; uv (T, 2) float32; face_uv (F, 3) int64; skin_indices,
         skin_weights (V, 9); bone_labels (J names); bone_parents (J,); keypoint_labels (K);
-        vertex_bone (V,); made_cache (whether this load made the cache file); load_seconds.
+        vertex_bone (V,); made_cache (whether this load made the cache file).
     """
 
     def __init__(self, data: dict, made_cache: bool = False) -> None:
-        start = time.perf_counter()
         #: the arrays as loaded (:func:`export_arrays`'s keys)
         self.data = data
         self.faces = np.asarray(data["faces"], np.int64)
@@ -211,27 +248,10 @@ class BodyArrays:
         self.anchors = {f: np.asarray(data[f"anchors_{f}"], np.float64) for f in _INTERPOLATED}
         self.mask = np.asarray(data["mask"], np.float64)
         self.projection = np.asarray(data["projection"], np.float64)
-        self.load_seconds = time.perf_counter() - start
-
-    @functools.cached_property
-    def limb_groups(self) -> np.ndarray:
-        """(V,) int8 the limb each vertex belongs to (``BodyModel.limb_groups``)."""
-        return limb_groups_of(self.bone_labels, self.vertex_bone)
-
-    @property
-    def num_bones(self) -> int:
-        return len(self.bone_labels)
 
     @property
     def num_vertices(self) -> int:
         return int(self.data["template"].shape[0])
-
-    def bone(self, name: str) -> int:
-        """Index of a bone by name (``KeyError`` names the known bones when unknown)."""
-        try:
-            return self.bone_labels.index(name)
-        except ValueError:
-            raise KeyError(f"unknown bone {name!r}; known: {', '.join(self.bone_labels)}") from None
 
     def coefficients(self, phenotypes: np.ndarray) -> np.ndarray:
         """(B, 6) phenotypes in [0, 1] (:data:`PHENOTYPES` order) -> (B, C) blend-shape
@@ -260,7 +280,7 @@ class BodyArrays:
 
 def limb_groups_of(bone_labels, vertex_bone: np.ndarray) -> np.ndarray:
     """(V,) int8 the limb each vertex belongs to, by its main bone ``vertex_bone`` (V,):
-    ``LIMB_GROUPS`` index of :mod:`avatar.body.model` (0: head and neck, which no gap
+    :data:`LIMB_GROUPS` index (0: head and neck, which no gap
     separates; 1 torso; 2, 3 the left and right arm; 4, 5 the legs)."""
     def group(name: str) -> int:
         side = 1 if name.endswith(".L") else 2 if name.endswith(".R") else 0
@@ -301,7 +321,7 @@ class SampledArrays:
         self.kp_blend = kp_blend.reshape(len(kp_blend), -1)
         self.kp_mass = np.asarray(d["kp_mass"], np.float64)  # (K, J)
 
-    def rest(self, phenotypes: np.ndarray) -> RestArrays:
+    def rest(self, phenotypes: np.ndarray) -> RestState:
         """(B, 6) phenotypes in [0, 1] -> the rest state (anny frame, float64)."""
         c = self.body.coefficients(phenotypes)
         b, j = len(c), len(self.heads_template)
@@ -313,9 +333,9 @@ class SampledArrays:
         poses[:, :, :3, 3] = heads
         poses[:, :, 3, 3] = 1.0
         rows = self.kp_template[None] + (c @ self.kp_blend).reshape(b, *self.kp_template.shape)
-        return RestArrays(vertices, poses, rows)
+        return RestState(vertices, poses, rows)
 
-    def linearised(self, phenotypes: np.ndarray, step: float = 1e-3) -> "LinearRestArrays":
+    def linearised(self, phenotypes: np.ndarray, step: float = 1e-3) -> "LinearRestState":
         """The rest state as an affine function of the phenotypes about ``phenotypes`` (6,),
         from forward differences stepping towards the middle of [0, 1]
         (:meth:`~avatar.body.model.SampledBody.linearised`'s rule)."""
@@ -323,12 +343,12 @@ class SampledArrays:
         h = np.where(p0 < 0.5, step, -step)
         r = self.rest(np.concatenate((p0[None], p0[None] + np.diag(h))))
         jac = tuple((x[1:] - x[:1]).reshape(len(h), -1) / h[:, None] for x in r.fields())
-        return LinearRestArrays(p0, RestArrays(*(x[0] for x in r.fields())), jac)
+        return LinearRestState(p0, RestState(*(x[0] for x in r.fields())), jac)
 
-    def posed(self, rest: RestArrays, deltas: np.ndarray) -> tuple[PosedArrays, dict]:
+    def posed(self, rest: RestState, deltas: np.ndarray) -> tuple[PosedArrays, dict]:
         """One rest state (unbatched: vertices (S, 3), bone poses (J, 4, 4), rows (K, J, 3))
-        posed by ``deltas`` (J, 3, 3), anny's 'local-ref' rotations (about anny axes; the
-        identity leaves a bone at rest). Returns the world-frame :class:`PosedArrays` and the
+        posed by ``deltas`` (J, 3, 3), anny's 'local-ref' rotations (about anny axes;
+        identities give anny's reference pose, ``BodyModel.identity_pose()``). Returns the world-frame :class:`PosedArrays` and the
         values :meth:`posed_backward` needs."""
         body = self.body
         p_rest, v_rest, rows = rest.bone_poses, rest.vertices, rest.keypoint_rows
@@ -361,11 +381,11 @@ class SampledArrays:
         return out, saved
 
     def posed_backward(self, saved: dict, g_vertices=None, g_keypoints=None,
-                       g_bones=None, g_rest_bones=None) -> tuple[np.ndarray, RestArrays]:
+                       g_bones=None, g_rest_bones=None) -> tuple[np.ndarray, RestState]:
         """The gradients of a scalar through :meth:`posed`: given its gradients with respect
         to the outputs (world frame: vertices (S, 3), keypoints (K, 3), posed and rest bone
         transforms (J, 4, 4); None: zero), returns those with respect to the deltas (J, 3, 3)
-        and to the rest state (a :class:`RestArrays` of gradients, anny frame)."""
+        and to the rest state (a :class:`RestState` of gradients, anny frame)."""
         body = self.body
         rest, r, h, a, h_off = saved["rest"], saved["r"], saved["h"], saved["a"], saved["h_off"]
         u_pt, k, w, t_rot, blend_rot = (saved[n] for n in ("u_pt", "k", "w", "t_rot",
@@ -417,25 +437,25 @@ class SampledArrays:
         g_poses[:, :3, 3] = g_h
         if g_rest_bones is not None:
             g_poses += _C.T @ np.asarray(g_rest_bones)
-        return g_deltas, RestArrays(g_v_rest, g_poses, g_rows)
+        return g_deltas, RestState(g_v_rest, g_poses, g_rows)
 
 
 @dataclass(frozen=True)
-class LinearRestArrays:
+class LinearRestState:
     """:meth:`SampledArrays.linearised`: the rest state at ``origin`` (6,) and its
-    derivatives ``jacobians`` (6, n) per field of :class:`RestArrays` (flattened)."""
+    derivatives ``jacobians`` (6, n) per field of :class:`RestState` (flattened)."""
 
     origin: np.ndarray
-    value: RestArrays
+    value: RestState
     jacobians: tuple[np.ndarray, np.ndarray, np.ndarray]
 
-    def __call__(self, phenotypes: np.ndarray) -> RestArrays:
+    def __call__(self, phenotypes: np.ndarray) -> RestState:
         """(6,) phenotypes -> the first-order rest state there (unbatched)."""
         d = np.asarray(phenotypes, np.float64).reshape(-1) - self.origin
-        return RestArrays(*(x + (d @ j).reshape(x.shape)
+        return RestState(*(x + (d @ j).reshape(x.shape)
                             for x, j in zip(self.value.fields(), self.jacobians)))
 
-    def backward(self, grads: RestArrays) -> np.ndarray:
+    def backward(self, grads: RestState) -> np.ndarray:
         """Gradients with respect to the rest state -> (6,) with respect to the phenotypes."""
         return sum(j @ g.reshape(-1) for j, g in zip(self.jacobians, grads.fields()))
 
@@ -452,11 +472,26 @@ def as_arrays(model) -> BodyArrays:
 
 
 def _write_atomically(path: Path, arrays: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    """``arrays`` as an .npz at ``path``: written to a temporary file of its folder, flushed
+    to disk and renamed, so a reader sees the whole file or none."""
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise DependencyError(f"the body model's array cache cannot be written in "
+                              f"{path.parent} ({exc}): set AVATAR_CACHE_DIR to a writable "
+                              "folder, or run `make setup` as the user who builds") from exc
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def make_arrays_cache() -> Path:
@@ -469,25 +504,53 @@ def make_arrays_cache() -> Path:
     return path
 
 
+_MAKING = threading.Lock()
+
+
+def _make_once(path: Path) -> bool:
+    """Make the cache file unless another thread or process has (an exclusive lock on a
+    file beside it, then a look again). Returns whether this call made it."""
+    import fcntl
+
+    with _MAKING:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            lock = open(path.with_name(path.name + ".lock"), "a")
+        except OSError as exc:
+            raise DependencyError(f"the body model's array cache cannot be made in "
+                                  f"{path.parent} ({exc}): set AVATAR_CACHE_DIR to a writable "
+                                  "folder, or run `make setup`") from exc
+        with lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file is closed
+            if path.is_file():
+                return False
+            log.warning("making the body model's array cache %s (once; `make setup` makes "
+                        "it ahead)", path)
+            make_arrays_cache()
+            return True
+
+
 @functools.lru_cache(maxsize=1)
 def load_body_arrays() -> BodyArrays:
     """The process-wide :class:`BodyArrays`, from its cache file (made, with a warning, from
     the Anny body model when missing: ~2 s, or about a minute more when anny's own cache is
-    missing too; `make setup` makes both)."""
+    missing too; `make setup` makes both). Threads and processes that find it missing at
+    once make it once.
+
+    Raises:
+        DependencyError: the file cannot be read, is of another layout, or cannot be made.
+    """
     path = arrays_path()
-    made = False
-    if not path.is_file():
-        log.warning("making the body model's array cache %s (once; `make setup` makes it "
-                    "ahead)", path)
-        make_arrays_cache()
-        made = True
+    made = _make_once(path) if not path.is_file() else False
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise DependencyError(f"the body model's array cache {path} cannot be read ({exc}): "
                               "delete it and run the build again to make it anew") from exc
-    if "format" not in data or int(data["format"]) != FORMAT:
-        raise DependencyError(f"the body model's array cache {path} has another layout than "
-                              f"format {FORMAT}: delete it and run the build again")
+    missing = sorted(KEYS - set(data))
+    if missing or int(data["format"]) != FORMAT:
+        raise DependencyError(f"the body model's array cache {path} is not of layout {FORMAT} "
+                              f"(missing: {', '.join(missing) or 'none'}): delete it and run "
+                              "the build again to make it anew")
     return BodyArrays(data, made_cache=made)

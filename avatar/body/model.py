@@ -8,7 +8,6 @@ watertight, edge-manifold component. Everything returned here is in the **world*
 
 from __future__ import annotations
 
-import copy
 import functools
 import logging
 import time
@@ -24,6 +23,7 @@ from avatar.geometry.mesh import largest_component
 log = logging.getLogger(__name__)
 
 from avatar.body.arrays import LIMB_GROUPS, MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES  # noqa: F401
+from avatar.body.arrays import BodyParts
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class BodyOutput:
     keypoints: torch.Tensor
 
 
-class BodyModel:
+class BodyModel(BodyParts):
     """Anny (default 104-bone rig, triangulated topology) restricted to its body surface.
 
     Attributes:
@@ -95,28 +95,9 @@ class BodyModel:
         self.load_seconds = time.perf_counter() - start
         log.info("body model ready in %.1f s", self.load_seconds)
 
-    @functools.cached_property
-    def limb_groups(self) -> np.ndarray:
-        """(V,) int8 the limb each vertex belongs to, by its main bone: :data:`LIMB_GROUPS`
-        index (0: head and neck, which no gap separates)."""
-        from avatar.body.arrays import limb_groups_of
-
-        return limb_groups_of(self.bone_labels, self.vertex_bone)
-
-    @property
-    def num_bones(self) -> int:
-        return len(self.bone_labels)
-
     @property
     def num_vertices(self) -> int:
         return len(self.vertex_index)
-
-    def bone(self, name: str) -> int:
-        """Index of a bone by name (``KeyError`` names the known bones when unknown)."""
-        try:
-            return self.bone_labels.index(name)
-        except ValueError:
-            raise KeyError(f"unknown bone {name!r}; known: {', '.join(self.bone_labels)}") from None
 
     def identity_pose(self, batch: int = 1) -> torch.Tensor:
         """(B, J, 4, 4) float32 identity local transforms (the rest pose, Anny 'local-ref')."""
@@ -189,149 +170,6 @@ class BodyModel:
         return (torch.from_numpy(kp_template.astype(np.float32)),
                 torch.from_numpy(kp_blend.reshape(c_count, k_count, j_count, 3).astype(np.float32)),
                 torch.from_numpy(kp_mass.astype(np.float32)))
-
-    def sampled(self, vertices: np.ndarray) -> "SampledBody":
-        """The body evaluated at ``vertices`` (S,) (indices of :attr:`num_vertices`) and at its
-        keypoints only: :class:`SampledBody`, for the fit's steps (the last few are kept:
-        every fit of one configuration samples the same vertices)."""
-        key = np.asarray(vertices, np.int64).tobytes()
-        cache = self.__dict__.setdefault("_sampled", {})
-        if key not in cache:
-            if len(cache) >= 4:
-                cache.pop(next(iter(cache)))
-            cache[key] = SampledBody(self, vertices)
-        return cache[key]
-
-
-class SampledBody:
-    """The body model at a few of its vertices and at its keypoints: the fit's forward pass.
-
-    A fit step needs the keypoints and a few thousand vertices, not all ~14k skinned. The
-    keypoints are a fixed linear blend of the posed vertices, and linear blend skinning is
-    linear in the rest vertices, which are linear in the blend-shape coefficients; so each
-    keypoint is precomputed, per bone, as ``sum_v r_kv w_vj [rest_v; 1]`` (template and
-    blend shapes, once), and a step skins only those K x J rows and the S sampled vertices.
-    The result equals :meth:`BodyModel.forward` up to float rounding (tested); a step of the
-    fit (forward and backward, one thread, 2,500 vertices) takes ~22 ms instead of ~30.
-
-    Args:
-        model: the :class:`BodyModel`. vertices: (S,) int, indices into its vertices.
-    """
-
-    def __init__(self, model: BodyModel, vertices: np.ndarray):
-        a = model.anny
-        self.model = model
-        full = model.vertex_index[torch.as_tensor(np.asarray(vertices, np.int64))]
-        self.template = a.template_vertices[full].contiguous()  # (S, 3) anny frame
-        self.blendshapes = a.blendshapes[:, full].contiguous()  # (C, S, 3)
-        self.weights = a.dense_vertex_bone_weights[full].contiguous()  # (S, J)
-        # Anny computes the rest vertices through get_rest_vertices: a shallow copy of the
-        # model (its tensors shared) whose rest vertices are the sampled ones.
-        self.anny = copy.copy(a)
-        self.anny.get_rest_vertices = self._rest_vertices
-        self.kp_template, kp_blend, self.kp_mass = model.keypoint_tables
-        self.kp_blend = kp_blend.reshape(len(kp_blend), -1)  # (C, K * J * 3)
-
-    def _rest_vertices(self, coeffs: torch.Tensor) -> torch.Tensor:
-        """(B, C) blend-shape coefficients -> (B, S, 3) rest vertices (anny frame)."""
-        from anny.skinning.skinning import apply_linear_blendshape
-
-        return apply_linear_blendshape(self.template, self.blendshapes, coeffs)
-
-    def rest(self, phenotypes: torch.Tensor) -> RestState:
-        """(B, 6) phenotypes in [0, 1] (:data:`PHENOTYPES` order) -> the rest state of the
-        sampled vertices, the bones and the keypoints' per-bone rows (anny frame)."""
-        a = self.anny
-        phen = a._parse_parameter_kwargs(
-            {name: phenotypes[:, i] for i, name in enumerate(PHENOTYPES)},
-            a.phenotype_labels, 0.5, "phenotype_kwargs")
-        local = a._parse_parameter_kwargs(None, a.local_change_labels, 0.0, "local_changes_kwargs")
-        facial = a._parse_parameter_kwargs(None, a.facial_action_labels, 0.0, "facial_actions")
-        coeffs = a._get_phenotype_blendshape_coefficients(phen, local, facial)
-        rest = a.get_rest_model(coeffs)  # its rest_vertices: the sampled ones (see __init__)
-        points = self.kp_template[None] + (coeffs @ self.kp_blend).reshape(
-            -1, *self.kp_template.shape)  # a plain product: einsum would copy the table
-        return RestState(rest["rest_vertices"], rest["rest_bone_poses"], points)
-
-    def linearised(self, phenotypes: torch.Tensor, step: float = 1e-3) -> "LinearRest":
-        """The rest state as an affine function of the phenotypes about ``phenotypes`` (1, 6):
-        :class:`LinearRest`, from forward differences of one batched :meth:`rest` (7 rows).
-
-        Its value at ``phenotypes`` is the rest state there (to float rounding); away from it
-        the error is second order in the change (rotations of the rest bones are not exactly
-        orthonormal), except across anny's anchor phenotypes, where its piecewise-linear
-        blend-shape weights bend and the error is first order in the distance past the
-        anchor. The fit's steps use it between re-linearisations
-        (``FitConfig.shape_linear_tolerance``); every returned body is evaluated exactly."""
-        with torch.no_grad():
-            p0 = phenotypes.detach().reshape(1, len(PHENOTYPES))
-            # Step towards the middle of [0, 1], so that no row leaves the phenotype range.
-            h = torch.where(p0[0] < 0.5, step, -step)
-            batch = torch.cat((p0, p0 + torch.diag(h)))
-            r = self.rest(batch)
-
-        def jac(x: torch.Tensor) -> torch.Tensor:  # (7, ...) -> (6, prod(...)) per unit change
-            return ((x[1:] - x[:1]).reshape(len(h), -1) / h[:, None]).contiguous()
-
-        return LinearRest(p0, RestState(*(x[:1] for x in r.fields())),
-                          tuple(jac(x) for x in r.fields()))
-
-    def posed(self, rest: RestState, pose: torch.Tensor) -> BodyOutput:
-        """A rest state (batch B) posed by ``pose`` ((B, J, 4, 4) local deltas, anny's): the
-        sampled vertices (B, S, 3), bones and keypoints in the world frame."""
-        from anny.skinning.skinning import dense_linear_blend_skinning
-
-        transforms, bone_poses = self.anny.get_bone_transforms(pose, rest.bone_poses)
-        vertices = dense_linear_blend_skinning(rest.vertices, self.weights, transforms)
-        points = rest.keypoint_rows
-        keypoints = (torch.einsum("bjde,bkje->bkd", transforms[:, :, :3, :3], points)
-                     + torch.einsum("kj,bjd->bkd", self.kp_mass, transforms[:, :, :3, 3]))
-        return BodyOutput(
-            vertices=anny_to_world_points(vertices),
-            bone_transforms=anny_to_world_transforms(bone_poses),
-            rest_bone_transforms=anny_to_world_transforms(rest.bone_poses),
-            keypoints=anny_to_world_points(keypoints),
-        )
-
-    def __call__(self, phenotypes: torch.Tensor, pose: torch.Tensor) -> BodyOutput:
-        """Like :meth:`BodyModel.forward`, ``vertices`` (B, S, 3) being the sampled ones."""
-        return self.posed(self.rest(phenotypes), pose)
-
-
-@dataclass(frozen=True)
-class RestState:
-    """The body in its rest pose for some phenotypes (anny frame, batch B).
-
-    Attributes:
-        vertices: (B, S, 3) rest positions of the sampled vertices, metres.
-        bone_poses: (B, J, 4, 4) bone-local -> model frames of the rest bones.
-        keypoint_rows: (B, K, J, 3) each keypoint's per-bone blend of the rest vertices
-            (:attr:`BodyModel.keypoint_tables`).
-    """
-
-    vertices: torch.Tensor
-    bone_poses: torch.Tensor
-    keypoint_rows: torch.Tensor
-
-    def fields(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The three tensors, in attribute order."""
-        return (self.vertices, self.bone_poses, self.keypoint_rows)
-
-
-@dataclass(frozen=True)
-class LinearRest:
-    """:meth:`SampledBody.linearised`: the rest state at ``origin`` (1, 6) and its derivatives,
-    ``jacobians`` (6, n) per field of :class:`RestState` (flattened)."""
-
-    origin: torch.Tensor
-    value: RestState
-    jacobians: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
-
-    def __call__(self, phenotypes: torch.Tensor) -> RestState:
-        """(1, 6) phenotypes -> the first-order rest state there (differentiable)."""
-        d = phenotypes - self.origin  # (1, 6)
-        return RestState(*(x + (d @ j).reshape(x.shape)
-                           for x, j in zip(self.value.fields(), self.jacobians)))
 
 
 def cache_dir():

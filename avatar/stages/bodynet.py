@@ -853,7 +853,7 @@ def rigged_surface(vertices: np.ndarray, faces: np.ndarray, fit, model,
         vertices: (V, 3) float32 world metres, faces: (F, 3) int64: the surface, in the same
             pose and frame as ``fit.vertices`` (closed, edge-manifold).
         fit: the :class:`~avatar.fitting.body.BodyFit`; model: its
-            :class:`~avatar.body.model.BodyModel`.
+            :class:`~avatar.body.arrays.BodyArrays`.
         config: :class:`~avatar.config.BodyNetConfig` (its ``part_contacts``,
             ``contact_near_m`` and ``contact_span_m``), or None for the defaults.
 

@@ -398,7 +398,7 @@ def shelled_surface(surface, fit, model, mask: np.ndarray, face=None, face_model
         surface: :func:`~avatar.stages.fit.body_surface` of ``fit``.
         fit: the :class:`~avatar.fitting.body.BodyFit` (world frame; ``body_vertices`` the
             naked body, None when the fit made no offsets).
-        model: its :class:`~avatar.body.model.BodyModel`.
+        model: its body model (:class:`~avatar.body.arrays.BodyArrays`).
         mask: (H, W) bool the person's silhouette.
         face: the :class:`~avatar.stages.face.FaceStage` or None (no face fitted).
         face_model: the :class:`~avatar.face.model.FaceModel` when ``face`` is given.
