@@ -129,7 +129,7 @@ def test_cache_file_round_trip_and_errors(body_model, tmp_path, monkeypatch):
         path = arrays_path()
         assert path.parent == tmp_path and "anny" in path.name
         loaded = load_body_arrays()
-        assert path.is_file() and loaded.made_cache
+        assert path.is_file() and loaded.made_cache and path.stat().st_mode & 0o777 == 0o644
         # no temporary left (the lock file stays beside the cache)
         assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, path.name + ".lock"]
         want = export_arrays(body_model)

@@ -488,6 +488,7 @@ def _write_atomically(path: Path, arrays: dict) -> None:
             np.savez(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep the cache from other users
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
