@@ -228,10 +228,13 @@ class Silhouette:
         grad = np.stack((g_dist * d_ix, g_dist * d_iy), axis=1) * self.factor
         if len(self.pixels) == 0:
             return outside, 0.0, grad
-        nearest = cKDTree(uv).query(self.pixels)[1]
+        # an unbalanced tree without compacted nodes: built in half the time, the same nearest
+        nearest = cKDTree(uv, balanced_tree=False, compact_nodes=False).query(self.pixels)[1]
         diff = self.pixels - uv[nearest]
         cover = float((diff * diff).sum(axis=1).mean() / self.scale_px ** 2)
-        np.add.at(grad, nearest, -2.0 * diff / (self.scale_px ** 2 * len(nearest)))
+        pull = -2.0 * diff / (self.scale_px ** 2 * len(nearest))
+        for axis in (0, 1):  # summed per vertex (np.add.at's sum, several times faster)
+            grad[:, axis] += np.bincount(nearest, weights=pull[:, axis], minlength=len(uv))
         return outside, cover, grad
 
 

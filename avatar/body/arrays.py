@@ -308,7 +308,9 @@ class SampledArrays:
         pick = slice(None) if vertices is None else np.asarray(vertices, np.int64)
         self.template = np.asarray(d["template"], np.float64)[pick]  # (S, 3)
         blend = np.asarray(d["blendshapes"])[:, pick]
-        self.blend = blend.reshape(len(blend), -1)  # (C, S * 3), float32
+        # (C, S * 3): float64 for a sample (a product per fit step), float32 for the whole body
+        self.blend = blend.reshape(len(blend), -1).astype(
+            np.float32 if vertices is None else np.float64)
         self.weights = np.asarray(d["weights"], np.float64)[pick]  # (S, J)
         self.heads_template = np.asarray(d["heads_template"], np.float64)
         heads_blend = np.asarray(d["heads_blend"], np.float64)
@@ -357,12 +359,12 @@ class SampledArrays:
         h_off = h - h[par]
         a = u @ r.transpose(0, 2, 1)
         a[0] = np.eye(3)
-        q = np.einsum("jab,jb->ja", a[par], h_off)
+        q = (a[par] @ h_off[:, :, None])[:, :, 0]
         m = deltas @ u
         u_pt = u[par].transpose(0, 2, 1)
         k = np.zeros((len(h), 4, 4))
         k[:, :3, :3] = u_pt @ m
-        k[:, :3, 3] = np.einsum("jab,jb->ja", u_pt, q)
+        k[:, :3, 3] = (u_pt @ q[:, :, None])[:, :, 0]
         k[:, 3, 3] = 1.0
         w = np.zeros_like(k)
         w[0, :3, :3] = u[0].T @ m[0]
@@ -370,10 +372,12 @@ class SampledArrays:
         for bones in body.levels[1:]:
             w[bones] = w[par[bones]] @ k[bones]
         t_rot = w[:, :3, :3] @ r.transpose(0, 2, 1)
-        t_t = w[:, :3, 3] - np.einsum("jab,jb->ja", t_rot, h)
+        t_t = w[:, :3, 3] - (t_rot @ h[:, :, None])[:, :, 0]
         blend_rot = (self.weights @ t_rot.reshape(len(h), 9)).reshape(-1, 3, 3)
-        vertices = np.einsum("sab,sb->sa", blend_rot, v_rest) + self.weights @ t_t
-        keypoints = np.einsum("jab,kjb->ka", t_rot, rows) + self.kp_mass @ t_t
+        vertices = (blend_rot @ v_rest[:, :, None])[:, :, 0] + self.weights @ t_t
+        # keypoint k: sum over bones j of t_rot[j] rows[k, j], one product over (j, b)
+        keypoints = rows.reshape(len(rows), -1) @ t_rot.transpose(0, 2, 1).reshape(-1, 3) \
+            + self.kp_mass @ t_t
         out = PosedArrays(vertices @ ANNY_TO_WORLD.T, keypoints @ ANNY_TO_WORLD.T,
                           _C @ w, _C @ p_rest)
         saved = dict(rest=rest, deltas=deltas, r=r, h=h, a=a, h_off=h_off, u_pt=u_pt, k=k,
@@ -401,15 +405,17 @@ class SampledArrays:
             outer = gv[:, :, None] * rest.vertices[:, None, :]
             g_t_rot += (self.weights.T @ outer.reshape(len(gv), 9)).reshape(n_bones, 3, 3)
             g_t_t += self.weights.T @ gv
-            g_v_rest = np.einsum("sab,sa->sb", blend_rot, gv)
+            g_v_rest = (gv[:, None, :] @ blend_rot)[:, 0, :]
         if g_keypoints is not None:
             gk = np.asarray(g_keypoints, np.float64) @ ANNY_TO_WORLD
-            g_t_rot += np.einsum("ka,kjb->jab", gk, rest.keypoint_rows)
+            rows = rest.keypoint_rows
+            g_t_rot += (gk.T @ rows.reshape(len(rows), -1)).reshape(3, n_bones, 3) \
+                .transpose(1, 0, 2)
             g_t_t += self.kp_mass.T @ gk
-            g_rows = np.einsum("jab,ka->kjb", t_rot, gk)
+            g_rows = (gk @ t_rot.transpose(1, 0, 2).reshape(3, -1)).reshape(rows.shape)
         # t_t = w_t - t_rot h;  t_rot = w_rot r^T
         g_t_rot -= g_t_t[:, :, None] * h[:, None, :]
-        g_h = -np.einsum("jab,ja->jb", t_rot, g_t_t)
+        g_h = -(g_t_t[:, None, :] @ t_rot)[:, 0, :]
         g_w = np.zeros((n_bones, 4, 4)) if g_bones is None else _C.T @ np.asarray(g_bones)
         g_w[:, :3, :3] += g_t_rot @ r
         g_w[:, :3, 3] += g_t_t
@@ -421,13 +427,13 @@ class SampledArrays:
             np.add.at(g_w, parents, g_w[bones] @ k[bones].transpose(0, 2, 1))
         u_p = u[par]
         g_m = u_p @ g_k[:, :3, :3]  # k_rot = u_p^T m
-        g_q = np.einsum("jab,jb->ja", u_p, g_k[:, :3, 3])  # k_t = u_p^T q
+        g_q = (u_p @ g_k[:, :3, 3, None])[:, :, 0]  # k_t = u_p^T q
         g_m[0] = u[0] @ g_w[0, :3, :3]  # w_0 = u_0^T m_0 (the root's k is unused)
         g_q[0] = 0.0
         g_deltas = g_m @ u.transpose(0, 2, 1)  # m = deltas u
         g_a = np.zeros_like(a)
         np.add.at(g_a, par, g_q[:, :, None] * h_off[:, None, :])  # q = a[par] h_off
-        g_h_off = np.einsum("jab,ja->jb", a[par], g_q)
+        g_h_off = (g_q[:, None, :] @ a[par])[:, 0, :]
         g_a[0] = 0.0  # a_0 is the identity
         g_r += g_a.transpose(0, 2, 1) @ u  # a = u r^T
         g_h += g_h_off
