@@ -80,7 +80,7 @@ def prepare() -> None:
     toolkit's numpy arrays of it, :mod:`avatar.body.arrays`), saying so and what it took."""
     import time
 
-    from avatar.body.arrays import arrays_path, make_arrays_cache
+    from avatar.body.arrays import arrays_path, ensure_arrays_cache
     from avatar.body.model import cache_dir, cache_ready, load_body_model
 
     if cache_ready():
@@ -92,14 +92,12 @@ def prepare() -> None:
         load_body_model()  # the arrays below are taken from this one
         print(f"doctor: body model cache made in {time.perf_counter() - start:.0f} s",
               file=sys.stderr)
-    path = arrays_path()
-    if path.is_file():
-        print(f"doctor: the body model's arrays are ready ({path})", file=sys.stderr)
-        return
     start = time.perf_counter()
-    make_arrays_cache()
-    print(f"doctor: the body model's arrays made in {time.perf_counter() - start:.1f} s "
-          f"({path})", file=sys.stderr)
+    if ensure_arrays_cache():
+        print(f"doctor: the body model's arrays made in {time.perf_counter() - start:.1f} s "
+              f"({arrays_path()})", file=sys.stderr)
+    else:
+        print(f"doctor: the body model's arrays are ready ({arrays_path()})", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,7 +30,7 @@ from avatar.body.arrays import MEDIAPIPE_FOR_KEYPOINT, PHENOTYPES, RestState, as
 from avatar.config import FitConfig
 from avatar.errors import FitError
 from avatar.geometry.camera import Camera
-from avatar.geometry.frames import ANNY_TO_WORLD
+from avatar.geometry.frames import ANNY_TO_WORLD, project_orthographic
 from avatar.geometry.rotations import rodrigues_with_derivative
 from avatar.fitting.losses import gmof_and_slope
 from avatar.fitting.optim import ArrayAdam, clip_grad_norm
@@ -179,7 +179,7 @@ class Silhouette:
         if self.empty:  # no silhouette: it constrains nothing
             outside = np.zeros_like(outside)
         #: (sh, sw) float64 distance (small pixels) from each pixel to the mask
-        self.outside = outside.astype(np.float32).astype(np.float64)
+        self.outside = outside.astype(np.float64)  # cv2's float32 map, exactly
         self.size = (sh, sw)
         # Coverage samples: the mask's outline, except where the photo's border cuts it.
         outline = small & (cv2.erode(small.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0)
@@ -423,7 +423,7 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
               "phenotypes": np.log(centre / (1.0 - centre))}
 
     # Camera initialisation: least squares of the rest body's keypoints onto the detections.
-    kp0 = objective.turned(params["root"])[0]
+    kp0 = objective.turned(*objective.root_rotation(params))[0]
     a = np.zeros((2 * len(seen), 3))
     a[0::2, 0], a[0::2, 1] = kp0[seen, 0], 1.0
     a[1::2, 0], a[1::2, 2] = -kp0[seen, 1], 1.0
@@ -467,7 +467,7 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
     phen = _sigmoid(params["phenotypes"])
     rest = full_body.rest(phen[None])
     out, _ = full_body.posed(RestState(*(x[0] for x in rest.fields())),
-                             objective.deltas(params)[0])
+                             objective.deltas(params, objective.root_rotation(params)[0])[0])
     s, cx, cy = objective.camera(params["camera"])
     vertices = out.vertices
     kp3 = out.keypoints
@@ -555,29 +555,35 @@ class FitObjective:
         """(len(FITTED_BONES), 3) the fitted bones' rotation vectors of their parameters."""
         return self.limits * np.tanh(raw / self.limits)
 
-    def deltas(self, params: dict):
-        """The pose's per-bone rotations (J, 3, 3) and the derivatives: the root's (3, 3, 3)
-        and the fitted bones' (len(FITTED_BONES), 3, 3, 3) per rotation-vector component."""
-        r_root, d_root = rodrigues_with_derivative(params["root"][None])
+    @staticmethod
+    def root_rotation(params: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The root's rotation (3, 3, anny axes) and its derivative (3, 3, 3) per
+        rotation-vector component."""
+        r, d = rodrigues_with_derivative(np.asarray(params["root"])[None])
+        return r[0], d[0]
+
+    def deltas(self, params: dict, root_rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pose's per-bone rotations (J, 3, 3), the root's being ``root_rotation``
+        (:meth:`root_rotation`), and the fitted bones' derivatives (len(FITTED_BONES), 3, 3, 3)
+        per rotation-vector component."""
         r_joints, d_joints = rodrigues_with_derivative(self.rotations(params["joints"]))
         deltas = np.broadcast_to(np.eye(3), (self.arrays.num_bones, 3, 3)).copy()
-        deltas[0] = r_root[0]
+        deltas[0] = root_rotation
         deltas[self.bones] = r_joints
-        return deltas, d_root[0], d_joints
+        return deltas, d_joints
 
-    def turned(self, root: np.ndarray):
-        """The camera stage's keypoints (K, 3) at root rotation ``root`` and the function that
-        takes their gradient (K, 3) to the root's (3,)."""
-        r_anny, d_anny = rodrigues_with_derivative(np.asarray(root)[None])
+    def turned(self, root_rotation: np.ndarray, root_derivative: np.ndarray):
+        """The camera stage's keypoints (K, 3) at the root's rotation (:meth:`root_rotation`)
+        and the function that takes their gradient (K, 3) to the root's rotation vector's (3,)."""
         a2w = ANNY_TO_WORLD
-        r = a2w @ r_anny[0] @ a2w.T
+        r = a2w @ root_rotation @ a2w.T
         rel = self.still_kp - self.pivot
         kp = rel @ r.T + self.pivot
 
         def backward(g_kp: np.ndarray) -> np.ndarray:
             g_r = g_kp.T @ rel  # d kp / d r: kp_i = r rel_i
             g_anny = a2w.T @ g_r @ a2w
-            return np.einsum("ab,iab->i", g_anny, d_anny[0])
+            return np.einsum("ab,iab->i", g_anny, root_derivative)
         return kp, backward
 
     def __call__(self, params: dict, full: bool, world_scale: float = 1.0):
@@ -586,6 +592,7 @@ class FitObjective:
         grads = {n: np.zeros_like(v) for n, v in params.items()}
         s, cx, cy = self.camera(params["camera"])
         g_cam = np.zeros(3)  # d / d (s, cx, cy)
+        r_root, d_root = self.root_rotation(params)
         if full:
             phen = _sigmoid(params["phenotypes"])
             tol = config.shape_linear_tolerance
@@ -593,18 +600,18 @@ class FitObjective:
                     float(np.abs(phen - self.linear.origin).max()) > tol:
                 self.linear = self.sampled.linearised(phen)
                 self.expansions += 1
-            deltas, d_root, d_joints = self.deltas(params)
+            deltas, d_joints = self.deltas(params, r_root)
             out, saved = self.sampled.posed(self.linear(phen), deltas)
             kp = out.keypoints
             g_vertices = np.zeros_like(out.vertices)
             g_bones = np.zeros_like(out.bone_transforms)
             g_rest_bones = None
         else:
-            kp, turned_backward = self.turned(params["root"])
+            kp, turned_backward = self.turned(r_root, d_root)
         g_kp = np.zeros_like(kp)
 
         def pixels(points):
-            return np.stack((s * points[:, 0] + cx, -s * points[:, 1] + cy), axis=1)
+            return project_orthographic(points, s, cx, cy)
 
         def pixel_backward(points, g_pix, g_points):
             """Accumulate a gradient on pixels into the points' and the camera's."""
@@ -688,14 +695,13 @@ class FitObjective:
             g_rest_bones = np.zeros_like(out.rest_bone_transforms)
             g_rest_bones[self.head_bone, :3, :3] = g.T @ posed
         # Orthographic keypoints barely constrain a forward/backward tilt: prefer upright.
-        r_root, d_root_up = rodrigues_with_derivative(params["root"][None])
-        up = r_root[0, :, 2]  # the body's up axis, anny frame
+        up = r_root[:, 2]  # the body's up axis, anny frame
         tilt = up[0] ** 2 + up[1] ** 2 - self.lean_free
         terms["upright"] = config.w_upright * max(float(tilt), 0.0)
         if tilt > 0:
             g_up = np.zeros((3, 3))
             g_up[0, 2], g_up[1, 2] = 2.0 * up[0], 2.0 * up[1]
-            grads["root"] += config.w_upright * np.einsum("ab,iab->i", g_up, d_root_up[0])
+            grads["root"] += config.w_upright * np.einsum("ab,iab->i", g_up, d_root)
 
         grads["camera"] = g_cam * np.array([s, self.side_px, self.side_px])
         if full:
@@ -726,7 +732,7 @@ def _offsets_of(raw: np.ndarray, config: FitConfig) -> tuple[np.ndarray, np.ndar
     """(offsets (V,) metres, sigmoid(raw) (V,)): ``raw`` mapped into
     [-``config.max_inset``, ``config.max_offset``]."""
     lo, hi = -config.max_inset, config.max_offset
-    sig = 1.0 / (1.0 + np.exp(-raw))
+    sig = _sigmoid(raw)
     return lo + (hi - lo) * sig, sig
 
 

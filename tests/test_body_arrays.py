@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from avatar.body.arrays import (PHENOTYPES, RestState, arrays_path, as_arrays, export_arrays,
-                                load_body_arrays)
+from avatar.body.arrays import (KEYS, PHENOTYPES, RestState, arrays_path, as_arrays,
+                                export_arrays, load_body_arrays)
 from avatar.errors import DependencyError
 from avatar.geometry.rotations import rodrigues_with_derivative
 
@@ -133,6 +133,7 @@ def test_cache_file_round_trip_and_errors(body_model, tmp_path, monkeypatch):
         # no temporary left (the lock file stays beside the cache)
         assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, path.name + ".lock"]
         want = export_arrays(body_model)
+        assert set(want) == KEYS  # what a read checks is what an export writes
         for key, value in want.items():
             np.testing.assert_array_equal(loaded.data[key], value)
         assert loaded.bone_labels == body_model.bone_labels

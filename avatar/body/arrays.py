@@ -4,7 +4,7 @@
 torch costs ~1.5 s of every fresh build on 2 cores, where the build itself needs a few
 arrays and two functions of them: the rest body for some phenotypes and that body posed.
 :class:`BodyArrays` holds those arrays (taken from ``BodyModel`` once and kept in a cache
-file, :func:`arrays_path`) and evaluates both in float64 numpy, with the derivatives the body
+file, :func:`arrays_path`, :func:`ensure_arrays_cache`) and evaluates both in float64 numpy, with the derivatives the body
 fit needs (:meth:`SampledArrays.posed_backward`). Its numpy attributes are ``BodyModel``'s
 (faces, UVs, skin weights, bones, keypoint labels), so a build's stages take either.
 
@@ -160,8 +160,8 @@ def _interpolation(value: np.ndarray, anchors: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RestState:
-    """The body's rest state for some phenotypes (anny frame, batch B): float64 arrays here,
-    float32 torch tensors in :meth:`avatar.body.model.SampledBody.rest`.
+    """The body's rest state for some phenotypes (anny frame, batch B; float64), or the
+    gradients with respect to one (:meth:`SampledArrays.posed_backward`).
 
     Attributes:
         vertices: (B, S, 3) rest positions of the evaluated vertices, metres.
@@ -296,7 +296,10 @@ def limb_groups_of(bone_labels, vertex_bone: np.ndarray) -> np.ndarray:
 
 class SampledArrays:
     """The body at some of its vertices and at its keypoints, in numpy: the body fit's forward
-    pass and its derivatives (:class:`~avatar.body.model.SampledBody`'s arithmetic in float64).
+    pass and its derivatives. Each keypoint is a fixed blend of the posed vertices, and
+    skinning is linear in the rest vertices, so a keypoint is kept per bone
+    (``kp_template``/``kp_blend``/``kp_mass``, :attr:`~avatar.body.model.BodyModel.keypoint_tables`)
+    and a step skins only those rows and the sampled vertices.
 
     Args:
         body: the :class:`BodyArrays`. vertices: (S,) indices into its vertices, or None.
@@ -339,8 +342,9 @@ class SampledArrays:
 
     def linearised(self, phenotypes: np.ndarray, step: float = 1e-3) -> "LinearRestState":
         """The rest state as an affine function of the phenotypes about ``phenotypes`` (6,),
-        from forward differences stepping towards the middle of [0, 1]
-        (:meth:`~avatar.body.model.SampledBody.linearised`'s rule)."""
+        from forward differences stepping towards the middle of [0, 1] (no row leaves the
+        phenotype range). Away from its origin the error is second order in the change, except
+        across anny's anchor phenotypes, where the blend-shape weights bend."""
         p0 = np.asarray(phenotypes, np.float64).reshape(len(PHENOTYPES))
         h = np.where(p0 < 0.5, step, -step)
         r = self.rest(np.concatenate((p0[None], p0[None] + np.diag(h))))
@@ -350,8 +354,8 @@ class SampledArrays:
     def posed(self, rest: RestState, deltas: np.ndarray) -> tuple[PosedArrays, dict]:
         """One rest state (unbatched: vertices (S, 3), bone poses (J, 4, 4), rows (K, J, 3))
         posed by ``deltas`` (J, 3, 3), anny's 'local-ref' rotations (about anny axes;
-        identities give anny's reference pose, ``BodyModel.identity_pose()``). Returns the world-frame :class:`PosedArrays` and the
-        values :meth:`posed_backward` needs."""
+        identities give anny's reference pose, ``BodyModel.identity_pose()``). Returns the
+        world-frame :class:`PosedArrays` and the values :meth:`posed_backward` needs."""
         body = self.body
         p_rest, v_rest, rows = rest.bone_poses, rest.vertices, rest.keypoint_rows
         r, h = p_rest[:, :3, :3], p_rest[:, :3, 3]
@@ -380,8 +384,8 @@ class SampledArrays:
             + self.kp_mass @ t_t
         out = PosedArrays(vertices @ ANNY_TO_WORLD.T, keypoints @ ANNY_TO_WORLD.T,
                           _C @ w, _C @ p_rest)
-        saved = dict(rest=rest, deltas=deltas, r=r, h=h, a=a, h_off=h_off, u_pt=u_pt, k=k,
-                     w=w, t_rot=t_rot, blend_rot=blend_rot)
+        saved = dict(rest=rest, r=r, h=h, a=a, h_off=h_off, k=k, w=w, t_rot=t_rot,
+                     blend_rot=blend_rot)
         return out, saved
 
     def posed_backward(self, saved: dict, g_vertices=None, g_keypoints=None,
@@ -392,8 +396,7 @@ class SampledArrays:
         and to the rest state (a :class:`RestState` of gradients, anny frame)."""
         body = self.body
         rest, r, h, a, h_off = saved["rest"], saved["r"], saved["h"], saved["a"], saved["h_off"]
-        u_pt, k, w, t_rot, blend_rot = (saved[n] for n in ("u_pt", "k", "w", "t_rot",
-                                                           "blend_rot"))
+        k, w, t_rot, blend_rot = (saved[n] for n in ("k", "w", "t_rot", "blend_rot"))
         u, par = body.reference, body.parent
         n_bones = len(h)
         g_t_rot = np.zeros((n_bones, 3, 3))
@@ -483,7 +486,6 @@ def _write_atomically(path: Path, arrays: dict) -> None:
     import tempfile
 
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise DependencyError(f"the body model's array cache cannot be written in "
@@ -501,24 +503,23 @@ def _write_atomically(path: Path, arrays: dict) -> None:
             os.unlink(tmp)
 
 
-def make_arrays_cache() -> Path:
-    """Make the cache file of the body arrays from the Anny body model (imports torch and
-    anny; anny's own one-time cache is made first when missing). Returns its path."""
-    from avatar.body.model import load_body_model
-
-    path = arrays_path()
-    _write_atomically(path, export_arrays(load_body_model()))
-    return path
-
-
 _MAKING = threading.Lock()
 
 
-def _make_once(path: Path) -> bool:
-    """Make the cache file unless another thread or process has (an exclusive lock on a
-    file beside it, then a look again). Returns whether this call made it."""
+def ensure_arrays_cache() -> bool:
+    """Make the cache file of the body arrays from the Anny body model (imports torch and
+    anny; anny's own one-time cache is made first when missing) unless it exists. Threads
+    and processes that find it missing at once make it once: an exclusive lock on a file
+    beside it, then a second look. Returns whether this call made it.
+
+    Raises:
+        DependencyError: its folder cannot be written.
+    """
     import fcntl
 
+    path = arrays_path()
+    if path.is_file():
+        return False
     with _MAKING:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -531,9 +532,9 @@ def _make_once(path: Path) -> bool:
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file is closed
             if path.is_file():
                 return False
-            log.warning("making the body model's array cache %s (once; `make setup` makes "
-                        "it ahead)", path)
-            make_arrays_cache()
+            from avatar.body.model import load_body_model  # torch: only to make the file
+
+            _write_atomically(path, export_arrays(load_body_model()))
             return True
 
 
@@ -548,7 +549,10 @@ def load_body_arrays() -> BodyArrays:
         DependencyError: the file cannot be read, is of another layout, or cannot be made.
     """
     path = arrays_path()
-    made = _make_once(path) if not path.is_file() else False
+    if not path.is_file():
+        log.warning("making the body model's array cache %s (once; `make setup` makes it "
+                    "ahead)", path)
+    made = ensure_arrays_cache()
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
