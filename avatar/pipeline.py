@@ -247,6 +247,25 @@ class _Beside:
         return self._result
 
 
+def _warm_networks(plan, config: BuildConfig) -> None:
+    """Load the ONNX networks the plan runs and run each once on zeros (:meth:`~avatar.
+    stages.bodynet.OnnxBodyNetwork.warm`): onnxruntime's session set-up and first-run memory
+    planning, ~0.3-0.4 s of a fresh process's body network and face stages, on a thread beside
+    the body fit, whose steps leave the second core idle. The stages then find them loaded
+    (their loaders are cached); their outputs do not change."""
+    if plan.runs("body_network"):
+        from avatar.stages.bodynet import load_body_network
+
+        load_body_network(config.body_network.network, config.body_network.threads).warm()
+    if plan.runs("face"):
+        from avatar.stages.face import regressor_available
+
+        if regressor_available(config.face):
+            from avatar.face.regressor import load_face_regressor
+
+            load_face_regressor(config.face.regressor).warm()
+
+
 def _load_body_model():
     """The body model's arrays (:class:`~avatar.body.arrays.BodyArrays`, numpy: no torch),
     loaded on the caller's thread from their cache file (~0.1 s; made from anny once when
@@ -346,8 +365,13 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
     from avatar.stages.fit import body_surface, fit_person, translate_fit  # torch: see _detect
     with clock("plan"):
         plan = plan_build(person, detections.image_size, config)
-    with clock("body_fit"):
-        fit = fit_person(model, person, fit_config(plan, config.fit))
+    warm = _Beside(_warm_networks, plan, config, name="warm")
+    try:
+        with clock("body_fit"):
+            fit = fit_person(model, person, fit_config(plan, config.fit))
+    finally:
+        warm.wait()  # the networks are loaded once, by one thread
+    warm.result()
 
     face = face_model = None
     if plan.runs("face"):

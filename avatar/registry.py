@@ -77,6 +77,9 @@ def onnx_session(path: Path, threads: int = 2):
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
+    # No busy-waiting between runs: a build calls a graph in bursts, with NumPy between them
+    # and other stages on the second core, which spinning threads would take.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 

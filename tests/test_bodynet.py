@@ -336,3 +336,25 @@ def test_damaged_or_missing_weights_are_refused(monkeypatch, tmp_path):
         bodynet.load_body_network("nope")
     assert bodynet.available_networks() == frozenset()  # q.onnx is missing
     bodynet.load_body_network.cache_clear()
+
+
+def test_warming_the_shipped_networks_changes_no_output():
+    from avatar.face.params import CROP_SIZE
+    from avatar.face.regressor import load_face_regressor
+    from avatar.stages.bodynet import load_body_network
+
+    net = load_body_network("body_pifu", 2)
+    rng = np.random.default_rng(4)
+    channels = int(net.encoder.get_inputs()[0].shape[1])
+    image = rng.random((channels, net.input_size, net.input_size), dtype=np.float32)
+    points = rng.uniform(-1, 1, (3000, 3)).astype(np.float32)
+    body = rng.uniform(-1, 1, (3000, 4)).astype(np.float32)
+    before = net.query(net.encode(image), points, body)
+    net.warm(chunk=4096)
+    np.testing.assert_array_equal(net.query(net.encode(image), points, body), before)
+    regressor = load_face_regressor()
+    crop = rng.random((1, 3, CROP_SIZE, CROP_SIZE), dtype=np.float32)
+    first = regressor.run(crop)
+    regressor.warm()
+    for a, b in zip(regressor.run(crop), first):
+        np.testing.assert_array_equal(a, b)

@@ -82,6 +82,10 @@ class OnnxFaceRegressor:
         """(B, 3, S, S) float32 in [0, 1] -> the :data:`OUTPUTS` arrays (B, ...)."""
         return self.session.run(None, {"image": np.ascontiguousarray(images, np.float32)})
 
+    def warm(self) -> None:
+        """Run the graph once on a black crop (its first run plans the session's memory)."""
+        self.run(np.zeros((1, 3, CROP_SIZE, CROP_SIZE), np.float32))
+
     def predict(self, crop: FaceCrop) -> FaceParams:
         """One face crop -> its :class:`FaceParams` in the crop's pixels (use
         ``crop.to_photo`` for the photo's)."""

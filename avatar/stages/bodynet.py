@@ -337,6 +337,18 @@ class OnnxBodyNetwork:
         self.body_features = bool(config.get("body_features", True))
         self.input_size = int(config.get("input_size", 256))
 
+    def warm(self, chunk: int = 65536) -> None:
+        """Run each graph once on zeros (the normal network's too): onnxruntime plans a
+        session's memory on its first run of a shape, ~0.2 s here that a build's first
+        :meth:`encode` and :meth:`query` would otherwise spend. Outputs are unaffected."""
+        channels = int(self.encoder.get_inputs()[0].shape[1])
+        size = self.input_size
+        if self.normals is not None:
+            self.normals.predict(np.zeros((10, size, size), np.float32))
+        feats = self.encode(np.zeros((channels, size, size), np.float32))
+        self.query(feats, np.zeros((chunk, 3), np.float32), np.zeros((chunk, 4), np.float32),
+                   chunk=chunk)
+
     def encode(self, image: np.ndarray):
         """(C, S, S) float32 -> the two feature maps (batch 1)."""
         f_half, f_quarter = self.encoder.run(None, {"image": image[None].astype(np.float32)})
@@ -589,7 +601,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                              f"per body vertex, ({len(body_vertices)},), was expected")
         tree = reach.tree if reach is not None else cKDTree(np.asarray(body_vertices,
                                                                         np.float64))
-        offsets = (tree, clothing_offsets)
+        offsets = (tree, clothing_offsets, clothing_offsets.max(), clothing_offsets.min())
     seconds["body_field"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -628,8 +640,17 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                 near = min(near, free_m)
             ask_reach = np.flatnonzero(sdf > near) if reach is not None else np.zeros(0, int)
             # Each point's nearest body vertex, asked once for the pull and the reach (the
-            # pull's tree is the reach's when both are on).
-            nearest = offsets[0].query(wa, workers=-1)[1] if offsets is not None else None
+            # pull's tree is the reach's when both are on), and only of the points whose pull
+            # or reach it decides: the pull of a point farther out (in) than every offset by
+            # ``within`` is +within (-within) whichever vertex is nearest.
+            nearest = None
+            if offsets is not None:
+                within = np.float32(config.offsets_pull_within_m)
+                beyond = (sdf - offsets[2] >= within)
+                decides = ~(beyond | (sdf - offsets[3] <= -within))
+                decides[ask_reach] = True
+                nearest = np.full(len(qa), -1, np.int64)
+                nearest[decides] = offsets[0].query(wa[decides], workers=-1)[1]
             if not len(ask_reach):
                 limit = np.zeros(0, np.float32)
             elif nearest is not None:
@@ -645,8 +666,9 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             if offsets is not None:
                 # The signed distance to the body with its offsets, through the nearest body
                 # vertex's offset; the pull is 0 on that surface, positive inside it.
-                within = float(config.offsets_pull_within_m)
-                d_off = np.clip(sdf - offsets[1][nearest], -within, within).astype(np.float32)
+                d_off = np.where(beyond, within, -within).astype(np.float32)
+                d_off[decides] = np.clip(sdf[decides] - offsets[1][nearest[decides]],
+                                         -within, within)
                 logits = logits - np.float32(config.offsets_pull_per_m) * d_off
             if reach is not None:
                 far = np.zeros(len(qa), bool)
