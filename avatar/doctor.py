@@ -75,6 +75,33 @@ def notes() -> list[str]:
     return []
 
 
+def compile_sources() -> int:
+    """Write the bytecode of the toolkit's own modules (``avatar``, its ``fitting`` and
+    ``models`` packages) where it is missing or stale, and return how many were written.
+
+    An editable install has none until a first import writes it, and with
+    ``PYTHONDONTWRITEBYTECODE`` set none is ever written: every build would then compile its
+    ~50 modules again, ~0.15 s of each fresh build.
+    """
+    import compileall
+    import contextlib
+    import importlib
+    import io
+
+    from avatar.errors import DependencyError
+
+    written = 0
+    for name in ("avatar", "avatar.fitting", "avatar.models"):
+        for folder in importlib.import_module(name).__path__:
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out):  # its listing, one line per module written
+                if not compileall.compile_dir(folder, quiet=0):
+                    raise DependencyError(f"a module of {folder} does not compile; "
+                                          f"reinstall avatar:\n{out.getvalue()}")
+            written += sum(line.startswith("Compiling") for line in out.getvalue().splitlines())
+    return written
+
+
 def prepare() -> None:
     """Make the body model's one-time caches if they are missing (anny's own, then the
     toolkit's numpy arrays of it, :mod:`avatar.body.arrays`), saying so and what it took."""
@@ -92,6 +119,9 @@ def prepare() -> None:
         load_body_model()  # the arrays below are taken from this one
         print(f"doctor: body model cache made in {time.perf_counter() - start:.0f} s",
               file=sys.stderr)
+    compiled = compile_sources()
+    if compiled:
+        print(f"doctor: compiled {compiled} of the toolkit's modules to bytecode", file=sys.stderr)
     start = time.perf_counter()
     if ensure_arrays_cache():
         print(f"doctor: the body model's arrays made in {time.perf_counter() - start:.1f} s "

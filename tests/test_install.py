@@ -41,3 +41,12 @@ def test_wheel_installs_models_and_fitting_inside_avatar(tmp_path):
                           f"import sys; sys.path.insert(0, {str(site)!r}); {PROBE}"],
                          cwd=tmp_path, capture_output=True, text=True, env=env, check=True)
     assert out.stdout.split()[1] == str(site / "avatar" / "fitting" / "body.py")
+
+
+def test_doctor_writes_the_toolkits_bytecode_once():
+    from avatar.doctor import compile_sources
+
+    compile_sources()
+    assert compile_sources() == 0  # nothing missing or stale the second time
+    for folder in (ROOT / "avatar" / "stages", ROOT / "fitting", ROOT / "models"):
+        assert list((folder / "__pycache__").glob("*.pyc")), folder
