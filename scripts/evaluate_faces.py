@@ -289,6 +289,19 @@ def _mean_neutral(head, model):
     return out.vertices[0].numpy().astype(np.float64), model.body.faces
 
 
+#: The random stream of a head's degradations (``--degrade``), beside its seed.
+DEGRADE_STREAM = 7
+
+
+def _face_box(landmarks_2d: np.ndarray) -> tuple[float, float, float, float]:
+    """(u0, v0, u1, v1) pixels of the face from the 7 NoW landmarks (eye corners, nose tip,
+    mouth corners): their box grown to the brow above and the chin below."""
+    lo, hi = np.asarray(landmarks_2d, np.float64).min(axis=0), \
+        np.asarray(landmarks_2d, np.float64).max(axis=0)
+    span = max(hi[0] - lo[0], 1.0)
+    return (lo[0] - 0.35 * span, lo[1] - 0.9 * span, hi[0] + 0.35 * span, hi[1] + 0.55 * span)
+
+
 def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, dict]:
     """One synthetic head: (result, files to save with --save-data)."""
     from avatar.synth.heads import head_mesh, render_head, sample_head
@@ -297,6 +310,12 @@ def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, d
     spec = sample_head(seed)
     head = head_mesh(spec, model, levels=args.levels)
     sample = render_head(head, seed, size=args.size, camera=args.camera, crop=args.crop)
+    rgb, degraded = sample.rgb, ()
+    if args.degrade:
+        from avatar.synth.degrade import degrade
+
+        rgb, degraded = degrade(sample.rgb, np.random.default_rng([seed, DEGRADE_STREAM]),
+                                face_box=_face_box(sample.landmarks_2d))
     gen = time.perf_counter() - t0
     scan_v, scan_f = head.scan(detail=True, hair=args.scan_hair)
     points = _scan_points(scan_v, args.scan_points, seed)
@@ -308,12 +327,12 @@ def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, d
               "detail_mm": {"pores": spec.pores * 1e3, "wrinkles": spec.wrinkles * 1e3,
                             "max_abs": float(np.abs(head.displacement).max() * 1e3)},
               "landmarks_visible": int(sample.landmarks_visible.sum()),
-              "generate_seconds": gen, "methods": {}}
+              "degraded": list(degraded), "generate_seconds": gen, "methods": {}}
     import itertools
 
     for name, pv, pf, lm, info in itertools.chain(
-            _predictions(sample.rgb, config, methods, lm_body),
-            _face_predictions(sample.rgb, config, methods, lm_body)):
+            _predictions(rgb, config, methods, lm_body),
+            _face_predictions(rgb, config, methods, lm_body)):
         if pv is not None:
             t = time.perf_counter()
             info.update(score(pv, pf, lm, points, gt_lm, args.crop_radius),
@@ -333,7 +352,7 @@ def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, d
         result["methods"][name] = dict(score(pv, pf, pv[lm], points, gt_lm, args.crop_radius),
                                        score_seconds=time.perf_counter() - t)
     result["seconds"] = time.perf_counter() - t0
-    files = {"image": sample.rgb, "scan": (scan_v, scan_f), "landmarks": gt_lm}
+    files = {"image": rgb, "scan": (scan_v, scan_f), "landmarks": gt_lm}
     return result, files
 
 
@@ -681,6 +700,10 @@ def main(argv=None) -> int:
                         help=f"comma-separated, of {', '.join(METHODS)}")
     parser.add_argument("--levels", type=int, default=2, help="subdivisions of the GT head")
     parser.add_argument("--size", type=int, default=224)
+    parser.add_argument("--degrade", action="store_true",
+                        help="synthetic heads: add what real photos have (hands, phones, "
+                             "glasses, harsh light, low resolution, strong JPEG; "
+                             "avatar.synth.degrade) to each photo, seeded by the head")
     parser.add_argument("--camera", choices=("ortho", "persp"), default=None,
                         help="default: drawn per head")
     parser.add_argument("--crop", type=float, default=None,
@@ -827,7 +850,8 @@ def main(argv=None) -> int:
         "command": "python scripts/evaluate_faces.py " + " ".join(
             sys.argv[1:] if argv is None else argv),
         "scan": scan_text,
-        "levels": args.levels, "size": args.size, "camera": args.camera or "drawn",
+        "levels": args.levels, "size": args.size, "degrade": bool(args.degrade),
+        "camera": args.camera or "drawn",
         "crop": args.crop or "drawn in [1.2, 1.8]", "crop_radius_m": args.crop_radius,
         "scan_points": args.scan_points, "seed": args.seed, "now_crop": args.now_crop,
     }

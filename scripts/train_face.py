@@ -5,7 +5,9 @@ Three steps, each reproducible from its seeds:
     # 1. training crops and targets: avatar.synth.heads heads, rendered, cropped as at run time
     python scripts/train_face.py prepare --out data/face_train --heads 1600 --seed 200000
     python scripts/train_face.py prepare --out data/face_val --heads 50 --seed 300000 --crops 1
-    # 2. training (time-boxed; one torch thread)
+    # 2. training (time-boxed; one torch thread); --degrade 0.4: that share of the crops
+    #    gets hands, phones, glasses, harsh light, low resolution or strong JPEG
+    #    (avatar.synth.degrade), drawn from the training seed
     python scripts/train_face.py train --data data/face_train --val data/face_val \
         --minutes 30 --out runs/face
     # 3. ONNX export + registry entry (models/weights/, models/registry.json)
@@ -361,11 +363,21 @@ def _fit_mask() -> np.ndarray:
     return mask
 
 
-def to_tensors(data: dict, idx) -> tuple:
-    """(image (B, 3, S, S) float32 in [0, 1], targets: field -> tensor) of samples ``idx``."""
+def to_tensors(data: dict, idx, rng=None, degrade: float = 0.0) -> tuple:
+    """(image (B, 3, S, S) float32 in [0, 1], targets: field -> tensor) of samples ``idx``;
+    with ``degrade`` > 0, that share of the crops (drawn from ``rng``) gets what real photos
+    have (:func:`avatar.synth.degrade.degrade`: hands, phones, glasses, harsh light, low
+    resolution, strong JPEG)."""
     import torch
 
-    image = torch.from_numpy(data["image"][idx]).permute(0, 3, 1, 2).float() / 255.0
+    crops = data["image"][idx]
+    if degrade > 0:
+        from avatar.synth.degrade import degrade as degraded
+
+        crops = np.array(crops)
+        for i in np.flatnonzero(rng.random(len(crops)) < degrade):
+            crops[i] = degraded(crops[i], rng)[0]
+    image = torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255.0
     target = {k: torch.from_numpy(np.asarray(data[k][idx], np.float32)) for k in FIELDS}
     return image, target
 
@@ -477,7 +489,7 @@ def train(args) -> int:
         for group in opt.param_groups:
             group["lr"] = lr
         idx = rng.choice(n, args.batch, replace=False)
-        image, target = to_tensors(data, idx)
+        image, target = to_tensors(data, idx, rng, args.degrade)
         # Photometric jitter: exposure, white balance, gamma (the light target is not changed
         # for it: a small, deliberate inconsistency against over-trusting the light).
         gain = torch.from_numpy(rng.uniform(0.8, 1.2, (args.batch, 1, 1, 1)) *
@@ -517,7 +529,8 @@ def train(args) -> int:
             "data_meta": _data_meta(args.data), "val": str(args.val),
             "val_meta": _data_meta(args.val) if args.val else None, "seed": args.seed,
             "batch": args.batch, "lr": args.lr, "minutes": args.minutes,
-            "threads": args.threads, "identity": args.identity, "final": final, "log": log}
+            "threads": args.threads, "identity": args.identity, "degrade": args.degrade,
+            "final": final, "log": log}
     (out / "train.json").write_text(json.dumps(meta, indent=2))
     print(json.dumps(final, indent=2), flush=True)
     return 0
@@ -619,6 +632,9 @@ def main() -> int:
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--identity", type=int, default=IDENTITY_COMPONENTS)
     t.add_argument("--val-every", type=int, default=500)
+    t.add_argument("--degrade", type=float, default=0.0,
+                   help="share of training crops degraded as real photos are "
+                        "(avatar.synth.degrade)")
     e = sub.add_parser("export", help="ONNX export and registry entry")
     e.add_argument("--run", required=True)
     e.add_argument("--name", default="face_regressor")
