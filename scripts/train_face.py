@@ -595,13 +595,15 @@ def export(args) -> int:
                           "outputs": list(FIELDS)},
         "training": {k: meta[k] for k in ("parameters", "seed", "batch", "lr", "minutes",
                                           "threads", "data_meta", "val_meta")}
-                    | {"steps": meta["final"]["steps"], "seconds": meta["final"]["seconds"]},
+                    | {"degrade": meta.get("degrade", 0.0), "steps": meta["final"]["steps"],
+                       "seconds": meta["final"]["seconds"]},
         "metrics": {"val": meta["final"].get("val"),
                     "train_subset": meta["final"]["train_subset"],
                     "onnx_latency": latency},
         "command": "python scripts/train_face.py train " + " ".join(
             f"--{k} {meta[k]}" for k in ("data", "val", "minutes", "batch", "lr", "seed",
-                                         "threads", "identity")),
+                                         "threads", "identity"))
+        + f" --degrade {meta.get('degrade', 0.0)}",
     }
     reg_path.write_text(json.dumps(registry, indent=2) + "\n")
     print(json.dumps(registry[args.name]["metrics"], indent=2))
