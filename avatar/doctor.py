@@ -81,7 +81,7 @@ def compile_sources() -> int:
 
     An editable install has none until a first import writes it, and with
     ``PYTHONDONTWRITEBYTECODE`` set none is ever written: every build would then compile its
-    ~50 modules again, ~0.15 s of each fresh build.
+    ~80 modules again, ~0.15 s of each fresh build.
     """
     import compileall
     import contextlib

@@ -296,8 +296,8 @@ DEGRADE_STREAM = 7
 def _face_box(landmarks_2d: np.ndarray) -> tuple[float, float, float, float]:
     """(u0, v0, u1, v1) pixels of the face from the 7 NoW landmarks (eye corners, nose tip,
     mouth corners): their box grown to the brow above and the chin below."""
-    lo, hi = np.asarray(landmarks_2d, np.float64).min(axis=0), \
-        np.asarray(landmarks_2d, np.float64).max(axis=0)
+    points = np.asarray(landmarks_2d, np.float64)
+    lo, hi = points.min(axis=0), points.max(axis=0)
     span = max(hi[0] - lo[0], 1.0)
     return (lo[0] - 0.35 * span, lo[1] - 0.9 * span, hi[0] + 0.35 * span, hi[1] + 0.55 * span)
 

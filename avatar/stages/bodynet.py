@@ -601,7 +601,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                              f"per body vertex, ({len(body_vertices)},), was expected")
         tree = reach.tree if reach is not None else cKDTree(np.asarray(body_vertices,
                                                                         np.float64))
-        offsets = (tree, clothing_offsets, clothing_offsets.max(), clothing_offsets.min())
+        offsets = (tree, clothing_offsets)
+        offsets_hi, offsets_lo = clothing_offsets.max(), clothing_offsets.min()
     seconds["body_field"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -646,8 +647,8 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             nearest = None
             if offsets is not None:
                 within = np.float32(config.offsets_pull_within_m)
-                beyond = (sdf - offsets[2] >= within)
-                decides = ~(beyond | (sdf - offsets[3] <= -within))
+                beyond = sdf - offsets_hi >= within
+                decides = ~(beyond | (sdf - offsets_lo <= -within))
                 decides[ask_reach] = True
                 nearest = np.full(len(qa), -1, np.int64)
                 nearest[decides] = offsets[0].query(wa[decides], workers=-1)[1]

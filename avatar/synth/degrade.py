@@ -58,12 +58,13 @@ def degrade(image: np.ndarray, rng: np.random.Generator, config: Degradation = D
         face_box = (0.15 * w, 0.15 * h, 0.85 * w, 0.85 * h)
     u0, v0, u1, v1 = (float(x) for x in face_box)
     fw, fh = max(u1 - u0, 1.0), max(v1 - v0, 1.0)
+    cu, cv = 0.5 * (u0 + u1), 0.5 * (v0 + v1)  # the face's centre
     applied = []
     draws = {kind: rng.random() < getattr(config, kind) for kind in KINDS}
     if draws["shadow"]:  # a hard light from one side: the other side darker, a soft edge
         angle = rng.uniform(0, 2 * np.pi)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        along = ((xx - 0.5 * (u0 + u1)) * np.cos(angle) + (yy - 0.5 * (v0 + v1)) * np.sin(angle))
+        along = (xx - cu) * np.cos(angle) + (yy - cv) * np.sin(angle)
         edge = rng.uniform(0.02, 0.12) * fw
         t = 1.0 / (1.0 + np.exp(-along / edge))
         dark = rng.uniform(0.25, 0.6)
@@ -77,11 +78,11 @@ def degrade(image: np.ndarray, rng: np.random.Generator, config: Degradation = D
         colour = tuple(int(c) for c in rng.integers(0, 90, 3))
         thick = max(1, int(round(rng.uniform(0.01, 0.03) * fw)))
         for side in (-1, 1):
-            cx = 0.5 * (u0 + u1) + side * rng.uniform(0.2, 0.25) * fw
+            cx = cu + side * rng.uniform(0.2, 0.25) * fw
             cv2.ellipse(img, (int(cx), int(cy)), (int(rx), int(ry)), 0, 0, 360, colour, thick,
                         cv2.LINE_AA)
-        cv2.line(img, (int(0.5 * (u0 + u1) - 0.07 * fw), int(cy)),
-                 (int(0.5 * (u0 + u1) + 0.07 * fw), int(cy)), colour, thick, cv2.LINE_AA)
+        cv2.line(img, (int(cu - 0.07 * fw), int(cy)), (int(cu + 0.07 * fw), int(cy)), colour,
+                 thick, cv2.LINE_AA)
         applied.append("glasses")
     if draws["occluder"]:  # a hand (skin-coloured blob) or a phone (dark rectangle) at an edge
         side = int(rng.integers(4))
