@@ -207,6 +207,13 @@ class FaceConfig:
         "jawOpen", "mouthSmileLeft", "mouthSmileRight", "eyeBlinkLeft", "eyeBlinkRight",
         "browInnerUp", "mouthPucker", "mouthFunnel")  #: facial actions exported as glTF morph targets
     blend_width: float = 0.025  #: metres over which the fused face blends into the body
+    #: the landmark fit takes the body fit's camera scale, so that the face's size is its
+    #: identity's. Off: the fit estimates the face's own scale and the head is placed scaled
+    #: by its ratio to the body's (the report's ``face.scale_to_body``; 0.79-0.98 on the
+    #: real photos). A close-up's body camera is off by 10% or more (median ratio 1.10 on
+    #: synthetic heads), and the identity bent to that size raised the fused avatar's NoW-style
+    #: error from 1.02 to 1.10 mm (benchmarks/faces/scale)
+    share_scale: bool = False
 
 
 @dataclass(frozen=True)

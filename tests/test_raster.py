@@ -70,3 +70,19 @@ def test_depth_buffer_keeps_nearest():
     for depth in ([1, 1, 1, 5, 5, 5], [5, 5, 5, 1, 1, 1]):
         buf = depth_buffer(tri, np.array(depth, float), np.array([[0, 1, 2], [3, 4, 5]]), 12, 12)
         assert buf[2, 2] == 5 and np.isinf(buf[11, 11])
+
+
+def test_depth_buffer_is_exact_where_triangles_cross():
+    """A tilted triangle passes behind a flat one over part of it and in front over the rest:
+    each pixel centre keeps the nearer of the two depths there, not the triangle that a
+    painter's order by mean depth draws last (the flat one, mean depth 0.5 against the tilted
+    one's 0.4, everywhere)."""
+    flat = [[-1, -1], [40, -1], [-1, 40]]
+    tilted = [[-1, -1], [40, -1], [-1, 40]]
+    xy = np.array(flat + tilted, float)
+    # depth 0.5 on the flat one; 0 -> 1.2 from left to right on the tilted one (x = -1 .. 40)
+    tilt = lambda x: 1.2 * (x + 1.0) / 41.0  # noqa: E731
+    depth = np.array([0.5, 0.5, 0.5, tilt(-1), tilt(40), tilt(-1)])
+    buf = depth_buffer(xy, depth, np.array([[0, 1, 2], [3, 4, 5]]), 40, 16)
+    x = np.arange(34) + 0.5  # row 3's centres inside both triangles (x + y < 39)
+    np.testing.assert_allclose(buf[3, :34], np.maximum(0.5, tilt(x)), atol=1e-12)

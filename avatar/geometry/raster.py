@@ -1,12 +1,13 @@
 """Triangle rasterisation, in two kinds with different contracts.
 
-* :func:`face_id_buffer` / :func:`rasterize` / :func:`depth_buffer`: a scan converter (OpenCV
-  polygon filling, 1/16 pixel precision, painter's order): every pixel a triangle touches is
-  claimed, edges by either neighbour. For texture baking and visibility, where coverage
-  without gaps matters more than exactness.
-* :func:`pixel_raster` / :func:`covered_pixels`: exact pixel-centre sampling with a depth
-  test, independent of drawing order. For metrics (normal maps) and maps whose texels must
-  sit exactly on the surface (face detail).
+* :func:`face_id_buffer` / :func:`rasterize`: a scan converter (OpenCV polygon filling, 1/16
+  pixel precision, painter's order): every pixel a triangle touches is claimed, edges by
+  either neighbour. For texture layouts and masks, where coverage without gaps matters more
+  than exactness.
+* :func:`pixel_raster` / :func:`covered_pixels` / :func:`depth_buffer`: exact pixel-centre
+  sampling with a depth test, independent of drawing order. For metrics (normal maps),
+  visibility (the texture's depth test) and maps whose texels must sit exactly on the
+  surface (face detail).
 
 Pixel (x, y) covers [x, x+1) x [y, y+1); its centre is (x + 0.5, y + 0.5).
 """
@@ -63,18 +64,23 @@ def rasterize(triangles: np.ndarray, width: int, height: int, order: np.ndarray 
 
 def depth_buffer(vertices_px: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int,
                  height: int) -> np.ndarray:
-    """Depth of the nearest surface per pixel (larger depth = nearer the camera).
+    """Depth of the nearest surface at each pixel centre (larger depth = nearer the camera).
+
+    Exact (:func:`pixel_raster`): the depth is interpolated at the pixel centre and the nearest
+    triangle there wins, whatever the triangles' drawing order (a painter's order by each
+    triangle's mean depth puts a long triangle in front of a shorter one it passes behind).
 
     Args:
         vertices_px: (V, 2) pixel positions. depth: (V,). faces: (F, 3).
 
     Returns:
-        (height, width) float64, -inf where nothing is drawn.
+        (height, width) float64, -inf where no triangle covers the pixel centre.
     """
-    order = np.argsort(depth[faces].mean(axis=1))  # far first: nearer faces overwrite
-    pixel, face, bary = rasterize(vertices_px[faces], width, height, order)
+    depth = np.asarray(depth, np.float64)
+    face, bary = pixel_raster(vertices_px, faces, width, height, depth=-depth)
     buf = np.full(width * height, -np.inf)
-    buf[pixel] = (depth[faces[face]] * bary).sum(axis=1)
+    hit = np.flatnonzero(face >= 0)
+    buf[hit] = (depth[np.asarray(faces)[face[hit]]] * bary[hit]).sum(axis=1)
     return buf.reshape(height, width)
 
 
@@ -113,6 +119,12 @@ def pixel_raster(xy: np.ndarray, faces: np.ndarray, width: int, height: int,
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     den = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
     count = np.where(np.abs(den) > 1e-12, nx * ny, 0)
+    # Per face, the barycentric coordinates b1, b2 as linear functions of q = centre - a:
+    # b1 = (qx e2y - e2x qy) / den, b2 = (e1x qy - qx e1y) / den.
+    inv = np.where(count > 0, 1.0 / np.where(den == 0, 1.0, den), 0.0)
+    c1 = np.stack((e2[:, 1] * inv, -e2[:, 0] * inv), axis=1)
+    c2 = np.stack((-e1[:, 1] * inv, e1[:, 0] * inv), axis=1)
+    fz = depth[faces]
     best = np.full(width * height, np.inf)
     face_buf = np.full(width * height, -1, np.int64)
     bary_buf = np.zeros((width * height, 3))
@@ -127,29 +139,33 @@ def pixel_raster(xy: np.ndarray, faces: np.ndarray, width: int, height: int,
         f_rep = np.repeat(fi, c)
         offs = np.repeat(np.cumsum(c) - c, c)
         local = np.arange(len(f_rep)) - offs
-        px = x0[f_rep] + local % nx[f_rep]
-        py = y0[f_rep] + local // nx[f_rep]
+        nxr = nx[f_rep]
+        py_off = local // nxr
+        px = x0[f_rep] + (local - py_off * nxr)
+        py = y0[f_rep] + py_off
         a = tri[f_rep, 0]
         qx, qy = px + 0.5 - a[:, 0], py + 0.5 - a[:, 1]
-        d = den[f_rep]
-        b1 = (qx * e2[f_rep, 1] - e2[f_rep, 0] * qy) / d
-        b2 = (e1[f_rep, 0] * qy - qx * e1[f_rep, 1]) / d
+        b1 = qx * c1[f_rep, 0] + qy * c1[f_rep, 1]
+        b2 = qx * c2[f_rep, 0] + qy * c2[f_rep, 1]
         b0 = 1.0 - b1 - b2
         eps = -1e-9
         inside = (b0 >= eps) & (b1 >= eps) & (b2 >= eps)
         f_rep, b0, b1, b2 = f_rep[inside], b0[inside], b1[inside], b2[inside]
         pid = (py * width + px)[inside]
-        fz = depth[faces[f_rep]]
-        z = b0 * fz[:, 0] + b1 * fz[:, 1] + b2 * fz[:, 2]
-        order = np.lexsort((z, pid))  # by pixel, then depth; stable: lower face first
-        pid, z = pid[order], z[order]
-        first = np.ones(len(pid), bool)
-        first[1:] = pid[1:] != pid[:-1]
-        sel = order[first]
-        pid, z = pid[first], z[first]
-        nearer = z < best[pid]
+        fzr = fz[f_rep]
+        z = b0 * fzr[:, 0] + b1 * fzr[:, 1] + b2 * fzr[:, 2]
+        # The nearest candidate per pixel, on a depth tie the lowest face (candidates run in
+        # face order, so an earlier chunk wins a tie with a later one below).
+        zmin = np.full(width * height, np.inf)
+        np.minimum.at(zmin, pid, z)
+        win = np.flatnonzero(z == zmin[pid])
+        fmin = np.full(width * height, np.iinfo(np.int64).max)
+        np.minimum.at(fmin, pid[win], f_rep[win])
+        sel = win[f_rep[win] == fmin[pid[win]]]
+        pid, zs = pid[sel], z[sel]
+        nearer = zs < best[pid]
         pid, sel = pid[nearer], sel[nearer]
-        best[pid] = z[nearer]
+        best[pid] = zs[nearer]
         face_buf[pid] = f_rep[sel]
         bary = np.clip(np.stack((b0[sel], b1[sel], b2[sel]), axis=1), 0.0, None)
         bary_buf[pid] = bary / bary.sum(axis=1, keepdims=True)

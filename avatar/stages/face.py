@@ -48,6 +48,8 @@ class FaceStage:
         out = {"fit": self.fit.report(), "crop_inside": round(self.crop_inside, 3),
                "regressor": self.start_params is not None, "detail": self.detail is not None,
                "morph_targets": list(self.placed.morph_names),
+               "scale_to_body": round(float(np.cbrt(np.linalg.det(
+                   self.placed.transform[:3, :3]))), 4),
                "seconds": {k: round(v, 4) for k, v in self.seconds.items()}}
         if self.notes:
             out["notes"] = dict(self.notes)
@@ -75,7 +77,8 @@ def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.nda
     Args:
         rgb: (H, W, 3) uint8 the processed photo.
         landmarks: (478, 3) MediaPipe face-mesh landmarks in its pixels.
-        camera: the build's :class:`avatar.fitting.body.Camera` (its scale is shared).
+        camera: the build's :class:`avatar.fitting.body.Camera` (its scale is shared with
+            the face fit when ``config.share_scale``; the face is placed through it).
         head_origin: (3,) world metres, the fitted body's head joint.
         config: :class:`~avatar.config.FaceConfig`.
         detail: run the detail step: the plan's decision (it checked the configuration, the
@@ -113,7 +116,8 @@ def run_face(rgb: np.ndarray, landmarks: np.ndarray, camera, head_origin: np.nda
 
         start = crop.to_photo(load_face_regressor(config.regressor).predict(crop))
         done("regressor")
-    fit = fit_face(model, landmarks, start, config, scale=camera.scale)
+    fit = fit_face(model, landmarks, start, config,
+                   scale=camera.scale if config.share_scale else None)
     done("fit")
     surface = None
     if detail:
