@@ -103,19 +103,25 @@ def test_body_field_of_a_sphere():
     assert (np.einsum("ij,ij->i", normal[near], d[near]) > 0.99).all()
 
 
-def test_body_field_columns_read_what_the_full_grid_holds():
+def test_body_field_on_demand_reads_what_the_full_grid_holds():
     v, f = _icosphere(0.3, subdivisions=4)
-    full = BodyField(v, f, spacing=0.02)
-    # Queries only in a thin strip x in [0.05, 0.08]: its columns, grown, are computed.
-    strip = lambda xy: (xy[:, 0] >= 0.05 - 0.01) & (xy[:, 0] <= 0.08 + 0.01)  # noqa: E731
-    part = BodyField(v, f, spacing=0.02, columns=strip)
-    assert part.computed < 0.6 and np.isnan(part.sdf).any()
+    full = BodyField(v, f, spacing=0.02, eager=True)
+    assert full.computed == 1.0
+    part = BodyField(v, f, spacing=0.02)
+    assert part.computed == 0.0
     rng = np.random.default_rng(2)
+    # Queries only in a thin strip x in [0.05, 0.08], then beyond the grid (its sides).
     q = np.column_stack((rng.uniform(0.05, 0.08, 400), rng.uniform(-0.5, 0.5, 400),
                          rng.uniform(-0.5, 0.5, 400)))
     beyond = np.column_stack((np.full(50, 0.06), rng.uniform(0.45, 0.9, 50),
-                              rng.uniform(-0.3, 0.3, 50)))  # beyond the grid: its sides
+                              rng.uniform(-0.3, 0.3, 50)))
     for points in (q, beyond):
+        for a, b in zip(full.query(points), part.query(points)):
+            np.testing.assert_array_equal(a, b)
+    assert 0.0 < part.computed < 0.6 and np.isnan(part.sdf).any()
+    # A later query anywhere computes what it needs, and earlier answers stay as they were.
+    anywhere = rng.uniform(-0.45, 0.45, (300, 3))
+    for points in (anywhere, q):
         for a, b in zip(full.query(points), part.query(points)):
             np.testing.assert_array_equal(a, b)
 

@@ -32,9 +32,8 @@ from avatar.registry import available, checked_file, entry, onnx_session
 SDF_RANGE_M = 0.15
 #: Body-SDF grid spacing, metres.
 SDF_SPACING_M = 0.015
-#: Grid cells around a query that :class:`BodyField` reads: the trilinear cell's corners and
-#: their neighbours for the gradient.
-STENCIL_CELLS = 2
+#: Nodes a side of the blocks in which :class:`BodyField` computes its grid on demand.
+BLOCK_NODES = 4
 #: Margin of the extraction volume (and of training's uniform points) around the body's depth,
 #: metres.
 DEPTH_MARGIN_M = 0.3
@@ -127,59 +126,78 @@ class Normaliser:
 class BodyField:
     """Signed distance and outward normal of the fitted body, from a grid.
 
-    The distance (libigl, fast winding-number sign) is sampled once on a regular grid of
+    The distance (libigl, fast winding-number sign) is sampled on a regular grid of
     ``spacing`` metres around the body and read back trilinearly; the normal is the
     normalised gradient of that grid. Outside the grid the distance grows with the distance
-    to the grid's box. One grid costs ~0.5 s for an adult; a query ~0.3 µs.
-
-    With ``columns``, only the grid's columns along the view (world z) that queries can reach
-    are computed: those whose (x, y) node ``columns`` accepts, grown by :data:`STENCIL_CELLS`
-    cells (a query reads the nodes of its cell and their neighbours, the gradient's
-    differences: all within two cells of its nearest node), and the columns along the grid's
-    sides (where queries beyond the grid are read). A query whose nearest node ``columns``
-    accepts reads exactly what the full grid holds; the other columns hold NaN, so that a read
-    of them shows.
+    to the grid's box. A query ~0.3 us; the grid's nodes ~3-9 us each, so they are computed on
+    demand: in blocks of :data:`BLOCK_NODES` nodes a side, each the first time a query reads
+    it (the query's cell corners and their neighbours, the gradient's differences). Every
+    read is what a grid computed everywhere holds, and the nodes no query comes near (the
+    air round the body beyond the octree's band, and beyond the silhouette) are never
+    computed.
 
     Args:
         vertices: (V, 3) world metres; faces: (F, 3) int (a closed surface).
         spacing: grid spacing, metres; margin: grid padding around the body, metres.
-        columns: None (every column), or a function of (N, 2) world x, y (metres) of grid
-            nodes -> (N,) bool: True where a query may have that node as its nearest.
+        eager: compute every node now (training, which queries everywhere).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, spacing: float = SDF_SPACING_M,
-                 margin: float = 0.1, columns=None):
-        import igl
-
-        v = np.ascontiguousarray(vertices, np.float64)
-        f = np.ascontiguousarray(faces, np.int64)
-        self.lo = v.min(axis=0) - margin
-        hi = v.max(axis=0) + margin
+                 margin: float = 0.1, eager: bool = False):
+        self.vertices = np.ascontiguousarray(vertices, np.float64)
+        self.faces = np.ascontiguousarray(faces, np.int64)
+        self.lo = self.vertices.min(axis=0) - margin
+        hi = self.vertices.max(axis=0) + margin
         self.spacing = float(spacing)
         self.shape = tuple(int(np.ceil((hi[i] - self.lo[i]) / spacing)) + 1 for i in range(3))
-        axes = [self.lo[i] + spacing * np.arange(self.shape[i]) for i in range(3)]
-        if columns is None:
-            keep = np.ones(self.shape[:2], bool)
-        else:
-            xy = np.stack(np.meshgrid(axes[0], axes[1], indexing="ij"), axis=-1).reshape(-1, 2)
-            keep = np.asarray(columns(xy), bool).reshape(self.shape[:2])
-            grow = 2 * STENCIL_CELLS + 1
-            keep = cv2.dilate(keep.astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
-            side = STENCIL_CELLS + 1
-            keep[:side], keep[-side:], keep[:, :side], keep[:, -side:] = True, True, True, True
-        ix, iy = np.nonzero(keep)
-        grid = np.empty((len(ix), self.shape[2], 3))
-        grid[..., 0] = axes[0][ix, None]
-        grid[..., 1] = axes[1][iy, None]
-        grid[..., 2] = axes[2][None, :]
-        sdf = np.full(self.shape, np.nan, np.float32)
-        if len(ix):
-            sd = igl.signed_distance(grid.reshape(-1, 3), v, f,
-                                     igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
-            sdf[ix, iy] = np.asarray(sd, np.float32).reshape(len(ix), self.shape[2])
-        self.sdf = sdf
-        self.computed = float(keep.mean())  #: the share of the grid's columns computed
-        self.grad = np.stack(np.gradient(self.sdf, spacing), axis=-1).astype(np.float32)
+        self.sdf = np.full(self.shape, np.nan, np.float32)  #: NaN where not yet computed
+        self._grad = None
+        self._done = np.zeros(tuple(-(-n // BLOCK_NODES) for n in self.shape), bool)
+        if eager:
+            self._compute(np.argwhere(~self._done))
+
+    @property
+    def computed(self) -> float:
+        """The share of the grid's nodes computed so far."""
+        return float(np.isfinite(self.sdf).mean())
+
+    @property
+    def grad(self) -> np.ndarray:
+        """(X, Y, Z, 3) float32 the distance's gradient on the grid (NaN beside uncomputed
+        nodes)."""
+        if self._grad is None:
+            self._grad = np.stack(np.gradient(self.sdf, self.spacing), axis=-1).astype(
+                np.float32)
+        return self._grad
+
+    def _compute(self, blocks: np.ndarray) -> None:
+        """Compute the nodes of ``blocks`` (M, 3) block indices, in one libigl call."""
+        import igl
+
+        b = BLOCK_NODES
+        inner = np.stack(np.meshgrid(*[np.arange(b)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        nodes = (blocks[:, None, :] * b + inner[None]).reshape(-1, 3)
+        nodes = nodes[(nodes < np.array(self.shape)).all(axis=1)]
+        points = self.lo + self.spacing * nodes
+        sd = igl.signed_distance(points, self.vertices, self.faces,
+                                 igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
+        self.sdf[nodes[:, 0], nodes[:, 1], nodes[:, 2]] = np.asarray(sd, np.float32)
+        self._done[blocks[:, 0], blocks[:, 1], blocks[:, 2]] = True
+        self._grad = None
+
+    def _ensure(self, corner: np.ndarray) -> None:
+        """Compute the blocks that trilinear reads of cells ``corner`` (N, 3) node indices
+        need: the nodes ``corner - 1 .. corner + 2`` on each axis."""
+        upper = np.array(self.shape) - 1
+        lo = np.clip(corner - 1, 0, upper) // BLOCK_NODES
+        hi = np.clip(corner + 2, 0, upper) // BLOCK_NODES
+        need = np.zeros_like(self._done)
+        for pick in range(8):  # a read spans at most two blocks on each axis
+            c = np.where([(pick >> k) & 1 for k in range(3)], hi, lo)
+            need[c[:, 0], c[:, 1], c[:, 2]] = True
+        new = np.argwhere(need & ~self._done)
+        if len(new):
+            self._compute(new)
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) world metres -> signed distance (N,) metres (> 0 outside), normal (N, 3)."""
@@ -188,6 +206,7 @@ class BodyField:
         c = np.clip(p, 0, upper)
         outside = np.linalg.norm((p - c) * self.spacing, axis=1)
         i0 = np.minimum(np.floor(c).astype(np.int64), upper - 1)
+        self._ensure(i0)
         t = (c - i0).astype(np.float32)
         sdf = np.zeros(len(p), np.float32)
         grad = np.zeros((len(p), 3), np.float32)
@@ -475,7 +494,9 @@ class BodySurface:
             when decimation could not keep the full-resolution surface clean); voxel_m: its
             spacing, metres.
         simplified: whether the surface was decimated to the face budget.
-        seconds: wall time per step (encode, body_field, grid, surface, simplify).
+        seconds: wall time per step (encode, body_field, grid, surface, simplify); the body
+            field's nodes are computed as the grid's queries reach them, in ``grid``.
+        body_field_computed: the share of the body field's grid nodes that were computed.
         pinches: :func:`~avatar.geometry.topology.vertex_manifold`'s report (vertices split,
             faces of loose pieces dropped).
         normal_maps: (6, S/2, S/2) float32, the predicted front (0-2) and back (3-5) world
@@ -494,9 +515,11 @@ class BodySurface:
     seconds: dict = field(default_factory=dict)
     normal_maps: np.ndarray | None = None
     pinches: dict = field(default_factory=dict)
+    body_field_computed: float = 1.0
 
     def report(self) -> dict:
         return {"queries": self.queries, "pinches": self.pinches,
+                "body_field_computed": round(self.body_field_computed, 4),
                 "beyond_reach": self.beyond_reach, "grid_points": self.grid_points,
                 "query_fraction": self.queries / max(self.grid_points, 1),
                 "levels": list(self.levels), "resolution": self.resolution,
@@ -574,20 +597,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
             ask = ask & in_crop & region[px[:, 1], px[:, 0]]
         return inside, ask
 
-    columns = None
-    if config.skip_outside_mask:
-        # The body field's columns that a query may have nearest: the asked points' region
-        # grown by half a field cell (and a pixel of rounding), and all beyond the photo
-        # shrunk by as much (the queries beyond the photo read the field).
-        half_px = int(math.ceil(0.5 * SDF_SPACING_M * norm.scale * s / (2.0 * f.half))) + 1
-        k = 2 * half_px + 1
-        reach = cv2.dilate(crop_mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        pad = half_px * 2.0 / s * f.half  # photo pixels
-
-        def columns(xy: np.ndarray) -> np.ndarray:
-            q = norm.to_crop(np.column_stack((xy, np.zeros(len(xy)))))
-            return who_asks(q, reach)[1] | ~in_photo(q, pad)
-    field_ = BodyField(body_vertices, body_faces, columns=columns)
+    field_ = BodyField(body_vertices, body_faces)
     reach = None
     if limb_groups is not None and config.garment_reach:
         reach = GarmentReach(body_vertices, limb_groups)
@@ -722,6 +732,7 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
                        levels=grid.levels, resolution=int(round(2.0 / step)),
                        voxel_m=float(voxel),
                        simplified=simplified, seconds=seconds, pinches=pinches,
+                       body_field_computed=field_.computed,
                        normal_maps=image[10:16, ::2, ::2] if len(image) == 16 else None)
 
 
