@@ -144,3 +144,25 @@ def test_crop_round_trip(fm):
     assert (pts > 0).all() and (pts < crop.image.shape[0]).all()  # the face is in its crop
     assert crop.inside == 1.0
     assert dataclasses.replace(p, scale=float("inf")).is_finite() is False
+
+
+def test_own_scale_keeps_the_identity_a_wrong_camera_would_bend(fm):
+    """A face the body camera sizes 12% wrong: fitted with its own scale it is the face it
+    is; held to the camera's scale the identity bends to the wrong size."""
+    truth = _params(fm)
+    lm = _landmarks(fm, truth)
+    cfg = FaceConfig(w_identity=0.01, w_expression=0.01, iterations=400)
+    own = fit_face(fm, lm, None, cfg)
+    held = fit_face(fm, lm, None, cfg, scale=truth.scale * 1.12)
+    assert abs(own.params.scale / truth.scale - 1.0) < 0.02
+
+    def shape_mm(p):  # head-frame vertex error, each head centred and scaled to its size
+        def unit(v):
+            v = v - v.mean(axis=0)
+            return v / np.linalg.norm(v, axis=1).mean()
+        head = lambda q: fm.vertices(q.identity[None], q.expression[None], q.jaw[None],  # noqa: E731
+                                     q.eyes[None])[0, :fm.num_head_vertices].astype(np.float64)
+        size = np.linalg.norm(head(truth) - head(truth).mean(axis=0), axis=1).mean()
+        return 1000 * size * np.linalg.norm(unit(head(p)) - unit(head(truth)), axis=1).mean()
+
+    assert shape_mm(own.params) < 0.7 * shape_mm(held.params)  # 1.4 against 2.6 mm

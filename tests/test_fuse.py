@@ -143,3 +143,18 @@ def test_fusion_by_closest_points_on_another_surface(fm):
     assert is_clean(fused.vertices, fused.faces)
     assert fusion.stats["region_vertices"] > 0
     np.testing.assert_allclose(fused.weights.sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_a_face_with_its_own_scale_is_placed_on_its_landmarks(fm):
+    """Fitted with another scale than the body camera's, the head is placed scaled by their
+    ratio: it projects through the camera where the fit put it in the photo."""
+    cam = Camera(scale=300.0, cx=150.0, cy=150.0, width=300, height=300)
+    for own in (300.0, 240.0, 360.0):
+        params = _face_params(fm, own)
+        placed = place_face(fm, params, cam, np.zeros(3), FaceConfig())
+        ratio = np.cbrt(np.linalg.det(placed.transform[:3, :3]))
+        assert ratio == pytest.approx(own / 300.0)
+        head = fm.vertices(params.identity[None], params.expression[None], params.jaw[None],
+                           params.eyes[None])[0, :fm.num_head_vertices]
+        np.testing.assert_allclose(cam.project(placed.vertices), params.project(head),
+                                   atol=1e-3)
