@@ -86,3 +86,39 @@ def test_depth_buffer_is_exact_where_triangles_cross():
     buf = depth_buffer(xy, depth, np.array([[0, 1, 2], [3, 4, 5]]), 40, 16)
     x = np.arange(34) + 0.5  # row 3's centres inside both triangles (x + y < 39)
     np.testing.assert_allclose(buf[3, :34], np.maximum(0.5, tilt(x)), atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pixel_raster_matches_a_naive_reference(seed):
+    """Every pixel centre against every triangle: the nearest covering face (ties: the lowest
+    index) and its barycentric coordinates, with vertices on pixel centres and edges too (where
+    a row's span of a triangle begins and ends exactly on a centre)."""
+    from avatar.geometry.raster import pixel_raster
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-4, 20, (40, 2))
+    xy[:20] = np.round(xy[:20] * 2) / 2
+    faces = rng.integers(0, 40, (60, 3))
+    depth = rng.uniform(0, 1, 40) if seed else None
+    w, h = 16, 12
+    face, bary = pixel_raster(xy, faces, w, h, depth=depth, max_candidates=64)
+    z_of = np.zeros(40) if depth is None else depth
+    for y in range(h):
+        for x in range(w):
+            p = np.array([x + 0.5, y + 0.5])
+            best, best_z = -1, np.inf
+            for i, (a, b, c) in enumerate(xy[faces]):
+                den = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])
+                if abs(den) <= 1e-12:
+                    continue
+                b1 = ((p[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (p[1] - a[1])) / den
+                b2 = ((b[0] - a[0]) * (p[1] - a[1]) - (p[0] - a[0]) * (b[1] - a[1])) / den
+                coords = np.array([1 - b1 - b2, b1, b2])
+                if (coords >= -1e-9).all():
+                    z = coords @ z_of[faces[i]]
+                    if z < best_z:
+                        best, best_z, best_c = i, z, coords
+            assert face[y * w + x] == best, (x, y)
+            if best >= 0:
+                c = np.clip(best_c, 0, None)
+                np.testing.assert_allclose(bary[y * w + x], c / c.sum(), atol=1e-9)

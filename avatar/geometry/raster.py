@@ -134,15 +134,7 @@ def pixel_raster(xy: np.ndarray, faces: np.ndarray, width: int, height: int,
     while start < len(live):
         base = cum[start - 1] if start else 0
         stop = max(int(np.searchsorted(cum, base + max_candidates, side="right")), start + 1)
-        fi = live[start:stop]
-        c = count[fi]
-        f_rep = np.repeat(fi, c)
-        offs = np.repeat(np.cumsum(c) - c, c)
-        local = np.arange(len(f_rep)) - offs
-        nxr = nx[f_rep]
-        py_off = local // nxr
-        px = x0[f_rep] + (local - py_off * nxr)
-        py = y0[f_rep] + py_off
+        f_rep, px, py = _row_spans(tri, live[start:stop], x0, y0, x1, ny)
         a = tri[f_rep, 0]
         qx, qy = px + 0.5 - a[:, 0], py + 0.5 - a[:, 1]
         b1 = qx * c1[f_rep, 0] + qy * c1[f_rep, 1]
@@ -171,6 +163,46 @@ def pixel_raster(xy: np.ndarray, faces: np.ndarray, width: int, height: int,
         bary_buf[pid] = bary / bary.sum(axis=1, keepdims=True)
         start = stop
     return face_buf, bary_buf
+
+
+#: Pixels (x) by which :func:`_row_spans` widens each row's span of a triangle: far more than
+#: the 1e-9 barycentric slack of :func:`pixel_raster`'s inside test on any triangle smaller
+#: than 10^5 pixels across, so the spans hold every centre the test accepts.
+_SPAN_SLACK_PX = 1e-3
+
+
+def _row_spans(tri: np.ndarray, fi: np.ndarray, x0, y0, x1, ny):
+    """The candidate pixel centres of triangles ``fi``: on each pixel row of a triangle's box,
+    the columns whose centres lie within the triangle's span on that row's centre line (widened
+    by :data:`_SPAN_SLACK_PX`), instead of the whole box. Returns (face, x, y) (M,) int64 each,
+    in face order."""
+    rows = ny[fi]
+    f_row = np.repeat(fi, rows)
+    y = y0[f_row] + (np.arange(len(f_row)) - np.repeat(np.cumsum(rows) - rows, rows))
+    yc = y + 0.5
+    t = tri[f_row]  # (P, 3, 2)
+    left = np.full(len(f_row), np.inf)
+    right = np.full(len(f_row), -np.inf)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        xa, ya, xb, yb = t[:, i, 0], t[:, i, 1], t[:, j, 0], t[:, j, 1]
+        dy = yb - ya
+        crosses = (np.minimum(ya, yb) - _SPAN_SLACK_PX <= yc) & \
+            (yc <= np.maximum(ya, yb) + _SPAN_SLACK_PX)
+        flat = np.abs(dy) < 1e-12
+        s = np.clip((yc - ya) / np.where(flat, 1.0, dy), 0.0, 1.0)
+        x = xa + s * (xb - xa)
+        lo_x = np.where(flat, np.minimum(xa, xb), x)
+        hi_x = np.where(flat, np.maximum(xa, xb), x)
+        left = np.where(crosses, np.minimum(left, lo_x), left)
+        right = np.where(crosses, np.maximum(right, hi_x), right)
+    ok = np.isfinite(left)
+    xs = np.maximum(np.ceil(np.where(ok, left, 0.0) - _SPAN_SLACK_PX - 0.5), x0[f_row])
+    xe = np.minimum(np.floor(np.where(ok, right, -1.0) + _SPAN_SLACK_PX - 0.5), x1[f_row])
+    width = np.where(ok, np.maximum(xe - xs + 1, 0), 0).astype(np.int64)
+    face = np.repeat(f_row, width)
+    x = np.repeat(xs.astype(np.int64), width) + (
+        np.arange(len(face)) - np.repeat(np.cumsum(width) - width, width))
+    return face, x, np.repeat(y, width)
 
 
 def covered_pixels(triangles: np.ndarray, width: int, height: int):
