@@ -214,6 +214,9 @@ class FaceConfig:
     #: synthetic heads), and the identity bent to that size raised the fused avatar's NoW-style
     #: error from 1.02 to 1.10 mm (benchmarks/faces/scale)
     share_scale: bool = False
+    #: BLAS threads of the landmark fit (its arrays are small): one makes it the same, bit for
+    #: bit, whatever threads a process was given (a Ray worker, a batch worker); None: as set
+    threads: int | None = 1
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from avatar.geometry.rotations import rodrigues_with_derivative
 from avatar.face.params import FaceParams
 from avatar.fitting.losses import gmof_and_slope
 from avatar.fitting.optim import ArrayAdam, clip_grad_norm
+from avatar.system import blas_threads
 
 #: Landmarks of the inner face (eyes, nose, mouth, brows: MediaPipe's own inner points) have a
 #: spread below this (mm); they anchor the closed-form start.
@@ -255,7 +256,8 @@ def fit_face(model: FaceModel, landmarks: np.ndarray, start: FaceParams | None =
         raise FitError(f"the face's eyes are {iod:.2f} px apart: too small to fit a face")
     if scale is not None and not (np.isfinite(scale) and scale > 0):
         raise FitError(f"the camera scale must be positive and finite, got {scale}")
-    return _fit(model, lm, start, config, scale, iod)
+    with blas_threads(config.threads):
+        return _fit(model, lm, start, config, scale, iod)
 
 
 def _fit(model, lm, start, config, scale, iod) -> FaceFit:

@@ -166,3 +166,19 @@ def test_own_scale_keeps_the_identity_a_wrong_camera_would_bend(fm):
         return 1000 * size * np.linalg.norm(unit(head(p)) - unit(head(truth)), axis=1).mean()
 
     assert shape_mm(own.params) < 0.7 * shape_mm(held.params)  # 1.4 against 2.6 mm
+
+
+def test_the_fit_is_the_same_whatever_blas_threads_the_process_has(fm):
+    """A Ray or batch worker is given other thread counts than a build on its own; the fit
+    runs with FaceConfig.threads BLAS threads, so its result is the same bit for bit."""
+    from avatar.system import blas_threads
+
+    lm = _landmarks(fm, _params(fm, seed=3))
+    fits = []
+    for n in (1, 2):
+        with blas_threads(n):
+            fits.append(fit_face(fm, lm, None, FaceConfig(iterations=40)))
+    a, b = (f.params for f in fits)
+    for name in ("identity", "expression", "rotation", "translation"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.scale == b.scale
