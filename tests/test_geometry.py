@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avatar.geometry.mesh import unique_rows
+from avatar.geometry.mesh import run_positions, unique_rows
 
 
 @pytest.mark.parametrize("columns", [2, 3])
@@ -84,3 +84,10 @@ def test_taubin_smoothing_keeps_a_sphere_and_softens_a_cube():
     before = crease_share(box.vertices, box.faces)["share"]
     after = crease_share(taubin_smooth(box.vertices, box.faces, 30), box.faces)["share"]
     assert before > 0.05 and after < 0.5 * before
+
+
+def test_run_positions_match_concatenated_ranges():
+    counts = np.array([3, 0, 1, 4, 0, 2])
+    expected = np.concatenate([np.arange(c) for c in counts])
+    np.testing.assert_array_equal(run_positions(counts), expected)
+    assert run_positions(np.zeros(0, np.int64)).shape == (0,)

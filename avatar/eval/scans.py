@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avatar.geometry.mesh import face_areas, face_components, signed_volume
+from avatar.geometry.mesh import face_areas, face_components, run_positions, signed_volume
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ def _fan(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     if len(start) == 0:
         return np.zeros((0, 3), values.dtype)
     poly = np.repeat(np.arange(len(start)), tris)
-    k = np.arange(int(tris.sum())) - np.repeat(np.cumsum(tris) - tris, tris)
+    k = run_positions(tris)
     first = start[poly]
     return np.stack((values[first], values[first + k + 1], values[first + k + 2]), axis=1)
 

@@ -79,6 +79,13 @@ def signed_volume(vertices, faces) -> float:
     return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
 
 
+def run_positions(counts: np.ndarray) -> np.ndarray:
+    """Each element's position within its run, for runs of ``counts`` (N,) non-negative ints
+    laid end to end: ``concatenate([arange(c) for c in counts])`` (sum(counts),) int64."""
+    c = np.asarray(counts, np.int64)
+    return np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+
+
 def unique_rows(rows: np.ndarray, return_inverse: bool = False, return_counts: bool = False):
     """``np.unique(rows, axis=0, ...)`` of (N, K) non-negative integers, 5-10x faster.
 

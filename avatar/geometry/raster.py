@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from avatar.geometry.barycentric import barycentric_in
+from avatar.geometry.mesh import run_positions
 
 _SHIFT = 4  # fractional bits of cv2's fixed-point vertex positions
 
@@ -178,7 +179,7 @@ def _row_spans(tri: np.ndarray, fi: np.ndarray, x0, y0, x1, ny):
     in face order."""
     rows = ny[fi]
     f_row = np.repeat(fi, rows)
-    y = y0[f_row] + (np.arange(len(f_row)) - np.repeat(np.cumsum(rows) - rows, rows))
+    y = y0[f_row] + run_positions(rows)
     yc = y + 0.5
     t = tri[f_row]  # (P, 3, 2)
     left = np.full(len(f_row), np.inf)
@@ -200,8 +201,7 @@ def _row_spans(tri: np.ndarray, fi: np.ndarray, x0, y0, x1, ny):
     xe = np.minimum(np.floor(np.where(ok, right, -1.0) + _SPAN_SLACK_PX - 0.5), x1[f_row])
     width = np.where(ok, np.maximum(xe - xs + 1, 0), 0).astype(np.int64)
     face = np.repeat(f_row, width)
-    x = np.repeat(xs.astype(np.int64), width) + (
-        np.arange(len(face)) - np.repeat(np.cumsum(width) - width, width))
+    x = np.repeat(xs.astype(np.int64), width) + run_positions(width)
     return face, x, np.repeat(y, width)
 
 
