@@ -65,6 +65,9 @@ class FitConfig:
     grad_clip: float = 1.0
     silhouette_size: int = 160  #: the mask's longer side (pixels) for the silhouette terms
     silhouette_samples: int = 800  #: mask pixels sampled for the coverage term
+    #: the coverage term's Geman-McClure scale (a fraction of the photo's longer side; None:
+    #: squared distances): an outline farther than this from the body pulls it no harder
+    silhouette_cover_rho: float | None = None
     vertex_samples: int = 2500  #: body vertices used by the silhouette terms
     #: the full stage's rest body from a first-order expansion in the phenotypes, made again
     #: when they move this far (max abs change); 0: made again at every step (the value then
@@ -82,6 +85,17 @@ class FitConfig:
     #: 5.26 -> 4.97; benchmarks/fit)
     upright_world_lean: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
+    #: pose prior multiplier on a limb bone none of whose keypoints the photo shows (the upper
+    #: arm without its elbow, the forearm without its wrist, the clavicle without its
+    #: shoulder); 1: no difference
+    unseen_limb_prior: float = 1.0
+    #: a face close-up's fit takes these two instead (:func:`avatar.stages.plan.fit_config`):
+    #: a mask that bleeds into the background beside the neck lifted the shoulders and the
+    #: arms below the frame into wings (benchmarks/bust/wings: 6 held-out synthetic heads);
+    #: full-body fits keep the two above (60 held-out people, both on: vertex error 4.34 ->
+    #: 4.37 cm median; the THuman-layout subset: fitted-body P2S 3.38 -> 3.44)
+    closeup_cover_rho: float | None = 0.1
+    closeup_unseen_limb_prior: float = 25.0
     #: the same on the bones whose limb the world-landmark term directs (arms, legs, feet,
     #: spine; the clavicles, neck and head keep ``depth_prior_factor``; benchmarks/fit)
     depth_prior_factor_world: float = 1.0
@@ -118,6 +132,11 @@ class BodyNetConfig:
     enabled: bool = True  #: use the network where the plan allows and one is installed
     network: str = "body_pifu"  #: registry name (``models/registry.json``)
     resolution: int = 256  #: grid cells across the crop (the dense-grid equivalent)
+    #: ... but no cell finer than this (metres; 0: none): a crop that holds a small person
+    #: (crouching, or a child) would otherwise get finer cells than the simplified surface
+    #: keeps (``max_faces``), at the square of the cost (the occupancy's filter keeps its
+    #: width in the crop; benchmarks/body/voxel_floor)
+    min_voxel_m: float = 0.005
     coarse: int = 64  #: cells across the crop of the first, fully evaluated octree level
     band: int = 1  #: coarse cells around the surface that are refined too
     octree: bool = True  #: False: evaluate the dense grid (the reference procedure)
@@ -141,8 +160,9 @@ class BodyNetConfig:
     #: ... up to this distance from it (metres): the pull is at most
     #: ``offsets_pull_per_m * offsets_pull_within_m``, and a confident network outweighs it
     offsets_pull_within_m: float = 0.1
-    #: Gaussian filter (grid cells; 0: off) of the occupancy before marching cubes: terraces and
-    #: fins a few cells thick go; about 8 mm at every preset's resolution
+    #: Gaussian filter (cells of ``resolution`` across the crop; 0: off) of the occupancy before
+    #: marching cubes: terraces and fins a few cells thick go; about 8 mm at every preset's
+    #: resolution
     smooth_cells: float = 1.5
     #: the filter's width across (crop x and depth) as a share of ``smooth_cells`` (along the
     #: photo's vertical): wide across, it thins the silhouette's edges
@@ -402,7 +422,8 @@ PRESETS: dict[str, BuildConfig] = {
         preset="fast",
         fit=FitConfig(iterations_camera=25, iterations_full=50, silhouette_samples=500,
                       vertex_samples=1500),
-        body_network=BodyNetConfig(resolution=128, coarse=32, max_faces=15_000, smooth_cells=0.75),
+        body_network=BodyNetConfig(resolution=128, coarse=32, max_faces=15_000, smooth_cells=0.75,
+                                   min_voxel_m=0.010),
         texture=TextureConfig(size=512),
         render=RenderConfig(size=384),
     ),
@@ -411,7 +432,8 @@ PRESETS: dict[str, BuildConfig] = {
         preset="high",
         fit=FitConfig(iterations_camera=60, iterations_full=250, silhouette_size=256,
                       silhouette_samples=1500, vertex_samples=5000),
-        body_network=BodyNetConfig(resolution=512, coarse=64, max_faces=60_000, smooth_cells=3.0),
+        body_network=BodyNetConfig(resolution=512, coarse=64, max_faces=60_000, smooth_cells=3.0,
+                                   min_voxel_m=0.0025),
         texture=TextureConfig(size=2048),
         render=RenderConfig(size=768),
     ),

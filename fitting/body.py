@@ -72,6 +72,16 @@ WORLD_LIMB_BONES = (("upperarm01.L",), ("lowerarm01.L",), ("upperarm01.R",), ("l
 #: knuckles) and the bone of the body model whose head stands in for each; the bone heads
 #: nearest to where MediaPipe puts them on synthetic renders (benchmarks/fit)
 HAND_KEYPOINTS = {17: "finger5-1.L", 18: "finger5-1.R", 19: "finger2-1.L", 20: "finger2-1.R"}
+#: The keypoints that show where each limb bone points (the clavicle: its shoulder): a bone
+#: none of whose keypoints is detected gets ``FitConfig.unseen_limb_prior`` times its pose
+#: prior.
+LIMB_KEYPOINTS = {"clavicle.L": ("left_shoulder",), "clavicle.R": ("right_shoulder",),
+                  "upperarm01.L": ("left_elbow",), "upperarm01.R": ("right_elbow",),
+                  "lowerarm01.L": ("left_wrist",), "lowerarm01.R": ("right_wrist",),
+                  "upperleg01.L": ("left_knee",), "upperleg01.R": ("right_knee",),
+                  "lowerleg01.L": ("left_ankle",), "lowerleg01.R": ("right_ankle",),
+                  "foot.L": ("left_big_toe", "left_heel"), "foot.R": ("right_big_toe",
+                                                                      "right_heel")}
 #: Per-keypoint weight of the reprojection term (face and feet points are less reliable).
 KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
                    "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
@@ -164,10 +174,14 @@ class Silhouette:
 
     ``outside``: squared distance to the mask of the projected vertices that fall off it.
     ``cover``: squared distance from sampled points of the mask's outline to the nearest
-    projected vertex (the outline must be reached). Distances are fractions of the photo size.
+    projected vertex (the outline must be reached), or its Geman-McClure penalty of scale
+    ``cover_rho`` (None: squared): an outline far from the body (a mask that bleeds into the
+    background beside a portrait's neck) then pulls no harder than one ``cover_rho`` away.
+    Distances are fractions of the photo size.
     """
 
-    def __init__(self, mask: np.ndarray, size: int, samples: int, rng: np.random.Generator):
+    def __init__(self, mask: np.ndarray, size: int, samples: int, rng: np.random.Generator,
+                 cover_rho: float | None = None):
         import cv2
 
         h, w = mask.shape
@@ -191,6 +205,7 @@ class Silhouette:
         self.pixels = (np.stack((cols[pick] + 0.5, rows[pick] + 0.5), axis=1).astype(np.float32)
                        / self.factor).astype(np.float32).astype(np.float64)
         self.scale_px = max(h, w)
+        self.cover_rho = None if cover_rho is None else float(cover_rho)
 
     def terms(self, uv: np.ndarray) -> tuple[float, float, np.ndarray]:
         """The two terms and their gradient, in numpy float64.
@@ -231,8 +246,14 @@ class Silhouette:
         # an unbalanced tree without compacted nodes: built in half the time, the same nearest
         nearest = cKDTree(uv, balanced_tree=False, compact_nodes=False).query(self.pixels)[1]
         diff = self.pixels - uv[nearest]
-        cover = float((diff * diff).sum(axis=1).mean() / self.scale_px ** 2)
         pull = -2.0 * diff / (self.scale_px ** 2 * len(nearest))
+        if self.cover_rho is None:
+            cover = float((diff * diff).sum(axis=1).mean() / self.scale_px ** 2)
+        else:
+            value, slope = gmof_and_slope((diff * diff).sum(axis=1) / self.scale_px ** 2,
+                                          self.cover_rho)
+            cover = float(value.mean())
+            pull *= slope[:, None]
         for axis in (0, 1):  # summed per vertex (np.add.at's sum, several times faster)
             grad[:, axis] += np.bincount(nearest, weights=pull[:, axis], minlength=len(uv))
         return outside, cover, grad
@@ -411,7 +432,8 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
         centre = np.where(np.isfinite(given), np.clip(given, 0.02, 0.98), 0.5)
         cues.append("phenotypes")
 
-    silhouette = Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng)
+    silhouette = Silhouette(mask, config.silhouette_size, config.silhouette_samples, rng,
+                            config.silhouette_cover_rho)
     vsub = np.sort(rng.choice(arrays.num_vertices, size=min(config.vertex_samples,
                                                            arrays.num_vertices), replace=False))
     objective = FitObjective(
@@ -532,7 +554,11 @@ class FitObjective:
         self.centre, self.shape_weight = centre, shape_weight
         self.bones = [arrays.bone(name) for name in FITTED_BONES]
         self.limits = np.array([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
-        self.prior_w = np.array([FITTED_BONES[n][1] for n in FITTED_BONES])
+        labels = arrays.keypoint_labels
+        self.prior_w = np.array([FITTED_BONES[n][1] * (
+            config.unseen_limb_prior if n in LIMB_KEYPOINTS and not any(
+                self.weight[labels.index(k)] > 0 for k in LIMB_KEYPOINTS[n]) else 1.0)
+            for n in FITTED_BONES])
         self.hinge = np.array([n in HINGES for n in FITTED_BONES])
         self.axis_w = np.ones((len(FITTED_BONES), 3))
         self.axis_w[:, 0] = pitch_prior_factors(world, config)

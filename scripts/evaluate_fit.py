@@ -217,6 +217,14 @@ def score(record: dict, fit) -> dict:
             "terms": sorted(fit.losses)}
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _variant(name: str):
     """The fit configuration of an ablation variant: a name, optionally followed by
     ``:field=value,field=value`` overrides of :class:`~avatar.config.FitConfig` fields."""
@@ -233,6 +241,8 @@ def _variant(name: str):
             kind = str if default is None else type(default)  # an optional name: a string
             if value == "None":
                 overrides[key] = None
+            elif default is None and _is_number(value):  # an optional number
+                overrides[key] = float(value)
             elif kind is bool:
                 overrides[key] = value.lower() in ("1", "true", "yes")
             else:

@@ -182,9 +182,13 @@ def test_fit_objective_gradients_match_central_differences(body_model, arrays):
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     dirs[-2:] = [0.0, 1.0, 0.0]  # the torso upright: the upright prior leaves no lean free
     for depth_only in (False, True):
-        config = FitConfig(w_face_head=1.0, world_depth_only=depth_only)
+        config = FitConfig(w_face_head=1.0, world_depth_only=depth_only, unseen_limb_prior=25.0)
+        if depth_only:  # and the left arm's elbow and wrist unseen: their unseen-limb prior
+            weight[[labels.index("left_elbow"), labels.index("left_wrist")]] = 0.0
+        # The coverage term robust (a close-up's) in the first pass, squared in the second.
         silhouette = fb.Silhouette(data["mask"], config.silhouette_size,
-                                   config.silhouette_samples, rng)
+                                   config.silhouette_samples, rng,
+                                   None if depth_only else config.closeup_cover_rho)
         world = fb.world_limbs(labels, dirs, np.ones(33), config)
         objective = fb.FitObjective(
             arrays, arrays.sampled(np.sort(rng.choice(arrays.num_vertices, 800, replace=False))),

@@ -233,3 +233,61 @@ def test_offset_fit_fills_the_silhouette_within_its_bounds():
     assert off.min() >= -config.max_inset - 1e-6 and off.max() <= config.max_offset + 1e-6
     assert 0.015 < float(np.median(off[rim])) < 0.045
     np.testing.assert_array_equal(off, fit_offsets(v, f, camera, sil, config))
+
+
+def test_robust_cover_is_squared_near_and_bounded_far():
+    """The coverage term's Geman-McClure form: the squared term for outline points near the
+    body, at most ``rho^2`` each however far, and its gradient that of the value."""
+    from avatar.fitting.body import Silhouette
+
+    mask = np.zeros((200, 200), bool)
+    mask[50:150, 50:150] = True
+    uv = np.stack(np.meshgrid(np.linspace(52, 148, 25), np.linspace(52, 148, 25)), -1)
+    uv = uv.reshape(-1, 2).astype(np.float64)
+    squared = Silhouette(mask, 200, 300, np.random.default_rng(0))
+    robust = Silhouette(mask, 200, 300, np.random.default_rng(0), cover_rho=0.5)
+    near = (squared.terms(uv)[1], robust.terms(uv)[1])
+    assert near[1] == pytest.approx(near[0], rel=0.01)  # 0.5 of the photo: ~squared
+    tight = Silhouette(mask, 200, 300, np.random.default_rng(0), cover_rho=0.01)
+    far = uv * 0.2  # the body in a corner, the outline up to 0.7 of the photo away
+    assert tight.terms(far)[1] <= 0.01 ** 2
+    assert squared.terms(far)[1] > 100 * tight.terms(far)[1]
+    rng = np.random.default_rng(1)
+    base = far + rng.normal(0, 0.3, far.shape)
+    _, cover, grad = tight.terms(base)
+    outside = tight.terms(base)[0]
+    for i in rng.choice(len(base), 8, replace=False):
+        for axis in (0, 1):
+            plus, minus = base.copy(), base.copy()
+            plus[i, axis] += 1e-4
+            minus[i, axis] -= 1e-4
+            num = (sum(tight.terms(plus)[:2]) - sum(tight.terms(minus)[:2])) / 2e-4
+            assert grad[i, axis] == pytest.approx(num, rel=1e-4, abs=1e-12)
+    assert np.isfinite(cover) and np.isfinite(outside)
+
+
+def test_a_portraits_unseen_arms_stay_down_beside_a_bleeding_mask(body_model):
+    """A close-up (head and shoulders, no elbow in frame) whose mask bleeds into the background
+    beside the neck: the close-up fit's robust coverage term and unseen-limb prior keep the
+    clavicles and upper arms near rest instead of lifting them into wings towards the bleed."""
+    from avatar.fitting.body import FITTED_BONES
+
+    camera = Camera(1400.0, 256.0, 1068.0, 512, 512)  # the nose at 200 px, the shoulders at 440
+    data = known_body(body_model, {}, {}, camera)
+    assert data["visibility"][13:17].sum() == 0  # elbows and wrists below the frame
+    assert data["visibility"][11:13].all()
+    mask = data["mask"].copy()
+    mask[380:, :] = True  # the segmentation takes the background beside the neck
+    arms = [n for n in FITTED_BONES if n.startswith(("clavicle", "upperarm"))]
+    config = dataclasses.replace(FAST, iterations_full=40, iterations_offsets=0)
+    closeup = dataclasses.replace(config, silhouette_cover_rho=config.closeup_cover_rho,
+                                  unseen_limb_prior=config.closeup_unseen_limb_prior)
+    lifted, upper = {}, {}
+    for name, cfg in (("old", config), ("new", closeup)):
+        fit = fit_body(body_model, data["keypoints"], data["visibility"], mask, cfg)
+        lifted[name] = max(float(np.abs(fit.pose[n]).max()) for n in arms)
+        upper[name] = max(float(np.abs(fit.pose[n]).max()) for n in arms if "upperarm" in n)
+    # measured: old 0.36 rad (a clavicle), new 0.12 (the clavicles, whose shoulders are seen)
+    # with the upper arms at 0.02
+    assert lifted["old"] > 2.5 * lifted["new"]
+    assert upper["new"] < 0.05

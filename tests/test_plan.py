@@ -147,3 +147,19 @@ def test_unknown_framing_is_a_config_error():
     with pytest.raises(ConfigError, match="unknown framing 'torso': choose one of auto, bust, "
                        "full"):
         PlanConfig(framing="torso")
+
+
+def test_a_close_ups_fit_is_shorter_with_a_robust_cover_and_held_unseen_limbs():
+    from avatar.config import FitConfig
+    from avatar.stages.plan import CLOSEUP_FIT, fit_config
+
+    config = FitConfig()
+    close = fit_config(plan_scene(_person(("nose",), face_height=200), (400, 200),
+                                  available=ALL), config)
+    assert close.silhouette_cover_rho == config.closeup_cover_rho == 0.1
+    assert close.unseen_limb_prior == config.closeup_unseen_limb_prior == 25.0
+    assert close.iterations_full == min(config.iterations_full, CLOSEUP_FIT["iterations_full"])
+    full = fit_config(plan_scene(_person(FULL, face_height=100), (400, 200), available=ALL),
+                      config)
+    assert full == config  # a full body's fit as configured: squared cover, no held limbs
+    assert full.silhouette_cover_rho is None and full.unseen_limb_prior == 1.0

@@ -616,15 +616,19 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     seconds["body_field"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    res = int(config.resolution)
-    h = 2.0 / res  # crop units per cell
+    # Crop units per cell: ``resolution`` cells across the crop, none finer than min_voxel_m.
+    h = max(2.0 / int(config.resolution), float(config.min_voxel_m) / norm.metres_per_unit)
+    res = 2.0 / h
     bq = norm.to_crop(body_vertices)
     margin = DEPTH_MARGIN_M / norm.metres_per_unit
     # The crop, grown to hold the whole fitted body where the photo cuts the person off.
     lo = np.minimum([-1.0, -1.0, bq[:, 2].min() - margin], bq.min(axis=0) - 0.05)
     hi = np.maximum([1.0, 1.0, bq[:, 2].max() + margin], bq.max(axis=0) + 0.05)
     coarse = max(2, int(config.coarse))
-    levels = max(0, int(round(math.log2(max(res // coarse, 1)))))
+    # No coarser first level than ``coarse`` cells across the crop (a floored cell size gives a
+    # resolution between powers of two: its first level has fewer cells, of about the size a
+    # full-size crop's has).
+    levels = max(0, int(math.ceil(math.log2(max(res / coarse, 1.0)) - 1e-9)))
     coarse_h = h * 2 ** levels
     cells = tuple(int(math.ceil((hi[i] - lo[i]) / coarse_h)) for i in range(3))
     # Beyond the photo's edges the image says nothing: the fitted body stands in there.
@@ -705,7 +709,10 @@ def reconstruct_body(network, rgb: np.ndarray, mask: np.ndarray, camera,
     values = grid.values
     if config.smooth_cells > 0:
         t = time.perf_counter()
-        values = smooth_occupancy(values, float(config.smooth_cells),
+        # The filter's width is in cells of the configured resolution (a share of the crop,
+        # as the network sees it), whatever cell size min_voxel_m gave the grid.
+        values = smooth_occupancy(values, float(config.smooth_cells) * res / int(
+            config.resolution),
                                   keep_volume=bool(config.smooth_keep_volume),
                                   sideways=float(config.smooth_sideways))
         seconds["smooth"] = time.perf_counter() - t

@@ -64,13 +64,15 @@ CLOSEUP_FIT = {"iterations_full": 40, "iterations_offsets": 30}
 
 def fit_config(plan: "ScenePlan", config):
     """The :class:`~avatar.config.FitConfig` the plan's framing calls for: ``config`` itself,
-    or for a face close-up at most :data:`CLOSEUP_FIT`'s steps."""
+    or for a face close-up at most :data:`CLOSEUP_FIT`'s steps, with the close-up's robust
+    coverage term and unseen-limb prior (``closeup_cover_rho``, ``closeup_unseen_limb_prior``)."""
     import dataclasses
 
     if plan.framing != "face_closeup":
         return config
-    return dataclasses.replace(config, **{k: min(getattr(config, k), v)
-                                          for k, v in CLOSEUP_FIT.items()})
+    return dataclasses.replace(config, silhouette_cover_rho=config.closeup_cover_rho,
+                               unseen_limb_prior=config.closeup_unseen_limb_prior,
+                               **{k: min(getattr(config, k), v) for k, v in CLOSEUP_FIT.items()})
 
 
 def _seen(person: Person, names, threshold: float) -> bool:
