@@ -85,10 +85,11 @@ class FitConfig:
     #: 5.26 -> 4.97; benchmarks/fit)
     upright_world_lean: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
-    #: pose prior multiplier on a limb bone none of whose keypoints the photo shows (the upper
-    #: arm without its elbow, the forearm without its wrist, the clavicle without its
-    #: shoulder); 1: no difference
-    unseen_limb_prior: float = 1.0
+    #: a limb bone none of whose keypoints the photo shows (the upper arm without its elbow,
+    #: the forearm without its wrist, the clavicle without its shoulder) is held to a relaxed
+    #: pose (arms at the sides: ``avatar.fitting.body.RELAXED_POSE``) by this multiple of its
+    #: pose prior; 0: not held (its plain prior, towards Anny's rest A-pose)
+    unseen_limb_prior: float = 0.0
     #: a face close-up's fit takes these two instead (:func:`avatar.stages.plan.fit_config`):
     #: a mask that bleeds into the background beside the neck lifted the shoulders and the
     #: arms below the frame into wings (benchmarks/bust/wings: 6 held-out synthetic heads);

@@ -73,8 +73,8 @@ WORLD_LIMB_BONES = (("upperarm01.L",), ("lowerarm01.L",), ("upperarm01.R",), ("l
 #: nearest to where MediaPipe puts them on synthetic renders (benchmarks/fit)
 HAND_KEYPOINTS = {17: "finger5-1.L", 18: "finger5-1.R", 19: "finger2-1.L", 20: "finger2-1.R"}
 #: The keypoints that show where each limb bone points (the clavicle: its shoulder): a bone
-#: none of whose keypoints is detected gets ``FitConfig.unseen_limb_prior`` times its pose
-#: prior.
+#: none of whose keypoints is detected is held to :data:`RELAXED_POSE` by
+#: ``FitConfig.unseen_limb_prior`` times its pose prior.
 LIMB_KEYPOINTS = {"clavicle.L": ("left_shoulder",), "clavicle.R": ("right_shoulder",),
                   "upperarm01.L": ("left_elbow",), "upperarm01.R": ("right_elbow",),
                   "lowerarm01.L": ("left_wrist",), "lowerarm01.R": ("right_wrist",),
@@ -82,6 +82,10 @@ LIMB_KEYPOINTS = {"clavicle.L": ("left_shoulder",), "clavicle.R": ("right_should
                   "lowerleg01.L": ("left_ankle",), "lowerleg01.R": ("right_ankle",),
                   "foot.L": ("left_big_toe", "left_heel"), "foot.R": ("right_big_toe",
                                                                       "right_heel")}
+#: The pose an unseen limb bone is held to (rotation vectors, anny axes; other bones: zero):
+#: the upper arms hanging at the sides, down from Anny's rest A-pose (the middle of
+#: ``avatar.synth.people``'s standing arms and ``avatar.synth.heads``' arms).
+RELAXED_POSE = {"upperarm01.L": (0.0, 0.45, 0.0), "upperarm01.R": (0.0, -0.45, 0.0)}
 #: Per-keypoint weight of the reprojection term (face and feet points are less reliable).
 KEYPOINT_WEIGHT = {"nose": 0.5, "left_eye": 0.3, "right_eye": 0.3, "left_ear": 0.3,
                    "right_ear": 0.3, "left_hip": 0.7, "right_hip": 0.7, "left_big_toe": 0.4,
@@ -441,7 +445,8 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
         hand_weight, size_px, max(h, w), world, head_rot, centre,
         config.w_shape_prior if phenotypes is None else config.w_shape_estimate)
     params = {"camera": np.zeros(3), "root": np.array([0.0, 0.0, yaw]),
-              "joints": np.zeros((len(FITTED_BONES), 3)),
+              # Zero (Anny's rest pose) but the unseen limbs, which start where they are held.
+              "joints": objective.limits * np.arctanh(objective.prior_target / objective.limits),
               "phenotypes": np.log(centre / (1.0 - centre))}
 
     # Camera initialisation: least squares of the rest body's keypoints onto the detections.
@@ -555,10 +560,15 @@ class FitObjective:
         self.bones = [arrays.bone(name) for name in FITTED_BONES]
         self.limits = np.array([FITTED_BONES[n][0] for n in FITTED_BONES])[:, None]
         labels = arrays.keypoint_labels
-        self.prior_w = np.array([FITTED_BONES[n][1] * (
-            config.unseen_limb_prior if n in LIMB_KEYPOINTS and not any(
-                self.weight[labels.index(k)] > 0 for k in LIMB_KEYPOINTS[n]) else 1.0)
-            for n in FITTED_BONES])
+        #: (len(FITTED_BONES),) the limb bones none of whose keypoints is detected, held to
+        #: RELAXED_POSE by ``config.unseen_limb_prior`` times their prior (0: not held)
+        self.unseen = np.array([config.unseen_limb_prior > 0 and n in LIMB_KEYPOINTS and not any(
+            self.weight[labels.index(k)] > 0 for k in LIMB_KEYPOINTS[n]) for n in FITTED_BONES])
+        self.prior_w = np.array([FITTED_BONES[n][1] for n in FITTED_BONES]) * np.where(
+            self.unseen, config.unseen_limb_prior, 1.0)
+        self.prior_target = np.array([RELAXED_POSE.get(n, (0.0, 0.0, 0.0)) if held else
+                                      (0.0, 0.0, 0.0) for n, held in zip(FITTED_BONES,
+                                                                        self.unseen)])
         self.hinge = np.array([n in HINGES for n in FITTED_BONES])
         self.axis_w = np.ones((len(FITTED_BONES), 3))
         self.axis_w[:, 0] = pitch_prior_factors(world, config)
@@ -674,8 +684,9 @@ class FitObjective:
             prior = config.w_pose_prior * self.prior_w[:, None] * self.axis_w
             # Rotations about anny X (pitch) move points in depth in a frontal photo, where the
             # keypoints barely see them: the prior holds them harder.
-            terms["pose_prior"] = float((prior * rv * rv).sum())
-            g_rv = 2.0 * prior * rv
+            off = rv - self.prior_target
+            terms["pose_prior"] = float((prior * off * off).sum())
+            g_rv = 2.0 * prior * off
             hw = 10.0 * config.w_pose_prior
             bent = np.maximum(-rv[self.hinge, 0], 0.0)
             terms["hinge"] = hw * float((rv[self.hinge, 1:] ** 2).sum() + (bent ** 2).sum())

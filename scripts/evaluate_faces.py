@@ -139,6 +139,43 @@ def score(pred_v, pred_f, pred_landmarks, scan_points, gt_landmarks, radius: flo
             "hist": {"bins": nz.tolist(), "counts": hist[nz].tolist()}}
 
 
+#: The bust measure: avatar surface this far (metres) below the true landmarks' lowest is the
+#: bust; a sample of it farther than BUST_STRAY_M outside the true head and body is stray.
+BUST_BELOW_M = 0.05
+BUST_STRAY_M = 0.03
+
+
+def bust_score(pred_v, pred_f, pred_landmarks, head, samples: int = 4000, seed: int = 0) -> dict:
+    """How far the avatar's neck and shoulders stand out of the true person's (a synthetic
+    head's whole posed body): the avatar aligned to the truth by its 7 landmarks (similarity,
+    as NoW's first step), its surface sampled below the landmarks by :data:`BUST_BELOW_M`, and
+    each sample's distance to the true head-and-body surface, outside it (by the true
+    surface's winding number) or inside. ``outside_share``: the share of samples more than
+    :data:`BUST_STRAY_M` outside (wings, a swollen neck); ``outside_p90_mm``: the 90th
+    percentile of the outside distances (0 inside). The bust's cap, inside the true torso,
+    counts as inside."""
+    import igl
+
+    from avatar.eval.metrics import sample_surface, umeyama
+    from avatar.geometry.closest import MeshTree
+
+    gt_lm = head.landmarks_3d.astype(np.float64)
+    s, r, t = umeyama(np.asarray(pred_landmarks, np.float64), gt_lm, with_scale=True)
+    v = s * np.asarray(pred_v, np.float64) @ r.T + t
+    pts, _ = sample_surface(v, pred_f, samples, seed)
+    pts = pts[pts[:, 1] < gt_lm[:, 1].min() - BUST_BELOW_M]
+    if not len(pts):
+        return {"samples": 0, "outside_share": None, "outside_p90_mm": None}
+    nh = len(head.vertices)
+    gt_v = np.concatenate([head.vertices, head.body_vertices]).astype(np.float64)
+    gt_f = np.concatenate([head.faces, head.body_faces + nh]).astype(np.int64)
+    d = MeshTree(gt_v, gt_f).closest(pts)[0]
+    inside = np.asarray(igl.fast_winding_number(gt_v, gt_f, pts), np.float64) > 0.5
+    out = np.where(inside, 0.0, d)
+    return {"samples": int(len(pts)), "outside_share": float((out > BUST_STRAY_M).mean()),
+            "outside_p90_mm": float(np.percentile(out, 90) * 1000)}
+
+
 def _build(rgb, config):
     import avatar
 
@@ -337,6 +374,8 @@ def evaluate_synthetic(seed: int, config, methods, args, model) -> tuple[dict, d
             t = time.perf_counter()
             info.update(score(pv, pf, lm, points, gt_lm, args.crop_radius),
                         score_seconds=time.perf_counter() - t)
+            if name in ("avatar", "fitted-body"):
+                info["bust"] = bust_score(pv, pf, lm, head)
         result["methods"][name] = info
     refs = {}
     if "gt-coarse" in methods:
@@ -546,6 +585,13 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
             if m and "median_mm" in m and r.get("strength"):
                 by.setdefault(r["strength"], []).append(m["median_mm"])
         t["per_head_median_by_strength"] = {k: float(np.mean(v)) for k, v in sorted(by.items())}
+        busts = [m["bust"] for m in good if (m.get("bust") or {}).get("samples")]
+        if busts:
+            shares = np.array([b["outside_share"] for b in busts])
+            t["bust"] = {"n": len(busts), "outside_share_mean": float(shares.mean()),
+                         "heads_over_10pct": int((shares > 0.10).sum()),
+                         "outside_p90_mm_median": float(np.median(
+                             [b["outside_p90_mm"] for b in busts]))}
         table[name] = t
     gen = [r["generate_seconds"] for r in results if "generate_seconds" in r]
     fmt = lambda x, p=2: "-" if x is None else f"{x:.{p}f}"  # noqa: E731
@@ -565,6 +611,17 @@ def summarise(out: Path, ids, provenance: dict) -> dict:
         lines.append(f"| {name} | {t['n']} | {t['failed']} | {fmt(t['median_mm'])} | "
                      f"{fmt(t['mean_mm'])} | {fmt(t['std_mm'])} | {fmt(t['per_head_median_mm'])} "
                      f"± {fmt(t['per_head_median_sd_mm'])} | {fmt(t['seconds'], 1)} |")
+    busts = [(name, table[name]["bust"]) for name in order if "bust" in table[name]]
+    if busts:
+        lines += ["", f"The bust (synthetic heads: `bust_score`): the avatar aligned by its "
+                  f"landmarks, its surface more than {BUST_BELOW_M * 100:.0f} cm below them "
+                  f"against the true head and body; stray: farther than "
+                  f"{BUST_STRAY_M * 100:.0f} cm outside them (wings, a swollen neck).", "",
+                  "| method | heads | stray share (mean) | heads with > 10% stray | "
+                  "p90 outside distance (median, mm) |", "|---|---|---|---|---|"]
+        for name, b in busts:
+            lines.append(f"| {name} | {b['n']} | {100 * b['outside_share_mean']:.1f}% | "
+                         f"{b['heads_over_10pct']} | {b['outside_p90_mm_median']:.1f} |")
     seen = {s for t in table.values() for s in t["per_head_median_by_strength"]}
     strengths = [s for s in STRENGTHS if s in seen]
     if strengths:

@@ -162,4 +162,4 @@ def test_a_close_ups_fit_is_shorter_with_a_robust_cover_and_held_unseen_limbs():
     full = fit_config(plan_scene(_person(FULL, face_height=100), (400, 200), available=ALL),
                       config)
     assert full == config  # a full body's fit as configured: squared cover, no held limbs
-    assert full.silhouette_cover_rho is None and full.unseen_limb_prior == 1.0
+    assert full.silhouette_cover_rho is None and full.unseen_limb_prior == 0.0
