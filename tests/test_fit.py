@@ -270,7 +270,7 @@ def test_a_portraits_unseen_arms_stay_down_beside_a_bleeding_mask(body_model):
     """A close-up (head and shoulders, no elbow in frame) whose mask bleeds into the background
     beside the neck: the close-up fit's robust coverage term and unseen-limb prior keep the
     clavicles and upper arms near rest instead of lifting them into wings towards the bleed."""
-    from avatar.fitting.body import FITTED_BONES
+    from avatar.fitting.body import FITTED_BONES, RELAXED_POSE
 
     camera = Camera(1400.0, 256.0, 1068.0, 512, 512)  # the nose at 200 px, the shoulders at 440
     data = known_body(body_model, {}, {}, camera)
@@ -278,16 +278,17 @@ def test_a_portraits_unseen_arms_stay_down_beside_a_bleeding_mask(body_model):
     assert data["visibility"][11:13].all()
     mask = data["mask"].copy()
     mask[380:, :] = True  # the segmentation takes the background beside the neck
-    arms = [n for n in FITTED_BONES if n.startswith(("clavicle", "upperarm"))]
+    clavicles = [n for n in FITTED_BONES if n.startswith("clavicle")]
     config = dataclasses.replace(FAST, iterations_full=40, iterations_offsets=0)
     closeup = dataclasses.replace(config, silhouette_cover_rho=config.closeup_cover_rho,
                                   unseen_limb_prior=config.closeup_unseen_limb_prior)
-    lifted, upper = {}, {}
+    lifted, arms = {}, {}
     for name, cfg in (("old", config), ("new", closeup)):
         fit = fit_body(body_model, data["keypoints"], data["visibility"], mask, cfg)
-        lifted[name] = max(float(np.abs(fit.pose[n]).max()) for n in arms)
-        upper[name] = max(float(np.abs(fit.pose[n]).max()) for n in arms if "upperarm" in n)
-    # measured: old 0.36 rad (a clavicle), new 0.12 (the clavicles, whose shoulders are seen)
-    # with the upper arms at 0.02
-    assert lifted["old"] > 2.5 * lifted["new"]
-    assert upper["new"] < 0.05
+        lifted[name] = max(float(np.abs(fit.pose[n]).max()) for n in clavicles)
+        arms[name] = max(float(np.abs(np.subtract(fit.pose[n], RELAXED_POSE[n])).max())
+                         for n in RELAXED_POSE)
+    # measured: the upper arms 0.33 -> 0.02 rad from the relaxed pose, the clavicles (their
+    # shoulders are seen: not held) 0.12 -> 0.06 rad
+    assert arms["old"] > 0.2 and arms["new"] < 0.05
+    assert lifted["new"] < 0.75 * lifted["old"]
