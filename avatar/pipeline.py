@@ -512,6 +512,7 @@ def _report(name, config, photo, detections, person, plan, fit, clothed, face, f
                 "camera": {"model": "orthographic", "scale_px_per_m": fit.camera.scale,
                            "cx": fit.camera.cx, "cy": fit.camera.cy},
                 "losses": fit.losses, "iterations": fit.iterations, "cues": list(fit.cues),
+                "held_to_relaxed_pose": list(fit.held),
                 "networks": _fit_networks(fit, config.fit),
                 "seconds": {k: round(v, 4) for k, v in fit.stage_seconds.items()}},
         "body_network": None if clothed is None else dict(

@@ -120,6 +120,8 @@ class BodyFit:
         iterations: iterations run per stage (and ``rest_expansions``: how often the full
             stage expanded the rest body anew, ``FitConfig.shape_linear_tolerance``).
         seconds: wall time of the fit.
+        held: the limb bones the photo showed nothing of, held to :data:`RELAXED_POSE`
+            (``FitConfig.unseen_limb_prior``; empty when it is 0).
     """
 
     vertices: np.ndarray
@@ -140,6 +142,7 @@ class BodyFit:
     seconds: float = 0.0
     stage_seconds: dict = field(default_factory=dict)
     cues: tuple = ()
+    held: tuple = ()
 
     def keypoint_error(self) -> dict:
         """Reprojection error over the detected keypoints: pixels and fraction of body height."""
@@ -519,6 +522,7 @@ def _fit_body(model, keypoints: np.ndarray, visibility: np.ndarray, mask: np.nda
         target_2d=target, target_weight=weight,
         phenotypes={n: float(v) for n, v in zip(PHENOTYPES, phen)},
         pose=pose, camera=cam, facing=facing, losses=losses, cues=tuple(cues),
+        held=tuple(n for n, h in zip(FITTED_BONES, objective.unseen) if h),
         iterations={"camera": config.iterations_camera, "full": config.iterations_full,
                     "offsets": config.iterations_offsets,
                     "rest_expansions": objective.expansions},

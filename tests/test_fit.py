@@ -288,6 +288,10 @@ def test_a_portraits_unseen_arms_stay_down_beside_a_bleeding_mask(body_model):
         lifted[name] = max(float(np.abs(fit.pose[n]).max()) for n in clavicles)
         arms[name] = max(float(np.abs(np.subtract(fit.pose[n], RELAXED_POSE[n])).max())
                          for n in RELAXED_POSE)
+        held = set(fit.held)
+    # the arms below the frame are held; the clavicles, whose shoulders are seen, are not
+    assert {"upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R"} <= held
+    assert not held & set(clavicles)
     # measured: the upper arms 0.33 -> 0.02 rad from the relaxed pose, the clavicles (their
     # shoulders are seen: not held) 0.12 -> 0.06 rad
     assert arms["old"] > 0.2 and arms["new"] < 0.05
