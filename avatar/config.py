@@ -85,21 +85,23 @@ class FitConfig:
     #: 5.26 -> 4.97; benchmarks/fit)
     upright_world_lean: float = 1.0
     depth_prior_factor: float = 4.0  #: pose prior multiplier on rotations about anny X (pitch)
+    #: the same on the bones whose limb the world-landmark term directs (arms, legs, feet,
+    #: spine; the clavicles, neck and head keep ``depth_prior_factor``; benchmarks/fit)
+    depth_prior_factor_world: float = 1.0
     #: a limb bone none of whose keypoints the photo shows (the upper arm without its elbow,
     #: the forearm without its wrist, the clavicle without its shoulder) is held to a relaxed
     #: pose (arms at the sides: ``avatar.fitting.body.RELAXED_POSE``) by this multiple of its
     #: pose prior; 0: not held (its plain prior, towards Anny's rest A-pose)
     unseen_limb_prior: float = 0.0
-    #: a face close-up's fit takes these two instead (:func:`avatar.stages.plan.fit_config`):
+    #: a face close-up's fit takes these for ``silhouette_cover_rho`` and ``unseen_limb_prior``
+    #: (:func:`avatar.stages.plan.fit_config`):
     #: a mask that bleeds into the background beside the neck lifted the shoulders and the
-    #: arms below the frame into wings (benchmarks/bust/wings: 6 held-out synthetic heads);
+    #: arms below the frame into wings (benchmarks/bust/wings, 100 held-out heads: the bust's
+    #: surface more than 3 cm outside the true body 35% -> 22%);
     #: full-body fits keep the two above (60 held-out people, both on: vertex error 4.34 ->
     #: 4.37 cm median; the THuman-layout subset: fitted-body P2S 3.38 -> 3.44)
     closeup_cover_rho: float | None = 0.1
     closeup_unseen_limb_prior: float = 25.0
-    #: the same on the bones whose limb the world-landmark term directs (arms, legs, feet,
-    #: spine; the clavicles, neck and head keep ``depth_prior_factor``; benchmarks/fit)
-    depth_prior_factor_world: float = 1.0
     #: MediaPipe's world landmarks: weight of the limb-direction term (0: unused)
     w_world: float = 1.0
     world_rho: float = 1.0  #: its Geman-McClure scale (unit-vector difference; ~60 degrees)
