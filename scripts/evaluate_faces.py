@@ -166,9 +166,7 @@ def bust_score(pred_v, pred_f, pred_landmarks, head, samples: int = 4000, seed: 
     pts = pts[pts[:, 1] < gt_lm[:, 1].min() - BUST_BELOW_M]
     if not len(pts):
         return {"samples": 0, "outside_share": None, "outside_p90_mm": None}
-    nh = len(head.vertices)
-    gt_v = np.concatenate([head.vertices, head.body_vertices]).astype(np.float64)
-    gt_f = np.concatenate([head.faces, head.body_faces + nh]).astype(np.int64)
+    gt_v, gt_f = head.surface()
     d = MeshTree(gt_v, gt_f).closest(pts)[0]
     inside = np.asarray(igl.fast_winding_number(gt_v, gt_f, pts), np.float64) > 0.5
     out = np.where(inside, 0.0, d)

@@ -4,6 +4,8 @@ and the cap of a bust (inside the true torso) counts as inside."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -18,8 +20,8 @@ def head():
 
 
 def _whole(head, body_vertices):
-    v = np.concatenate([head.vertices, body_vertices]).astype(np.float64)
-    f = np.concatenate([head.faces, head.body_faces + len(head.vertices)])
+    """The head with other body vertices, as one mesh, and its landmarks."""
+    v, f = dataclasses.replace(head, body_vertices=body_vertices).surface()
     return v, f, head.landmarks_3d.astype(np.float64)
 
 

@@ -254,8 +254,7 @@ def test_robust_cover_is_squared_near_and_bounded_far():
     assert squared.terms(far)[1] > 100 * tight.terms(far)[1]
     rng = np.random.default_rng(1)
     base = far + rng.normal(0, 0.3, far.shape)
-    _, cover, grad = tight.terms(base)
-    outside = tight.terms(base)[0]
+    outside, cover, grad = tight.terms(base)
     for i in rng.choice(len(base), 8, replace=False):
         for axis in (0, 1):
             plus, minus = base.copy(), base.copy()

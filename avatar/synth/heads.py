@@ -634,6 +634,14 @@ class HeadMesh:
     def landmark_labels(self) -> tuple:
         return LANDMARKS
 
+    def surface(self):
+        """The whole person as one mesh, the head (detail applied) and the rest of the posed
+        body: (vertices (V + Vb, 3) float64, faces (F + Fb, 3) int64), without eyeballs or
+        tongue."""
+        v = np.concatenate((self.vertices, self.body_vertices)).astype(np.float64)
+        f = np.concatenate((self.faces, self.body_faces + len(self.vertices))).astype(np.int64)
+        return v, f
+
     def scan(self, detail: bool = True, hair: bool = False):
         """The face scanner's view: (vertices (N, 3) float64, faces (S, 3) int64) of the
         :attr:`scan_faces`, compacted; ``detail=False``: without the displacement;
