@@ -217,37 +217,18 @@ def score(record: dict, fit) -> dict:
             "terms": sorted(fit.losses)}
 
 
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def _variant(name: str):
     """The fit configuration of an ablation variant: a name, optionally followed by
-    ``:field=value,field=value`` overrides of :class:`~avatar.config.FitConfig` fields."""
+    ``:field=value;field=value`` overrides of :class:`~avatar.config.FitConfig` fields, read
+    as :func:`~avatar.config.with_settings` reads ``fit.field=value``."""
     import dataclasses as dc
 
-    from avatar.config import FitConfig
+    from avatar.config import BuildConfig, FitConfig, with_settings
 
     if ":" in name:
         name, _, extra = name.partition(":")
-        overrides = {}
-        for item in extra.split(";"):
-            key, _, value = item.partition("=")
-            default = getattr(FitConfig(), key)
-            kind = str if default is None else type(default)  # an optional name: a string
-            if value == "None":
-                overrides[key] = None
-            elif default is None and _is_number(value):  # an optional number
-                overrides[key] = float(value)
-            elif kind is bool:
-                overrides[key] = value.lower() in ("1", "true", "yes")
-            else:
-                overrides[key] = kind(value)
-        return dc.replace(_variant(name), **overrides)
+        settings = [f"fit.{item}" for item in extra.split(";")]
+        return with_settings(BuildConfig(fit=_variant(name)), settings).fit
     base = FitConfig()
     variants = {
         "default": base,  # what a build runs (the balanced preset's fit)
