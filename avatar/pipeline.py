@@ -439,8 +439,13 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
         with clock("texture"):
             skeleton = Skeleton(names=model.bone_labels, parents=model.bone_parents,
                                 transforms=fit.bone_transforms)
+            # A surface cut from the fitted body shares the body model's UVs: its layout is
+            # the body model's, stored once, less the faces cut away.
+            same_uv = surface.uv is model.uv or (surface.uv.shape == model.uv.shape and
+                                                np.array_equal(surface.uv, model.uv))
             mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton,
-                                          fit.camera, config=config.texture)
+                                          fit.camera, config=config.texture,
+                                          base_face_uv=model.face_uv if same_uv else None)
     except BaseException:
         if skin is not None:
             skin.wait()  # no stage of this build left running behind its error

@@ -483,7 +483,9 @@ def train(args) -> int:
         elapsed = time.perf_counter() - start
         if elapsed > budget or (args.steps and step >= args.steps):
             break
-        frac = min(1.0, elapsed / budget)
+        # The cosine runs over the step budget when one is given, else over the clock: a
+        # step-bound run gives every head the same passes at the same rate on any machine.
+        frac = min(1.0, step / args.steps) if args.steps else min(1.0, elapsed / budget)
         lr = args.lr * min(1.0, (step + 1) / warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(
             math.pi * frac)))
         for group in opt.param_groups:
@@ -627,7 +629,9 @@ def main() -> int:
     t.add_argument("--val", default=None)
     t.add_argument("--out", required=True)
     t.add_argument("--minutes", type=float, default=30.0)
-    t.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: time only)")
+    t.add_argument("--steps", type=int, default=0,
+                   help="stop after this many steps; the learning rate then decays over steps, "
+                        "not minutes (0: time only)")
     t.add_argument("--batch", type=int, default=16)
     t.add_argument("--lr", type=float, default=2e-3)
     t.add_argument("--seed", type=int, default=0)

@@ -139,6 +139,19 @@ def test_mediapipe_drawing_helpers_load_only_when_used():
             "assert mp.solutions.drawing_styles.get_default_pose_landmarks_style()\n")
 
 
+def test_mediapipe_solutions_the_detector_does_not_run_load_only_when_used():
+    """objectron, holistic and hands stay unrun after the detector's import, and work when
+    used."""
+    _after_the_detectors_import(
+            "names = ['mediapipe.python.solutions.' + m for m in ('objectron', 'holistic', "
+            "'hands')]\n"
+            "run = [n for n in names if type(sys.modules[n]).__name__ != '_DeferredModule']\n"
+            "assert not run, run\n"
+            "import mediapipe as mp\n"
+            "assert mp.solutions.holistic.Holistic and mp.solutions.objectron.Objectron\n"
+            "assert mp.solutions.hands.HandLandmark.WRIST == 0\n")
+
+
 def test_mediapipe_tasks_load_only_when_used():
     """``import mediapipe`` runs its Tasks API (audio, text, GenAI: 0.1 s on 2 cores) though
     the detector uses only ``solutions``: it is deferred, and code that uses it still works,

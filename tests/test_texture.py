@@ -453,3 +453,58 @@ def test_the_side_of_a_face_continues_the_skin_the_photo_shows():
     none = head_skin_field(v, colours, np.zeros(len(v), np.float32), np.ones(len(v), bool), f,
                            corner, bary, len(v))
     assert none is None
+
+
+def _islands(count: int = 36, seed: int = 0):
+    """A UV layout of ``count`` triangles, each alone in its cell of a grid: (uv, face_uv)."""
+    rng = np.random.default_rng(seed)
+    n = int(np.ceil(np.sqrt(count)))
+    k = np.arange(count)
+    origin = np.stack(((k % n) / n, (k // n) / n), axis=1)
+    corners = rng.uniform(0.1, 0.9, (count, 3, 2)) / n
+    uv = (origin[:, None, :] + corners).reshape(-1, 2).astype(np.float32)
+    return uv, np.arange(3 * count, dtype=np.int64).reshape(-1, 3)
+
+
+def test_a_subset_layout_is_the_layout_of_the_subset(tmp_path, monkeypatch):
+    """Faces kept from a base (in another order) and faces not in it: the layout derived from
+    the base's stored texels is the one rasterised for the mesh alone, where no kept face
+    shares texels with a face cut away; the base's file is made once and read back."""
+    from avatar.stages.texture import stored_layout, subset_layout, uv_layout
+
+    monkeypatch.setenv("AVATAR_CACHE_DIR", str(tmp_path))
+    uv, base = _islands(36)
+    extra_uv, extra = _islands(4, seed=1)
+    uv = np.concatenate((uv, 0.5 * extra_uv + 0.5))  # new triangles: over base cells too
+    extra = extra + len(base) * 3
+    face_uv = np.concatenate((base[::-2], extra, base[5:6]))  # with a repeated base face
+    got = subset_layout(uv, face_uv, 64, base)
+    want = uv_layout(uv, face_uv, 64)
+    assert len(list(tmp_path.glob("uv_layout_64_*.npz"))) == 1
+    # Where a new face overlaps a kept one, the later in this mesh's order holds the texel
+    # in both (the repeated base face is last: it holds its texels over the new faces).
+    for name in ("texel", "face", "bary", "gutter_source"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    texel, face, bary = stored_layout(uv, base, 64)
+    ref = uv_layout(uv, base, 64)
+    np.testing.assert_array_equal(texel, ref.texel)
+    np.testing.assert_array_equal(face, ref.face)
+    np.testing.assert_array_equal(bary, ref.bary)
+
+
+def test_a_stored_layout_that_cannot_be_read_is_made_again(tmp_path, monkeypatch, caplog):
+    from avatar.stages.texture import stored_layout, uv_layout
+
+    uv, base = _islands(9)
+    monkeypatch.setenv("AVATAR_CACHE_DIR", str(tmp_path / "a"))
+    stored_layout(uv, base, 32)
+    path, = (tmp_path / "a").glob("uv_layout_32_*.npz")
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / path.name).write_bytes(b"not a zip file")
+    monkeypatch.setenv("AVATAR_CACHE_DIR", str(tmp_path / "b"))
+    with caplog.at_level("WARNING", logger="avatar.stages.texture"):
+        texel, face, _ = stored_layout(uv, base, 32)
+    assert "cannot be read" in caplog.text and "making it again" in caplog.text
+    np.testing.assert_array_equal(texel, uv_layout(uv, base, 32).texel)
+    with np.load(tmp_path / "b" / path.name) as z:  # the file was made again
+        np.testing.assert_array_equal(z["face"], face)

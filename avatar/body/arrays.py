@@ -73,8 +73,13 @@ def arrays_path() -> Path:
     except metadata.PackageNotFoundError as exc:
         raise DependencyError("the body model package 'anny' is not installed: run "
                               "`make setup`") from exc
-    root = Path(os.environ.get("AVATAR_CACHE_DIR") or Path.home() / ".cache" / "avatar")
-    return root / f"body_arrays_f{FORMAT}_anny{version}.npz"
+    return cache_root() / f"body_arrays_f{FORMAT}_anny{version}.npz"
+
+
+def cache_root() -> Path:
+    """The toolkit's cache folder: ``$AVATAR_CACHE_DIR``, default ``~/.cache/avatar`` (not
+    made here)."""
+    return Path(os.environ.get("AVATAR_CACHE_DIR") or Path.home() / ".cache" / "avatar")
 
 
 def export_arrays(model) -> dict[str, np.ndarray]:
@@ -480,17 +485,22 @@ def as_arrays(model) -> BodyArrays:
     return arrays
 
 
-def _write_atomically(path: Path, arrays: dict) -> None:
+def write_npz_atomically(path: Path, arrays: dict, what: str = "the body model's array "
+                        "cache") -> None:
     """``arrays`` as an .npz at ``path``: written to a temporary file of its folder, flushed
-    to disk and renamed, so a reader sees the whole file or none."""
+    to disk and renamed, so a reader sees the whole file or none.
+
+    Raises:
+        DependencyError: the folder cannot be written (the message names ``what``).
+    """
     import tempfile
 
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
-        raise DependencyError(f"the body model's array cache cannot be written in "
-                              f"{path.parent} ({exc}): set AVATAR_CACHE_DIR to a writable "
-                              "folder, or run `make setup` as the user who builds") from exc
+        raise DependencyError(f"{what} cannot be written in {path.parent} ({exc}): set "
+                              "AVATAR_CACHE_DIR to a writable folder, or run `make setup` as "
+                              "the user who builds") from exc
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)
@@ -534,7 +544,7 @@ def ensure_arrays_cache() -> bool:
                 return False
             from avatar.body.model import load_body_model  # torch: only to make the file
 
-            _write_atomically(path, export_arrays(load_body_model()))
+            write_npz_atomically(path, export_arrays(load_body_model()))
             return True
 
 

@@ -183,8 +183,9 @@ def native_stderr_silenced():
 
 
 #: mediapipe modules its ``solutions`` package imports and the toolkit never uses: its drawing
-#: helpers, which import matplotlib.pyplot (~1 s of a build's start-up on 2 cores).
-UNUSED_MEDIAPIPE_MODULES = ("drawing_utils", "drawing_styles")
+#: helpers, which import matplotlib.pyplot (~1 s of a build's start-up on 2 cores), and the
+#: solutions it does not run (objectron, holistic and hands: 0.11 -> 0.09 s of the import).
+UNUSED_MEDIAPIPE_MODULES = ("drawing_utils", "drawing_styles", "objectron", "holistic", "hands")
 #: ... and packages ``import mediapipe`` runs and the toolkit never uses (paths inside the
 #: package): the Tasks API with its audio, text and GenAI modules (importing mediapipe: 0.33 ->
 #: 0.23 s on 2 cores); nothing in ``solutions`` imports it.

@@ -111,8 +111,18 @@ class UVLayout:
 
 def uv_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
     """Rasterise a UV layout (v up, OpenGL convention) into a ``size`` x ``size`` texture."""
-    uv_px = np.stack((uv[:, 0] * size, (1.0 - uv[:, 1]) * size), axis=1)
-    texel, face, bary = rasterize(uv_px[face_uv], size, size)
+    texel, face, bary = rasterize(_uv_pixels(uv, size)[face_uv], size, size)
+    return _with_gutters(texel, face, bary.astype(np.float32), size)
+
+
+def _uv_pixels(uv: np.ndarray, size: int) -> np.ndarray:
+    """(T, 2) texel positions (x right, y down) of UVs with v up."""
+    return np.stack((uv[:, 0] * size, (1.0 - uv[:, 1]) * size), axis=1)
+
+
+def _with_gutters(texel: np.ndarray, face: np.ndarray, bary: np.ndarray,
+                  size: int) -> UVLayout:
+    """The layout of the covered texels, with every texel's nearest covered one."""
     empty = np.ones(size * size, np.uint8)
     empty[texel] = 0
     _, labels = cv2.distanceTransformWithLabels(empty.reshape(size, size), cv2.DIST_L2, 3,
@@ -121,18 +131,142 @@ def uv_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
     label_of_texel = labels.ravel()[texel]
     source_of_label = np.zeros(labels.max() + 1, np.int64)
     source_of_label[label_of_texel] = texel
-    return UVLayout(texel=texel, face=face, bary=bary.astype(np.float32),
+    return UVLayout(texel=texel, face=face, bary=bary,
                     gutter_source=source_of_label[labels.ravel()])
+
+
+#: The format of the stored layouts (:func:`stored_layout`); another format makes other files.
+LAYOUT_FORMAT = 1
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+_STORED: dict = {}
+
+
+def stored_layout(uv: np.ndarray, face_uv: np.ndarray,
+                  size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The covered texels of a layout that many builds share (the body model's): made once,
+    then read from the toolkit's cache folder (``$AVATAR_CACHE_DIR``, a file of about 20 MB
+    per texture size) and kept in memory.
+
+    A file that cannot be read is made again; one that cannot be written is not kept (a
+    warning says so, and the build goes on: the file saves time, nothing else).
+
+    Returns:
+        texel (N,) int64 flat texel index, face (N,) int64 into ``face_uv``, bary (N, 3)
+        float32: as :func:`uv_layout`, without the gutters.
+    """
+    import logging
+    import zipfile
+
+    from avatar.body.arrays import cache_root, write_npz_atomically
+    from avatar.errors import DependencyError
+
+    key = _digest(np.asarray([LAYOUT_FORMAT, size]), np.asarray(uv, np.float32),
+                  np.asarray(face_uv, np.int64))
+    path = cache_root() / f"uv_layout_{size}_{key[:20]}.npz"
+    if path in _STORED:
+        return _STORED[path]
+    log = logging.getLogger(__name__)
+    found = None
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                found = (z["texel"].astype(np.int64), z["face"].astype(np.int64),
+                         z["bary"].astype(np.float32))
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            log.warning("the stored UV layout %s cannot be read (%s): making it again", path, exc)
+    if found is None:
+        texel, face, bary = rasterize(_uv_pixels(uv, size)[face_uv], size, size)
+        found = (texel, face, bary.astype(np.float32))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_npz_atomically(path, {"texel": texel.astype(np.int32),
+                                        "face": face.astype(np.int32), "bary": found[2]},
+                                 what="the body model's UV layout")
+        except (OSError, DependencyError) as exc:
+            log.warning("the body model's UV layout is not kept (%s): each build makes it "
+                        "again (about 0.2 s)", exc)
+    _STORED.clear()  # one base layout at a time: keep memory bounded
+    _STORED[path] = found
+    return found
+
+
+def subset_layout(uv: np.ndarray, face_uv: np.ndarray, size: int,
+                  base_face_uv: np.ndarray) -> UVLayout:
+    """The layout of a mesh whose faces are, most of them, faces of a base mesh with the same
+    UVs (a bust or an upper body cut from the body model, its caps added): the base's stored
+    texels (:func:`stored_layout`) of the faces kept, the other faces rasterised alone.
+
+    A texel two faces cover goes to the later of them in the base's order (a face not in the
+    base: in this mesh's order), as :func:`uv_layout`'s painter's order does; a texel that in
+    the base went to a face no longer there is a gutter texel here (along the cut only), where
+    :func:`uv_layout` would give it to a kept face that touches it.
+
+    Args:
+        uv: (T, 2) UVs with v up, the base's. face_uv: (F, 3) int. size: texels per side.
+        base_face_uv: (F0, 3) int, the base mesh's.
+    """
+    face_uv = np.asarray(face_uv, np.int64)
+    base_face_uv = np.asarray(base_face_uv, np.int64)
+    if len(uv) >= 1 << 21:  # the rows' keys below pack three indices of 21 bits
+        return uv_layout(uv, face_uv, size)
+
+    def keys(rows):
+        return (rows[:, 0] << 42) | (rows[:, 1] << 21) | rows[:, 2]
+
+    base_keys = keys(base_face_uv)
+    order = np.argsort(base_keys, kind="stable")
+    sorted_keys = base_keys[order]
+    mine = keys(face_uv)
+    at = np.minimum(np.searchsorted(sorted_keys, mine), len(order) - 1)
+    found = sorted_keys[at] == mine
+    row = np.where(found, order[at], -1)  # (F,) the base face of each face, -1: none
+
+    texel, base_face, bary = stored_layout(uv, base_face_uv, size)
+    new_of_base = np.full(len(base_face_uv), -1, np.int64)
+    mine_found = np.flatnonzero(found)
+    # Faces with the same UV corners as one base face: the later takes its texels.
+    np.maximum.at(new_of_base, row[mine_found], mine_found)
+    face = new_of_base[base_face]
+    # Per texel, its row in the rows below (-1: not covered).
+    slot = np.full(size * size, -1, np.int64)
+    slot[texel[face >= 0]] = np.flatnonzero(face >= 0)
+    extra = np.flatnonzero(~found)
+    if len(extra):
+        t2, f2, b2 = rasterize(_uv_pixels(uv, size)[face_uv[extra]], size, size)
+        f2 = extra[f2]
+        held = slot[t2]
+        wins = (held < 0) | (f2 > face[np.maximum(held, 0)])  # the later face takes a texel
+        slot[t2[wins]] = len(face) + np.flatnonzero(wins)
+        face = np.concatenate((face, f2))
+        bary = np.concatenate((bary, b2.astype(np.float32)))
+    texel = np.flatnonzero(slot >= 0)
+    rows = slot[texel]
+    return _with_gutters(texel, face[rows], bary[rows], size)
 
 
 _LAYOUTS: dict = {}
 
 
-def _cached_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
-    key = (size, len(uv), len(face_uv), hash(face_uv[:64].tobytes()), hash(uv[:64].tobytes()))
+def _cached_layout(uv: np.ndarray, face_uv: np.ndarray, size: int,
+                   base_face_uv: np.ndarray | None = None) -> UVLayout:
+    key = (size, _digest(np.asarray(uv, np.float32), np.asarray(face_uv, np.int64)),
+           None if base_face_uv is None else _digest(np.asarray(base_face_uv, np.int64)))
     if key not in _LAYOUTS:
         _LAYOUTS.clear()  # one topology at a time: keep memory bounded
-        _LAYOUTS[key] = uv_layout(uv, face_uv, size)
+        _LAYOUTS[key] = uv_layout(uv, face_uv, size) if base_face_uv is None else \
+            subset_layout(uv, face_uv, size, base_face_uv)
     return _LAYOUTS[key]
 
 
@@ -543,7 +677,7 @@ def _crown(points, colours, good, sel) -> tuple[str, np.ndarray]:
 def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                  uv: np.ndarray, face_uv: np.ndarray, face_part: np.ndarray, camera,
                  part_labels=None, config: TextureConfig = TextureConfig(),
-                 parts: bool = False) -> Texture:
+                 parts: bool = False, base_face_uv: np.ndarray | None = None) -> Texture:
     """Bake the photo into a UV texture.
 
     Args:
@@ -559,6 +693,9 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
             into :func:`texture_regions`; None: every part its own region, no head rule.
         config: :class:`~avatar.config.TextureConfig`.
         parts: also return the bake's layers (:attr:`Texture.layers`, ``completed`` only).
+        base_face_uv: (F0, 3) int, the face UVs of a mesh with the same ``uv`` of which most
+            of these faces are faces (the body model's): the layout is then that mesh's,
+            stored once (:func:`subset_layout`), instead of rasterised for this mesh alone.
 
     Returns:
         :class:`Texture`.
@@ -566,7 +703,7 @@ def bake_texture(rgb: np.ndarray, mask: np.ndarray, vertices: np.ndarray, faces:
     start = time.perf_counter()
     size = config.size
     h, w = mask.shape
-    layout = _cached_layout(uv, face_uv, size)
+    layout = _cached_layout(uv, face_uv, size, base_face_uv)
     texel, face, bary = layout.texel, layout.face, layout.bary
     corner = faces[face]  # (N, 3): per texel, not per face (a third of the bake's time)
     points = at_texels(vertices, corner, bary)
@@ -819,16 +956,19 @@ def _earlier_fill(colours, seen, on_person, points, parts, face_part, head_part,
 
 
 def textured_mesh(rgb: np.ndarray, mask: np.ndarray, surface: Surface, skeleton: Skeleton,
-                  camera, config: TextureConfig = TextureConfig()) -> tuple[AvatarMesh, Texture]:
-    """The texture stage: the photo baked into the surface's UV layout (:func:`bake_texture`),
-    and the avatar mesh as exported (UVs in glTF's convention, v down).
+                  camera, config: TextureConfig = TextureConfig(),
+                  base_face_uv: np.ndarray | None = None) -> tuple[AvatarMesh, Texture]:
+    """The texture stage: the photo baked into the surface's UV layout (:func:`bake_texture`,
+    ``base_face_uv`` as there), and the avatar mesh as exported (UVs in glTF's convention, v
+    down).
 
     Returns:
         (:class:`~avatar.records.AvatarMesh`, :class:`Texture`).
     """
     texture = bake_texture(rgb, mask, surface.vertices, surface.faces, surface.uv,
                            surface.face_uv, surface.face_part, camera,
-                           part_labels=skeleton.names, config=config)
+                           part_labels=skeleton.names, config=config,
+                           base_face_uv=base_face_uv)
     mesh = AvatarMesh(vertices=surface.vertices, faces=surface.faces, uv=texture.uv,
                       face_uv=texture.face_uv, texture=texture.image, skeleton=skeleton,
                       joints=surface.joints, weights=surface.weights,
