@@ -104,7 +104,8 @@ def compile_sources() -> int:
 
 def prepare() -> None:
     """Make the body model's one-time caches if they are missing (anny's own, then the
-    toolkit's numpy arrays of it, :mod:`avatar.body.arrays`), saying so and what it took."""
+    toolkit's numpy arrays of it, :mod:`avatar.body.arrays`, then its UV layouts), saying so
+    and what it took."""
     import time
 
     from avatar.body.arrays import arrays_path, ensure_arrays_cache
@@ -128,6 +129,25 @@ def prepare() -> None:
               f"({arrays_path()})", file=sys.stderr)
     else:
         print(f"doctor: the body model's arrays are ready ({arrays_path()})", file=sys.stderr)
+    start = time.perf_counter()
+    sizes = prepare_uv_layouts()
+    print(f"doctor: the body model's UV layouts at {', '.join(map(str, sizes))} px ready in "
+          f"{time.perf_counter() - start:.1f} s", file=sys.stderr)
+
+
+def prepare_uv_layouts() -> list[int]:
+    """Store the body model's UV layout at every preset's texture size
+    (:func:`avatar.stages.texture.stored_layout`; a bust or an upper body reads its own from
+    it), unless stored. Returns the sizes."""
+    from avatar.body.arrays import load_body_arrays
+    from avatar.config import PRESETS
+    from avatar.stages.texture import stored_layout
+
+    model = load_body_arrays()
+    sizes = sorted({preset.texture.size for preset in PRESETS.values()})
+    for size in sizes:
+        stored_layout(model.uv, model.face_uv, size)
+    return sizes
 
 
 def main(argv: list[str] | None = None) -> int:
