@@ -530,7 +530,7 @@ def train(args) -> int:
     meta = {"config": config.to_dict(), "parameters": params, "data": str(args.data),
             "data_meta": _data_meta(args.data), "val": str(args.val),
             "val_meta": _data_meta(args.val) if args.val else None, "seed": args.seed,
-            "batch": args.batch, "lr": args.lr, "minutes": args.minutes,
+            "batch": args.batch, "lr": args.lr, "minutes": args.minutes, "steps": args.steps,
             "threads": args.threads, "identity": args.identity, "degrade": args.degrade,
             "final": final, "log": log}
     (out / "train.json").write_text(json.dumps(meta, indent=2))
@@ -598,6 +598,7 @@ def export(args) -> int:
         "training": {k: meta[k] for k in ("parameters", "seed", "batch", "lr", "minutes",
                                           "threads", "data_meta", "val_meta")}
                     | {"degrade": meta.get("degrade", 0.0), "steps": meta["final"]["steps"],
+                       "step_bound": bool(meta.get("steps")),
                        "seconds": meta["final"]["seconds"]},
         "metrics": {"val": meta["final"].get("val"),
                     "train_subset": meta["final"]["train_subset"],
@@ -605,7 +606,8 @@ def export(args) -> int:
         "command": "python scripts/train_face.py train " + " ".join(
             f"--{k} {meta[k]}" for k in ("data", "val", "minutes", "batch", "lr", "seed",
                                          "threads", "identity"))
-        + f" --degrade {meta.get('degrade', 0.0)}",
+        + f" --degrade {meta.get('degrade', 0.0)}"
+        + (f" --steps {meta['steps']}" if meta.get("steps") else ""),
     }
     reg_path.write_text(json.dumps(registry, indent=2) + "\n")
     print(json.dumps(registry[args.name]["metrics"], indent=2))

@@ -103,6 +103,24 @@ def test_body_field_of_a_sphere():
     assert (np.einsum("ij,ij->i", normal[near], d[near]) > 0.99).all()
 
 
+def test_body_field_is_inside_where_the_body_overlaps_itself():
+    """An arm through the torso: two closed parts that overlap. Inside both (winding 2) and
+    inside one are inside; the distance is the exact distance to the nearest surface."""
+    import igl
+
+    va, fa = _icosphere(0.2, subdivisions=4)
+    vb, fb = _icosphere(0.2, subdivisions=4, centre=(0.15, 0.0, 0.0))
+    v, f = np.concatenate((va, vb)), np.concatenate((fa, fb + len(va)))
+    field = BodyField(v, f, spacing=0.01)
+    points = np.array([[0.075, 0.0, 0.0], [-0.1, 0.0, 0.0], [0.25, 0.0, 0.0],
+                       [0.075, 0.3, 0.0], [-0.3, 0.0, 0.0]])
+    sdf, _ = field.query(points)
+    assert (sdf[:3] < 0).all() and (sdf[3:] > 0).all()
+    nodes = field.lo + field.spacing * np.argwhere(np.isfinite(field.sdf))
+    exact = np.sqrt(igl.point_mesh_squared_distance(nodes, v, f)[0])
+    np.testing.assert_allclose(np.abs(field.sdf[np.isfinite(field.sdf)]), exact, atol=1e-6)
+
+
 def test_body_field_on_demand_reads_what_the_full_grid_holds():
     v, f = _icosphere(0.3, subdivisions=4)
     full = BodyField(v, f, spacing=0.02, eager=True)

@@ -126,12 +126,13 @@ class Normaliser:
 class BodyField:
     """Signed distance and outward normal of the fitted body, from a grid.
 
-    The distance (libigl, fast winding-number sign) is sampled on a regular grid of
-    ``spacing`` metres around the body and read back trilinearly; the normal is the
-    normalised gradient of that grid. Outside the grid the distance grows with the distance
-    to the grid's box. A query ~0.3 us; the grid's nodes ~3-9 us each, so they are computed on
-    demand: in blocks of :data:`BLOCK_NODES` nodes a side, each the first time a query reads
-    it (the query's cell corners and their neighbours, the gradient's differences). Every
+    The distance (exact, signed by winding numbers: inside also where the posed body
+    overlaps itself) is sampled on a regular grid of ``spacing`` metres around the body and
+    read back trilinearly; the normal is the normalised gradient of that grid. Outside the
+    grid the distance grows with the distance to the grid's box. A query ~0.3 us; the grid's
+    nodes ~2-6 us each, so they are computed on demand: in blocks of :data:`BLOCK_NODES`
+    nodes a side, each the first time a query reads it (the query's cell corners and their
+    neighbours, the gradient's differences). Every
     read is what a grid computed everywhere holds, and the nodes no query comes near (the
     air round the body beyond the octree's band, and beyond the silhouette) are never
     computed.
@@ -152,6 +153,7 @@ class BodyField:
         self.shape = tuple(int(np.ceil((hi[i] - self.lo[i]) / spacing)) + 1 for i in range(3))
         self.sdf = np.full(self.shape, np.nan, np.float32)  #: NaN where not yet computed
         self._grad = None
+        self._tree = self._inside = None  # made at the first nodes computed
         self._done = np.zeros(tuple(-(-n // BLOCK_NODES) for n in self.shape), bool)
         if eager:
             self._compute(np.argwhere(~self._done))
@@ -171,17 +173,26 @@ class BodyField:
         return self._grad
 
     def _compute(self, blocks: np.ndarray) -> None:
-        """Compute the nodes of ``blocks`` (M, 3) block indices, in one libigl call."""
-        import igl
+        """Compute the nodes of ``blocks`` (M, 3) block indices: the exact distance (libigl's
+        AABB tree, one call), signed by the grid's winding numbers (by rays, for the whole
+        grid at the first call: :func:`~avatar.geometry.winding.grid_winding`; the sign of
+        libigl's winding-number test, a third of its cost)."""
+        from avatar.geometry.closest import MeshTree
+        from avatar.geometry.winding import grid_winding
 
+        if self._tree is None:
+            self._tree = MeshTree(self.vertices, self.faces)
+            self._inside = grid_winding(self.vertices, self.faces, self.lo, self.spacing,
+                                        self.shape) > 0
         b = BLOCK_NODES
         inner = np.stack(np.meshgrid(*[np.arange(b)] * 3, indexing="ij"), -1).reshape(-1, 3)
         nodes = (blocks[:, None, :] * b + inner[None]).reshape(-1, 3)
         nodes = nodes[(nodes < np.array(self.shape)).all(axis=1)]
         points = self.lo + self.spacing * nodes
-        sd = igl.signed_distance(points, self.vertices, self.faces,
-                                 igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
-        self.sdf[nodes[:, 0], nodes[:, 1], nodes[:, 2]] = np.asarray(sd, np.float32)
+        distance = self._tree.closest(points)[0]
+        inside = self._inside[nodes[:, 0], nodes[:, 1], nodes[:, 2]]
+        self.sdf[nodes[:, 0], nodes[:, 1], nodes[:, 2]] = np.where(inside, -distance,
+                                                                   distance).astype(np.float32)
         self._done[blocks[:, 0], blocks[:, 1], blocks[:, 2]] = True
         self._grad = None
 
