@@ -508,3 +508,21 @@ def test_a_stored_layout_that_cannot_be_read_is_made_again(tmp_path, monkeypatch
     np.testing.assert_array_equal(texel, uv_layout(uv, base, 32).texel)
     with np.load(tmp_path / "b" / path.name) as z:  # the file was made again
         np.testing.assert_array_equal(z["face"], face)
+
+
+def test_a_layout_that_cannot_be_stored_is_used_and_said(tmp_path, monkeypatch, caplog):
+    import avatar.body.arrays as arrays
+    from avatar.errors import DependencyError
+    from avatar.stages.texture import stored_layout, uv_layout
+
+    def refuse(path, data, what="the body model's array cache"):
+        raise DependencyError(f"{what} cannot be written in {path.parent} (read-only)")
+
+    monkeypatch.setattr(arrays, "write_npz_atomically", refuse)
+    monkeypatch.setenv("AVATAR_CACHE_DIR", str(tmp_path))
+    uv, base = _islands(9)
+    with caplog.at_level("WARNING", logger="avatar.stages.texture"):
+        texel, _, _ = stored_layout(uv, base, 32)
+    assert "is not kept" in caplog.text and "read-only" in caplog.text
+    np.testing.assert_array_equal(texel, uv_layout(uv, base, 32).texel)
+    assert not list(tmp_path.glob("uv_layout_*"))
