@@ -66,11 +66,49 @@ def _encode_image(image: np.ndarray, quality: int) -> bytes:
 
 
 def _rotation_to_quaternion(m: np.ndarray) -> list[float]:
-    """3x3 rotation -> unit quaternion (x, y, z, w), glTF order (exact for half turns too)."""
-    from scipy.spatial.transform import Rotation
+    """3x3 rotation -> unit quaternion (x, y, z, w), glTF order: of the nearest rotation
+    (SVD), from its largest of 1 + trace and 1 + 2 m_ii - trace (exact for half turns too)."""
+    u, _, vt = np.linalg.svd(np.asarray(m, np.float64))
+    r = u @ vt
+    if np.linalg.det(r) < 0:  # a reflection's nearest rotation
+        r = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    tr = np.trace(r)
+    k = int(np.argmax([r[0, 0], r[1, 1], r[2, 2], tr]))
+    if k == 3:
+        w = np.sqrt(max(1.0 + tr, 0.0)) / 2
+        q = [(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w),
+             (r[1, 0] - r[0, 1]) / (4 * w), w]
+    else:
+        i, j, kk = k, (k + 1) % 3, (k + 2) % 3
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[i] = np.sqrt(max(1.0 + r[i, i] - r[j, j] - r[kk, kk], 0.0)) / 2
+        q[j] = (r[j, i] + r[i, j]) / (4 * q[i])
+        q[kk] = (r[kk, i] + r[i, kk]) / (4 * q[i])
+        q[3] = (r[kk, j] - r[j, kk]) / (4 * q[i])
+    q = np.asarray(q, np.float64)
+    q /= np.linalg.norm(q)
+    return (q if q[3] >= 0 else -q).tolist()
 
-    u, _, vt = np.linalg.svd(m)
-    return Rotation.from_matrix(u @ vt).as_quat().tolist()  # nearest rotation, scipy's x, y, z, w
+
+#: glTF 2.0 enumerations (the specification's numeric codes).
+_FLOAT, _UNSIGNED_SHORT, _UNSIGNED_INT = 5126, 5123, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_TRIANGLES, _LINEAR, _LINEAR_MIPMAP_LINEAR, _CLAMP_TO_EDGE = 4, 9729, 9987, 33071
+
+
+def pack_glb(document: dict, blob: bytes) -> bytes:
+    """A binary glTF file: the 12-byte header, the JSON chunk (padded with spaces) and the
+    binary chunk (padded with zeros), each to 4 bytes, as glTF 2.0's GLB container asks."""
+    import json
+    import struct
+
+    text = json.dumps(document, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    text += b" " * (-len(text) % 4)
+    blob = blob + b"\x00" * (-len(blob) % 4)
+    total = 12 + 8 + len(text) + 8 + len(blob)
+    return b"".join((struct.pack("<4sII", b"glTF", 2, total),
+                     struct.pack("<I4s", len(text), b"JSON"), text,
+                     struct.pack("<I4s", len(blob), b"BIN\x00"), blob))
 
 
 def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) -> bytes:
@@ -78,10 +116,9 @@ def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) ->
 
     The joints are nodes in the skeleton's hierarchy, placed in the bind pose; the inverse
     bind matrices are the inverses of their world transforms, so the file shows the avatar as
-    fitted and re-posing a joint moves the mesh.
+    fitted and re-posing a joint moves the mesh. The document is written as plain JSON
+    (:func:`pack_glb`), glTF's own numeric codes; the face's morph targets are sparse.
     """
-    import pygltflib as g
-
     source, uv, faces = mesh.split_by_uv()
     positions = mesh.vertices[source].astype(np.float32)
     normals = vertex_normals(mesh.vertices, mesh.faces)[source]
@@ -97,82 +134,89 @@ def glb_bytes(mesh: AvatarMesh, name: str = "avatar", jpeg_quality: int = 92) ->
     def add_view(data: bytes, target=None) -> int:
         offset = sum(len(b) for b in blobs)
         blobs.append(data + b"\x00" * (-len(data) % 4))
-        views.append(g.BufferView(buffer=0, byteOffset=offset, byteLength=len(data), target=target))
+        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        views.append(view)
         return len(views) - 1
 
     def add_accessor(array: np.ndarray, ctype: int, atype: str, target=None, bounds=False) -> int:
         view = add_view(np.ascontiguousarray(array).tobytes(), target)
-        acc = g.Accessor(bufferView=view, componentType=ctype, count=len(array), type=atype)
+        acc = {"bufferView": view, "byteOffset": 0, "componentType": ctype,
+               "count": len(array), "type": atype}
         if bounds:
-            acc.min = array.min(axis=0).tolist()
-            acc.max = array.max(axis=0).tolist()
+            acc["min"] = array.min(axis=0).tolist()
+            acc["max"] = array.max(axis=0).tolist()
         accessors.append(acc)
         return len(accessors) - 1
 
-    ab, eab = g.ARRAY_BUFFER, g.ELEMENT_ARRAY_BUFFER
-    a_pos = add_accessor(positions, g.FLOAT, g.VEC3, ab, bounds=True)
-    a_nrm = add_accessor(normals, g.FLOAT, g.VEC3, ab)
-    a_uv = add_accessor(uv.astype(np.float32), g.FLOAT, g.VEC2, ab)
-    a_jnt = add_accessor(joints, g.UNSIGNED_SHORT, g.VEC4, ab)
-    a_wgt = add_accessor(weights, g.FLOAT, g.VEC4, ab)
-    a_idx = add_accessor(indices, g.UNSIGNED_INT, g.SCALAR, eab)
-    a_ibm = add_accessor(ibm_cols.reshape(-1, 16), g.FLOAT, g.MAT4)
+    a_pos = add_accessor(positions, _FLOAT, "VEC3", _ARRAY_BUFFER, bounds=True)
+    a_nrm = add_accessor(normals, _FLOAT, "VEC3", _ARRAY_BUFFER)
+    a_uv = add_accessor(uv.astype(np.float32), _FLOAT, "VEC2", _ARRAY_BUFFER)
+    a_jnt = add_accessor(joints, _UNSIGNED_SHORT, "VEC4", _ARRAY_BUFFER)
+    a_wgt = add_accessor(weights, _FLOAT, "VEC4", _ARRAY_BUFFER)
+    a_idx = add_accessor(indices, _UNSIGNED_INT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+    a_ibm = add_accessor(ibm_cols.reshape(-1, 16), _FLOAT, "MAT4")
     targets = []
     for delta in ([] if mesh.morph_deltas is None else mesh.morph_deltas):
-        # Sparse: only the moved vertices are stored (the face's, of the whole body).
+        # Sparse: only the moved vertices are stored (the face's, of the whole body); no
+        # bufferView: the base is zeros (and glTF forbids a byteOffset then).
         d = np.asarray(delta, np.float32)[source]
         moved = np.flatnonzero(np.abs(d).max(axis=1) > 0).astype(np.uint32)
         if len(moved) == 0:
             moved = np.zeros(1, np.uint32)
         v_i = add_view(moved.tobytes())
         v_v = add_view(np.ascontiguousarray(d[moved]).tobytes())
-        acc = g.Accessor(componentType=g.FLOAT, count=len(positions), type=g.VEC3,
-                         min=np.minimum(d.min(axis=0), 0).tolist(),
-                         max=np.maximum(d.max(axis=0), 0).tolist(),
-                         sparse=g.Sparse(count=len(moved),
-                                         indices=g.AccessorSparseIndices(
-                                             bufferView=v_i, componentType=g.UNSIGNED_INT),
-                                         values=g.AccessorSparseValues(bufferView=v_v)))
-        acc.byteOffset = None  # no bufferView: the base is zeros (glTF forbids an offset)
-        accessors.append(acc)
-        targets.append(g.Attributes(POSITION=len(accessors) - 1))
+        accessors.append({"componentType": _FLOAT, "count": len(positions), "type": "VEC3",
+                          "min": np.minimum(d.min(axis=0), 0).tolist(),
+                          "max": np.maximum(d.max(axis=0), 0).tolist(),
+                          "sparse": {"count": len(moved),
+                                     "indices": {"bufferView": v_i,
+                                                 "componentType": _UNSIGNED_INT},
+                                     "values": {"bufferView": v_v}}})
+        targets.append({"POSITION": len(accessors) - 1})
     v_img = add_view(image)
 
     n_joints = len(mesh.skeleton.names)
     local = mesh.skeleton.local_transforms()
     nodes = []
     for j, jname in enumerate(mesh.skeleton.names):
+        node = {"name": jname, "translation": local[j, :3, 3].tolist(),
+                "rotation": _rotation_to_quaternion(local[j, :3, :3])}
         children = np.flatnonzero(mesh.skeleton.parents == j).tolist()
-        nodes.append(g.Node(name=jname, translation=local[j, :3, 3].tolist(),
-                            rotation=_rotation_to_quaternion(local[j, :3, :3]),
-                            children=children or None))
+        if children:
+            node["children"] = children
+        nodes.append(node)
     roots = np.flatnonzero(mesh.skeleton.parents < 0).tolist()
-    nodes.append(g.Node(name=name, mesh=0, skin=0))
-    gltf = g.GLTF2(
-        asset=g.Asset(version="2.0", generator="avatar"),
-        scene=0,
-        scenes=[g.Scene(nodes=roots + [n_joints])],
-        nodes=nodes,
-        meshes=[g.Mesh(name=name, primitives=[g.Primitive(
-            attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm, TEXCOORD_0=a_uv,
-                                    JOINTS_0=a_jnt, WEIGHTS_0=a_wgt),
-            indices=a_idx, material=0, mode=g.TRIANGLES, targets=targets or None)],
-            weights=[0.0] * len(targets) or None,
-            extras={"targetNames": list(mesh.morph_names)} if targets else None)],
-        skins=[g.Skin(name="skeleton", joints=list(range(n_joints)), skeleton=roots[0],
-                      inverseBindMatrices=a_ibm)],
-        materials=[g.Material(name="skin", doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
-            baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0))],
-        textures=[g.Texture(sampler=0, source=0)],
-        samplers=[g.Sampler(magFilter=g.LINEAR, minFilter=g.LINEAR_MIPMAP_LINEAR,
-                            wrapS=g.CLAMP_TO_EDGE, wrapT=g.CLAMP_TO_EDGE)],
-        images=[g.Image(bufferView=v_img, mimeType="image/jpeg", name="texture")],
-        accessors=accessors,
-        bufferViews=views,
-        buffers=[g.Buffer(byteLength=sum(len(b) for b in blobs))],
-    )
-    gltf.set_binary_blob(b"".join(blobs))
-    return b"".join(gltf.save_to_bytes())
+    nodes.append({"name": name, "mesh": 0, "skin": 0})
+    primitive = {"attributes": {"POSITION": a_pos, "NORMAL": a_nrm, "TEXCOORD_0": a_uv,
+                                "JOINTS_0": a_jnt, "WEIGHTS_0": a_wgt},
+                 "indices": a_idx, "material": 0, "mode": _TRIANGLES}
+    gltf_mesh = {"name": name, "primitives": [primitive]}
+    if targets:
+        primitive["targets"] = targets
+        gltf_mesh["weights"] = [0.0] * len(targets)
+        gltf_mesh["extras"] = {"targetNames": list(mesh.morph_names)}
+    blob = b"".join(blobs)
+    document = {
+        "asset": {"version": "2.0", "generator": "avatar"},
+        "scene": 0,
+        "scenes": [{"nodes": roots + [n_joints]}],
+        "nodes": nodes,
+        "meshes": [gltf_mesh],
+        "skins": [{"name": "skeleton", "joints": list(range(n_joints)), "skeleton": roots[0],
+                   "inverseBindMatrices": a_ibm}],
+        "materials": [{"name": "skin", "doubleSided": False, "pbrMetallicRoughness": {
+            "baseColorTexture": {"index": 0}, "metallicFactor": 0.0, "roughnessFactor": 1.0}}],
+        "textures": [{"sampler": 0, "source": 0}],
+        "samplers": [{"magFilter": _LINEAR, "minFilter": _LINEAR_MIPMAP_LINEAR,
+                      "wrapS": _CLAMP_TO_EDGE, "wrapT": _CLAMP_TO_EDGE}],
+        "images": [{"bufferView": v_img, "mimeType": "image/jpeg", "name": "texture"}],
+        "accessors": accessors,
+        "bufferViews": views,
+        "buffers": [{"byteLength": len(blob)}],
+    }
+    return pack_glb(document, blob)
 
 
 def _trimesh(mesh: AvatarMesh):
