@@ -441,8 +441,7 @@ def build(source, out_dir: str | Path | None = None, config: BuildConfig = PRESE
                                 transforms=fit.bone_transforms)
             # A surface cut from the fitted body shares the body model's UVs: its layout is
             # the body model's, stored once, less the faces cut away.
-            same_uv = surface.uv is model.uv or (surface.uv.shape == model.uv.shape and
-                                                np.array_equal(surface.uv, model.uv))
+            same_uv = surface.uv is model.uv or np.array_equal(surface.uv, model.uv)
             mesh, texture = textured_mesh(photo.rgb, person.mask, surface, skeleton,
                                           fit.camera, config=config.texture,
                                           base_face_uv=model.face_uv if same_uv else None)

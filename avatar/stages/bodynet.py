@@ -175,8 +175,8 @@ class BodyField:
     def _compute(self, blocks: np.ndarray) -> None:
         """Compute the nodes of ``blocks`` (M, 3) block indices: the exact distance (libigl's
         AABB tree, one call), signed by the grid's winding numbers (by rays, for the whole
-        grid at the first call: :func:`~avatar.geometry.winding.grid_winding`; the sign of
-        libigl's winding-number test, a third of its cost)."""
+        grid at the first call: :func:`~avatar.geometry.winding.grid_winding`, the sign
+        libigl's winding-number test gives, in ~0.02 s for the grid)."""
         from avatar.geometry.closest import MeshTree
         from avatar.geometry.winding import grid_winding
 

@@ -111,13 +111,15 @@ class UVLayout:
 
 def uv_layout(uv: np.ndarray, face_uv: np.ndarray, size: int) -> UVLayout:
     """Rasterise a UV layout (v up, OpenGL convention) into a ``size`` x ``size`` texture."""
-    texel, face, bary = rasterize(_uv_pixels(uv, size)[face_uv], size, size)
-    return _with_gutters(texel, face, bary.astype(np.float32), size)
+    return _with_gutters(*_covered(uv, face_uv, size), size)
 
 
-def _uv_pixels(uv: np.ndarray, size: int) -> np.ndarray:
-    """(T, 2) texel positions (x right, y down) of UVs with v up."""
-    return np.stack((uv[:, 0] * size, (1.0 - uv[:, 1]) * size), axis=1)
+def _covered(uv: np.ndarray, face_uv: np.ndarray, size: int):
+    """The texels the faces cover: texel (N,) flat index, face (N,) int64 into ``face_uv``,
+    bary (N, 3) float32 (UVs with v up; texel rows from the top)."""
+    uv_px = np.stack((uv[:, 0] * size, (1.0 - uv[:, 1]) * size), axis=1)
+    texel, face, bary = rasterize(uv_px[face_uv], size, size)
+    return texel, face, bary.astype(np.float32)
 
 
 def _with_gutters(texel: np.ndarray, face: np.ndarray, bary: np.ndarray,
@@ -156,8 +158,8 @@ _STORED: dict = {}
 def stored_layout(uv: np.ndarray, face_uv: np.ndarray,
                   size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The covered texels of a layout that many builds share (the body model's): made once,
-    then read from the toolkit's cache folder (``$AVATAR_CACHE_DIR``, a file of about 20 MB
-    per texture size) and kept in memory.
+    then read from the toolkit's cache folder (``$AVATAR_CACHE_DIR``; 3, 13 and 50 MB at 512,
+    1024 and 2048 texels) and kept in memory.
 
     A file that cannot be read is made again; one that cannot be written is not kept (a
     warning says so, and the build goes on: the file saves time, nothing else).
@@ -187,12 +189,11 @@ def stored_layout(uv: np.ndarray, face_uv: np.ndarray,
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             log.warning("the stored UV layout %s cannot be read (%s): making it again", path, exc)
     if found is None:
-        texel, face, bary = rasterize(_uv_pixels(uv, size)[face_uv], size, size)
-        found = (texel, face, bary.astype(np.float32))
+        found = texel, face, bary = _covered(uv, face_uv, size)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             write_npz_atomically(path, {"texel": texel.astype(np.int32),
-                                        "face": face.astype(np.int32), "bary": found[2]},
+                                        "face": face.astype(np.int32), "bary": bary},
                                  what="the body model's UV layout")
         except (OSError, DependencyError) as exc:
             log.warning("the body model's UV layout is not kept (%s): each build makes it "
@@ -244,13 +245,13 @@ def subset_layout(uv: np.ndarray, face_uv: np.ndarray, size: int,
     slot[texel[face >= 0]] = np.flatnonzero(face >= 0)
     extra = np.flatnonzero(~found)
     if len(extra):
-        t2, f2, b2 = rasterize(_uv_pixels(uv, size)[face_uv[extra]], size, size)
+        t2, f2, b2 = _covered(uv, face_uv[extra], size)
         f2 = extra[f2]
         held = slot[t2]
         wins = (held < 0) | (f2 > face[np.maximum(held, 0)])  # the later face takes a texel
         slot[t2[wins]] = len(face) + np.flatnonzero(wins)
         face = np.concatenate((face, f2))
-        bary = np.concatenate((bary, b2.astype(np.float32)))
+        bary = np.concatenate((bary, b2))
     texel = np.flatnonzero(slot >= 0)
     rows = slot[texel]
     return _with_gutters(texel, face[rows], bary[rows], size)
